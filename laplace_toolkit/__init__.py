@@ -1,0 +1,18 @@
+"""laplace_toolkit: Laplace-approximation posteriors for any trained PyTorch regressor."""
+
+from .curvature.blocks import EigendecompositionError
+from .fit import fit_laplace
+from .likelihood import GaussianLikelihood
+from .posterior import Posterior, load_posterior
+from .predictive import Prediction
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "EigendecompositionError",
+    "GaussianLikelihood",
+    "Posterior",
+    "Prediction",
+    "fit_laplace",
+    "load_posterior",
+]

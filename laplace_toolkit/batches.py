@@ -1,0 +1,83 @@
+"""The one place that turns a loader item into ``(model inputs, targets)`` and calls a model on inputs.
+
+A loader yields ``(inputs, targets)``. ``inputs`` is a tensor (``model(x)``), a tuple or list
+(``model(*inputs)``) or a dict (``model(**inputs)``). One *sample* is one index of dimension 0 of every
+tensor in ``inputs``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Iterable
+
+import torch
+from torch import Tensor
+
+Inputs = Any  # Tensor | tuple | list | dict
+
+
+def split_batch(item: Any, index: int | None = None) -> tuple[Inputs, Tensor]:
+    """Return ``(inputs, targets)`` from one loader item; raise a clear error for anything else."""
+    where = "" if index is None else f" (batch {index})"
+    if not isinstance(item, (tuple, list)) or len(item) != 2:
+        raise TypeError(
+            f"a loader must yield (inputs, targets) pairs; got {type(item).__name__}{where}"
+        )
+    inputs, targets = item
+    if not isinstance(targets, Tensor):
+        raise TypeError(f"targets must be a tensor, got {type(targets).__name__}{where}")
+    return inputs, targets
+
+
+def input_tensors(inputs: Inputs) -> list[Tensor]:
+    """All tensors in ``inputs`` (a tensor, tuple / list or dict of them), in a fixed order."""
+    if isinstance(inputs, Tensor):
+        return [inputs]
+    if isinstance(inputs, dict):
+        return [v for v in inputs.values() if isinstance(v, Tensor)]
+    if isinstance(inputs, (tuple, list)):
+        return [v for v in inputs if isinstance(v, Tensor)]
+    raise TypeError(
+        f"inputs must be a tensor, a tuple / list or a dict of tensors, got {type(inputs).__name__}"
+    )
+
+
+def batch_size(inputs: Inputs) -> int:
+    """Size of dimension 0 of the inputs; every input tensor must agree."""
+    sizes = {t.shape[0] for t in input_tensors(inputs) if t.dim() > 0}
+    if len(sizes) != 1:
+        raise ValueError(
+            f"every input tensor needs the same batch size in dimension 0, got sizes {sorted(sizes)}"
+        )
+    return sizes.pop()
+
+
+def map_inputs(fn: Callable[[Tensor], Tensor], inputs: Inputs) -> Inputs:
+    """Apply ``fn`` to every tensor of ``inputs``, keeping its structure."""
+    if isinstance(inputs, Tensor):
+        return fn(inputs)
+    if isinstance(inputs, dict):
+        return {k: fn(v) if isinstance(v, Tensor) else v for k, v in inputs.items()}
+    if isinstance(inputs, (tuple, list)):
+        return type(inputs)(fn(v) if isinstance(v, Tensor) else v for v in inputs)
+    raise TypeError(f"unsupported inputs type {type(inputs).__name__}")
+
+
+def call(fn: Callable[..., Any], inputs: Inputs) -> Any:
+    """``fn(x)``, ``fn(*inputs)`` or ``fn(**inputs)`` according to the inputs' type."""
+    if isinstance(inputs, dict):
+        return fn(**inputs)
+    if isinstance(inputs, (tuple, list)):
+        return fn(*inputs)
+    return fn(inputs)
+
+
+def to_device(inputs: Inputs, device: torch.device) -> Inputs:
+    """Move every tensor of ``inputs`` to ``device``."""
+    return map_inputs(lambda t: t.to(device), inputs)
+
+
+def check_finite(tensors: Iterable[Tensor], what: str, index: int) -> None:
+    """Raise if a floating tensor holds NaN or inf (batch ``index``)."""
+    for t in tensors:
+        if t.is_floating_point() and not torch.isfinite(t).all():
+            raise ValueError(f"{what} of batch {index} contain NaN or inf")

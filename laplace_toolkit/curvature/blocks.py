@@ -1,0 +1,141 @@
+"""Curvature blocks: the posterior of one group of parameters under the precision ``N·F + τ·I``.
+
+A block owns a piece of the Fisher (a diagonal, or Kronecker factors with their eigenbases) and
+answers everything that depends on N (``scale``) and τ (``prior``) in closed form, without touching
+the data again. Deviations from θ_MAP are ``scale_noise(noise(n), N, τ)``, so the same standard-normal
+draws can be re-scaled for any (N, τ) (common random numbers for tuning).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class DiagonalBlock:
+    """Parameters with a diagonal Fisher ``f`` (shaped like each parameter): ``Σ = 1 / (N·f + τ)``."""
+
+    fisher: dict[str, Tensor]
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.fisher)
+
+    def fisher_diagonal(self) -> dict[str, Tensor]:
+        return dict(self.fisher)
+
+    def variance(self, scale: float, prior: float) -> dict[str, Tensor]:
+        return {n: 1.0 / (scale * f + prior) for n, f in self.fisher.items()}
+
+    def noise(self, n: int, generator: torch.Generator) -> dict[str, Tensor]:
+        """Standard-normal draws ``[n, *shape]`` per parameter."""
+        return {k: torch.randn((n, *f.shape), generator=generator, dtype=f.dtype).to(f.device)
+                for k, f in self.fisher.items()}
+
+    def scale_noise(self, z: dict[str, Tensor], scale: float, prior: float) -> dict[str, Tensor]:
+        """``Δθ = z / sqrt(N·f + τ)``: a draw from ``N(0, (N·F + τI)⁻¹)``."""
+        return {k: z[k] * torch.rsqrt(scale * f + prior) for k, f in self.fisher.items()}
+
+    def log_det_precision(self, scale: float, prior: float) -> Tensor:
+        """``log det(N·F + τI)`` over this block."""
+        return sum(torch.log(scale * f + prior).sum() for f in self.fisher.values())
+
+    def state_dict(self) -> dict:
+        return {"kind": "diag", "fisher": dict(self.fisher)}
+
+
+class EigendecompositionError(RuntimeError):
+    """A Kronecker factor could not be eigendecomposed, even in float64."""
+
+
+def _eigh(M: Tensor, label: str) -> tuple[Tensor, Tensor]:
+    """Eigendecomposition of a symmetric PSD factor, retried in float64; eigenvalues clamped at 0."""
+    M = 0.5 * (M + M.T)
+    for dtype in (M.dtype, torch.float64):
+        try:
+            lam, Q = torch.linalg.eigh(M.to(dtype))
+        except RuntimeError:
+            continue
+        if torch.isfinite(lam).all() and torch.isfinite(Q).all():
+            return lam.clamp_min(0).to(M.dtype), Q.to(M.dtype)
+    raise EigendecompositionError(
+        f"eigendecomposition of a Kronecker factor of layer '{label}' failed in float32 and float64 "
+        f"(factor of shape {tuple(M.shape)}, finite entries: {bool(torch.isfinite(M).all())})"
+    )
+
+
+@dataclass
+class KroneckerBlock:
+    """One Linear / Conv2d layer with ``F ≈ G ⊗ A`` for the row-major flattening of ``[W, b]``.
+
+    ``A``: ``[in(+1), in(+1)]`` input second moment (bias folded in as a constant-1 input);
+    ``G``: ``[out, out]`` output-gradient second moment. Each is eigendecomposed once (at construction),
+    after which ``(N·G⊗A + τI)⁻¹`` is exact in that eigenbasis for any N and τ.
+    """
+
+    label: str
+    weight: str
+    bias: str | None
+    weight_shape: torch.Size
+    A: Tensor
+    G: Tensor
+
+    def __post_init__(self) -> None:
+        self.lam_A, self.Q_A = _eigh(self.A, self.label)
+        self.lam_G, self.Q_G = _eigh(self.G, self.label)
+
+    @property
+    def names(self) -> list[str]:
+        return [self.weight] + ([self.bias] if self.bias else [])
+
+    def _split(self, M: Tensor) -> dict[str, Tensor]:
+        """``[..., out, in(+1)]`` → {weight: [..., *weight_shape], bias: [..., out]}."""
+        lead = M.shape[:-2]
+        if self.bias is None:
+            return {self.weight: M.reshape(*lead, *self.weight_shape)}
+        return {self.weight: M[..., :-1].reshape(*lead, *self.weight_shape), self.bias: M[..., -1]}
+
+    def _eig_precision(self, scale: float, prior: float) -> Tensor:
+        return scale * self.lam_G[:, None] * self.lam_A[None, :] + prior
+
+    def fisher_diagonal(self) -> dict[str, Tensor]:
+        """Diagonal of ``G ⊗ A``: ``diag(G)_i · diag(A)_j``."""
+        return self._split(torch.outer(torch.diagonal(self.G), torch.diagonal(self.A)))
+
+    def variance(self, scale: float, prior: float) -> dict[str, Tensor]:
+        """Exact diagonal of ``(N·G⊗A + τI)⁻¹ = (Q_G⊗Q_A) D⁻¹ (Q_G⊗Q_A)ᵀ``: ``(Q_G∘Q_G) D⁻¹ (Q_A∘Q_A)ᵀ``."""
+        inv = 1.0 / self._eig_precision(scale, prior)
+        return self._split((self.Q_G ** 2) @ inv @ (self.Q_A ** 2).T)
+
+    def noise(self, n: int, generator: torch.Generator) -> dict[str, Tensor]:
+        shape = (n, self.G.shape[0], self.A.shape[0])
+        return {self.weight: torch.randn(shape, generator=generator, dtype=self.A.dtype).to(self.A.device)}
+
+    def scale_noise(self, z: dict[str, Tensor], scale: float, prior: float) -> dict[str, Tensor]:
+        """``ΔW = Q_G (Z ⊘ sqrt(N·λ_G λ_Aᵀ + τ)) Q_Aᵀ``: a draw from ``N(0, (N·G⊗A + τI)⁻¹)``."""
+        Z = z[self.weight] * torch.rsqrt(self._eig_precision(scale, prior))
+        return self._split(self.Q_G @ Z @ self.Q_A.T)
+
+    def log_det_precision(self, scale: float, prior: float) -> Tensor:
+        return torch.log(self._eig_precision(scale, prior)).sum()
+
+    def state_dict(self) -> dict:
+        return {"kind": "kfac", "label": self.label, "weight": self.weight, "bias": self.bias,
+                "weight_shape": list(self.weight_shape), "A": self.A, "G": self.G,
+                "lam_A": self.lam_A, "Q_A": self.Q_A, "lam_G": self.lam_G, "Q_G": self.Q_G}
+
+    @classmethod
+    def from_state(cls, s: dict) -> "KroneckerBlock":
+        """Rebuild from :meth:`state_dict` without a new eigendecomposition."""
+        block = cls.__new__(cls)
+        block.label, block.weight, block.bias = s["label"], s["weight"], s["bias"]
+        block.weight_shape = torch.Size(s["weight_shape"])
+        for k in ("A", "G", "lam_A", "Q_A", "lam_G", "Q_G"):
+            setattr(block, k, s[k])
+        return block
+
+
+Block = DiagonalBlock | KroneckerBlock

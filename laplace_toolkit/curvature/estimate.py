@@ -1,0 +1,147 @@
+"""The passes over the training data that estimate the Fisher: the only expensive step.
+
+For every batch the model runs once with taps attached; then one backward pass per *backward vector*
+``v`` (shape of the output) gives each tap its output gradients, and the per-sample gradient of
+``vᵀ f(x_n)`` squared (diagonal) or its Kronecker factors (KFAC) are accumulated. The three Fisher
+types differ only in their vectors, ``F = mean_n Σ_k w_k J_nᵀ v_nk v_nkᵀ J_n``:
+
+- ``"empirical"``: ``v = Λ (f − y)`` with the data's targets, ``w = 1``;
+- ``"mc"``: ``v = Λ^{1/2} ε``, ``ε ~ N(0, I)`` (targets from the model's predictive), ``w = 1/S``;
+- ``"exact"``: ``v = Λ^{1/2} e_k`` for every output element ``k`` (the GGN ``Jᵀ Λ J``), ``w = 1``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable
+
+import torch
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from ..batches import batch_size, call, check_finite, input_tensors, split_batch, to_device
+from ..likelihood import GaussianLikelihood
+from . import fallback, kernels
+from .blocks import Block, DiagonalBlock, KroneckerBlock
+from .taps import attach
+
+FISHER_TYPES = ("mc", "empirical", "exact")
+STRUCTURES = ("diag", "kfac")
+
+
+@dataclass
+class Estimate:
+    """What the passes produce: the curvature blocks, the sample count and the residual variance."""
+
+    blocks: list[Block]
+    num_samples: int
+    noise_variance: Tensor  # [D]
+
+
+def backward_vectors(output: Tensor, target: Tensor, likelihood: GaussianLikelihood, fisher: str,
+                     mc_samples: int, generator: torch.Generator) -> tuple[Tensor, list[float]]:
+    """The vectors ``[K, *output.shape]`` and weights of one batch (see the module docstring)."""
+    prec = likelihood.precision_like(output)
+    if fisher == "empirical":
+        return (prec * (output - target)).detach()[None], [1.0]
+    sqrt_prec = prec.sqrt().expand(output.shape[1:]) if prec.dim() else prec.sqrt()
+    if fisher == "mc":
+        eps = torch.randn((mc_samples, *output.shape), generator=generator, dtype=output.dtype)
+        return eps.to(output.device) * sqrt_prec, [1.0 / mc_samples] * mc_samples
+    # exact: one unit vector per output element of a sample, scaled by the sqrt-precision
+    per_sample = int(torch.Size(output.shape[1:]).numel())
+    eye = torch.eye(per_sample, dtype=output.dtype, device=output.device)
+    eye = eye.reshape(per_sample, 1, *output.shape[1:]) * torch.as_tensor(sqrt_prec).expand(output.shape[1:])
+    return eye.expand(per_sample, *output.shape), [1.0] * per_sample
+
+
+def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood, names: list[str],
+             structure: str = "diag", fisher: str = "mc", mc_samples: int = 1, seed: int = 0,
+             progress: bool = True) -> Estimate:
+    """Run the passes and return the curvature of the parameters ``names`` (model in eval mode)."""
+    params = dict(model.named_parameters())
+    device = params[names[0]].device
+    shapes = {n: params[n].shape for n in names}
+    generator = torch.Generator().manual_seed(seed)
+    diag = {n: torch.zeros_like(params[n], dtype=params[n].dtype).detach() for n in names}
+    factors: dict[int, list[Tensor]] = {}
+    count = 0
+    sq_sum: Tensor | None = None
+    n_elem = 0
+    with attach(model, set(names)) as taps:
+        kfac_taps = [t for t in taps.taps if structure == "kfac" and t.kfac and "weight" in t.names]
+        leftover = [n for n in names if n not in taps.covered]
+        bar = tqdm(loader, desc=f"Fisher ({structure}, {fisher})", disable=not progress,
+                   unit="batch", leave=False)
+        for index, item in enumerate(bar):
+            inputs, targets = split_batch(item, index)
+            inputs, targets = to_device(inputs, device), targets.to(device)
+            check_finite(input_tensors(inputs), "inputs", index)
+            check_finite([targets], "targets", index)
+            B = batch_size(inputs)
+            taps.clear()
+            taps.recording = True
+            try:
+                output = call(model, inputs)
+            finally:
+                taps.recording = False
+            if not isinstance(output, Tensor):
+                raise TypeError(f"the model must return one tensor, got {type(output).__name__}")
+            if output.shape != targets.shape:
+                raise ValueError(
+                    f"targets of batch {index} have shape {tuple(targets.shape)} but the model output "
+                    f"has shape {tuple(output.shape)}; they must match"
+                )
+            if not torch.isfinite(output).all():
+                raise ValueError(f"the model output of batch {index} contains NaN or inf")
+            targets = targets.to(output.dtype)
+            resid = (output.detach() - targets) ** 2
+            resid = resid.reshape(-1, resid.shape[-1]) if resid.dim() > 1 else resid[:, None]
+            sq_sum = resid.sum(0) if sq_sum is None else sq_sum + resid.sum(0)
+            n_elem += resid.shape[0]
+
+            vectors, ws = backward_vectors(output.detach(), targets, likelihood, fisher, mc_samples,
+                                           generator)
+            anchors = taps.anchors()
+            if anchors:
+                for k in range(vectors.shape[0]):
+                    taps.new_vector()
+                    torch.autograd.grad(output, anchors, vectors[k], retain_graph=True,
+                                        allow_unused=True)
+            for tap in taps.taps:
+                if not tap.inputs:
+                    continue  # the op was not used in this forward: no curvature
+                if tap in kfac_taps:
+                    A, G = kernels.kronecker_factors(tap, ws)
+                    acc = factors.setdefault(id(tap), [torch.zeros_like(A), torch.zeros_like(G)])
+                    acc[0] += A
+                    acc[1] += G
+                else:
+                    for n, s in kernels.squared_gradients(tap, ws, shapes).items():
+                        diag[n] += s
+            del output
+            if leftover:
+                sq = fallback.squared_gradients(model, leftover, inputs, vectors,
+                                                torch.tensor(ws, dtype=vectors.dtype, device=device))
+                for n, s in sq.items():
+                    diag[n] += s
+            count += B
+        if count == 0:
+            raise ValueError("the training loader yielded no batch")
+        blocks: list[Block] = []
+        in_kfac: set[str] = set()
+        for tap in kfac_taps:
+            if id(tap) not in factors:
+                continue
+            A, G = factors[id(tap)]
+            w = tap.names["weight"]
+            blocks.append(KroneckerBlock(tap.label, w, tap.names.get("bias"), shapes[w],
+                                         A / count, G / count))
+            in_kfac.update(tap.names.values())
+    rest = {n: diag[n] / count for n in names if n not in in_kfac}
+    for n, f in rest.items():
+        if not torch.isfinite(f).all():
+            raise FloatingPointError(f"the Fisher of parameter '{n}' contains NaN or inf")
+    if rest:
+        blocks.insert(0, DiagonalBlock(rest))
+    return Estimate(blocks, count, sq_sum / n_elem)

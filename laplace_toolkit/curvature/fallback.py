@@ -1,0 +1,79 @@
+"""Per-sample squared gradients for parameters no fast kernel covers, with ``torch.func``.
+
+For sample ``n`` and backward vectors ``v_k`` the gradient is ``∂(v_kᵀ f(x_n; θ)) / ∂θ``, computed with
+``vmap`` over samples of a ``vjp`` of ``functional_call(model, θ, x_n)``. Modules that ``vmap`` cannot
+batch fall back to a loop over samples with plain autograd. The model's parameters are never written.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call, vjp, vmap
+
+from ..batches import Inputs, call, map_inputs
+
+#: elements of per-sample gradients materialised at once
+CHUNK_ELEMENTS = 1 << 25
+
+
+def _slice(inputs: Inputs, c: slice) -> Inputs:
+    return map_inputs(lambda t: t[c], inputs)
+
+
+def _vmapped(model: nn.Module, params: dict[str, Tensor], inputs: Inputs, vectors: Tensor,
+             ws: Tensor) -> dict[str, Tensor]:
+    def one(p: dict[str, Tensor], x: Inputs, v: Tensor) -> dict[str, Tensor]:
+        x1 = map_inputs(lambda t: t.unsqueeze(0), x)
+
+        def f(q: dict[str, Tensor]) -> Tensor:
+            return call(lambda *a, **k: functional_call(model, q, a, k), x1)[0]
+
+        _, pullback = vjp(f, p)
+        grads = vmap(pullback)(v)[0]  # {name: [K, *shape]}
+        return {n: torch.tensordot(ws, g ** 2, dims=1) for n, g in grads.items()}
+
+    per = vmap(one, in_dims=(None, 0, 1))(params, inputs, vectors)
+    return {n: g.sum(0) for n, g in per.items()}
+
+
+def _looped(model: nn.Module, params: dict[str, Tensor], inputs: Inputs, vectors: Tensor,
+            ws: Tensor) -> dict[str, Tensor]:
+    named = dict(model.named_parameters())
+    plist = [named[n] for n in params]
+    out = {n: torch.zeros_like(p) for n, p in params.items()}
+    B = vectors.shape[1]
+    for i in range(B):
+        y = call(model, _slice(inputs, slice(i, i + 1)))
+        for k in range(vectors.shape[0]):
+            gs = torch.autograd.grad(y, plist, vectors[k, i:i + 1], retain_graph=True,
+                                     allow_unused=True)
+            for n, g in zip(params, gs):
+                if g is not None:
+                    out[n] += ws[k] * g ** 2
+    return out
+
+
+def squared_gradients(model: nn.Module, names: list[str], inputs: Inputs, vectors: Tensor,
+                      ws: Tensor) -> dict[str, Tensor]:
+    """``Σ_n Σ_k w_k (∂ v_knᵀ f(x_n) / ∂θ)²`` for the parameters ``names``; ``vectors``: ``[K, B, ...]``."""
+    named = dict(model.named_parameters())
+    params = {n: named[n].detach() for n in names}
+    size = sum(p.numel() for p in params.values()) * vectors.shape[0]
+    B = vectors.shape[1]
+    step = max(1, CHUNK_ELEMENTS // max(size, 1))
+    total = {n: torch.zeros_like(p) for n, p in params.items()}
+    for start in range(0, B, step):
+        c = slice(start, min(B, start + step))
+        x, v = _slice(inputs, c), vectors[:, c]
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # vmap's "performance drop" notices
+                part = _vmapped(model, params, x, v, ws)
+        except (RuntimeError, NotImplementedError, ValueError):
+            part = _looped(model, params, x, v, ws)
+        for n in total:
+            total[n] += part[n]
+    return total

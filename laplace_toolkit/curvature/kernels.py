@@ -1,0 +1,98 @@
+"""Per-sample squared-gradient kernels and Kronecker factors, from what a :class:`Tap` recorded.
+
+Notation: ``a`` is a tap's input ``[B, S, in]``, ``g_k`` the output gradient ``[B, S, out]`` of backward
+vector ``k`` with weight ``w_k``. The per-sample weight gradient of a linear op is
+``G_n = Σ_s g_ns a_nsᵀ``; the diagonal kernel returns ``Σ_k w_k Σ_n G_n ⊙ G_n``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .taps import Tap
+
+#: elements of per-sample gradients materialised at once when positions share a weight
+CHUNK_ELEMENTS = 1 << 24
+
+
+def _chunks(batch: int, per_sample: int):
+    step = max(1, CHUNK_ELEMENTS // max(per_sample, 1))
+    for start in range(0, batch, step):
+        yield slice(start, min(batch, start + step))
+
+
+def linear_squared(a: Tensor, gs: list[Tensor], ws: list[float]) -> tuple[Tensor, Tensor]:
+    """Weight ``[out, in]`` and bias ``[out]`` sums of squared per-sample gradients."""
+    if a.shape[1] == 1:  # no weight sharing: Σ_n g_n² a_n²ᵀ is one matrix product
+        g2 = sum(w * g[:, 0] ** 2 for g, w in zip(gs, ws))
+        return g2.T @ (a[:, 0] ** 2), g2.sum(0)
+    out_w, in_w = gs[0].shape[-1], a.shape[-1]
+    W = a.new_zeros(out_w, in_w)
+    b = a.new_zeros(out_w)
+    for c in _chunks(a.shape[0], out_w * in_w):
+        for g, w in zip(gs, ws):
+            per = torch.einsum("bso,bsi->boi", g[c], a[c])
+            W += w * (per ** 2).sum(0)
+            b += w * (g[c].sum(1) ** 2).sum(0)
+    return W, b
+
+
+def elementwise_squared(u: Tensor, gs: list[Tensor], ws: list[float]) -> tuple[Tensor, Tensor]:
+    """Scale ``[C]`` and shift ``[C]`` sums for ``y = u ⊙ γ + β`` (norm layers): ``G_n = Σ_s g_ns ⊙ u_ns``."""
+    gamma = u.new_zeros(u.shape[-1])
+    beta = u.new_zeros(u.shape[-1])
+    for g, w in zip(gs, ws):
+        gamma += w * ((g * u).sum(1) ** 2).sum(0)
+        beta += w * (g.sum(1) ** 2).sum(0)
+    return gamma, beta
+
+
+def embedding_squared(idx: Tensor, gs: list[Tensor], ws: list[float], num_embeddings: int,
+                      padding_idx: int | None) -> Tensor:
+    """``[V, D]`` sums; a sample's gradient of row ``r`` is the sum of ``g`` over its positions with index r."""
+    B, S = idx.shape
+    keys = (torch.arange(B, device=idx.device)[:, None] * num_embeddings + idx).reshape(-1)
+    uniq, inv = torch.unique(keys, return_inverse=True)
+    rows = uniq % num_embeddings
+    out = gs[0].new_zeros(num_embeddings, gs[0].shape[-1])
+    for g, w in zip(gs, ws):
+        summed = g.new_zeros(uniq.numel(), g.shape[-1]).index_add_(0, inv, g.reshape(B * S, -1))
+        out.index_add_(0, rows, w * summed ** 2)
+    if padding_idx is not None:
+        out[padding_idx] = 0
+    return out
+
+
+def squared_gradients(tap: Tap, ws: list[float], shapes: dict[str, torch.Size]) -> dict[str, Tensor]:
+    """Sums of squared per-sample gradients of the tap's parameters, shaped like the parameters."""
+    a, gs = tap.input(), tap.output_grads()
+    if tap.kind == "linear":
+        W, b = linear_squared(a, gs, ws)
+        parts = {"weight": W, "bias": b}
+    elif tap.kind == "norm":
+        gamma, beta = elementwise_squared(a, gs, ws)
+        parts = {"weight": gamma, "bias": beta}
+    elif tap.kind == "embedding":
+        parts = {"weight": embedding_squared(a, gs, ws, tap.num_embeddings, tap.padding_idx)}
+    else:  # pragma: no cover - a tap of unknown kind is a programming error
+        raise AssertionError(tap.kind)
+    return {name: parts[role].reshape(shapes[name]) for role, name in tap.names.items()}
+
+
+def kronecker_factors(tap: Tap, ws: list[float]) -> tuple[Tensor, Tensor]:
+    """Sums for ``A = Σ_{n,s} ã ãᵀ / S`` (``ã = [a, 1]`` with a bias) and ``G = Σ_k w_k Σ_{n,s} g gᵀ``.
+
+    The *expand* convention for weight sharing (Eschenhagen et al., 2023, "Kronecker-Factored
+    Approximate Curvature for Modern Neural Network Architectures"): every shared position counts as
+    an extra sample in G, and A is averaged over positions.
+    """
+    a = tap.input()
+    S = a.shape[1]
+    if "bias" in tap.names:
+        a = torch.cat([a, a.new_ones(*a.shape[:-1], 1)], -1)
+    a = a.reshape(-1, a.shape[-1])
+    A = a.T @ a / S
+    G = sum(w * (g.reshape(-1, g.shape[-1]).T @ g.reshape(-1, g.shape[-1]))
+            for g, w in zip(tap.output_grads(), ws))
+    return A, G

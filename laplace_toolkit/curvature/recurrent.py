@@ -1,0 +1,99 @@
+"""Unrolled ``nn.LSTM`` / ``nn.GRU`` forward built from plain linear ops.
+
+PyTorch's fused recurrent kernels hide the per-time-step gate gradients that per-sample curvature
+needs, and ``torch.func.vmap`` has no batching rule for them. This forward computes the same function
+(PyTorch's gate equations and ordering: LSTM ``i, f, g, o``; GRU ``r, z, n``) with one linear op per
+weight, so every weight's per-sample gradient is a sum over time steps of outer products, and the
+layer is ``vmap``-friendly. Used only while curvature is being estimated.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, Callable
+
+import torch
+from torch import Tensor, nn
+
+if TYPE_CHECKING:
+    from .taps import Tap, TapSet
+
+RECURRENT_TYPES = (nn.LSTM, nn.GRU)
+
+
+def _cell_lstm(gates: Tensor, state: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+    i, f, g, o = gates.chunk(4, -1)
+    c = torch.sigmoid(f) * state[1] + torch.sigmoid(i) * torch.tanh(g)
+    return torch.sigmoid(o) * torch.tanh(c), c
+
+
+def recurrent_forward(m: nn.LSTM | nn.GRU, taps: "TapSet", inner: dict[str, "Tap"]) -> Callable:
+    """A forward with the signature of ``m.forward`` that records the weights' linear ops in ``inner``."""
+    is_lstm = isinstance(m, nn.LSTM)
+    dirs = 2 if m.bidirectional else 1
+
+    def forward(input: Tensor, hx: Any = None) -> Any:
+        if not isinstance(input, Tensor):
+            raise NotImplementedError(
+                f"curvature of {type(m).__name__} with a {type(input).__name__} input (e.g. a "
+                "PackedSequence) is not supported; pad the sequences instead"
+            )
+        unbatched = input.dim() == 2
+        x = input.unsqueeze(0 if m.batch_first else 1) if unbatched else input
+        if not m.batch_first:
+            x = x.transpose(0, 1)  # [B, T, in]
+        B, T = x.shape[0], x.shape[1]
+        if hx is None:
+            z = x.new_zeros(m.num_layers * dirs, B, m.hidden_size)
+            hx = (z, z) if is_lstm else z
+        elif unbatched:
+            hx = tuple(h.unsqueeze(1) for h in hx) if is_lstm else hx.unsqueeze(1)
+        h_n, c_n = [], []
+        layer_in = x
+        for layer in range(m.num_layers):
+            outs = []
+            for d in range(dirs):
+                sfx = f"_l{layer}" + ("_reverse" if d else "")
+                k = layer * dirs + d
+                w_ih, w_hh = getattr(m, "weight_ih" + sfx), getattr(m, "weight_hh" + sfx)
+                b_ih = getattr(m, "bias_ih" + sfx) if m.bias else None
+                b_hh = getattr(m, "bias_hh" + sfx) if m.bias else None
+                seq = layer_in.flip(1) if d else layer_in
+                gi = taps.linear(inner.get("weight_ih" + sfx), seq, w_ih, b_ih)  # [B, T, G·H]
+                tap_hh = inner.get("weight_hh" + sfx)
+                if is_lstm:
+                    state = (hx[0][k], hx[1][k])
+                else:
+                    state = hx[k]
+                hs = []
+                for t in range(T):
+                    h_prev = state[0] if is_lstm else state
+                    gh = taps.linear(tap_hh, h_prev, w_hh, b_hh)
+                    if is_lstm:
+                        state = _cell_lstm(gi[:, t] + gh, state)
+                        hs.append(state[0])
+                    else:
+                        ri, zi, ni = gi[:, t].chunk(3, -1)
+                        rh, zh, nh = gh.chunk(3, -1)
+                        r, zg = torch.sigmoid(ri + rh), torch.sigmoid(zi + zh)
+                        n = torch.tanh(ni + r * nh)
+                        state = (1 - zg) * n + zg * state
+                        hs.append(state)
+                out = torch.stack(hs, 1)
+                outs.append(out.flip(1) if d else out)
+                if is_lstm:
+                    h_n.append(state[0])
+                    c_n.append(state[1])
+                else:
+                    h_n.append(state)
+            layer_in = outs[0] if dirs == 1 else torch.cat(outs, -1)
+        out = layer_in if m.batch_first else layer_in.transpose(0, 1)
+        hn = torch.stack(h_n, 0)
+        if unbatched:
+            out = out.squeeze(0 if m.batch_first else 1)
+            hn = hn.squeeze(1)
+        if is_lstm:
+            cn = torch.stack(c_n, 0)
+            return out, (hn, cn.squeeze(1) if unbatched else cn)
+        return out, hn
+
+    return forward

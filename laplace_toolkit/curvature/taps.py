@@ -1,0 +1,243 @@
+"""Taps: record what a parameterised op saw in the forward pass and the gradient of its output.
+
+Every fast curvature kernel needs the same two things per sample: the op's input (an activation, an
+unfolded image patch, a normalised input, an index) and the gradient of the model's output vector
+``vᵀ f`` with respect to the op's output. A tap stores both, as ``[B, S, ·]`` tensors where ``S`` counts
+the positions that share the weight (time steps, image locations, repeated calls).
+
+Gradients are caught with tensor hooks, which see the gradient of the value *before* any later in-place
+change (``ReLU(inplace=True)`` after a BatchNorm is fine).
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Callable, Iterator
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .recurrent import RECURRENT_TYPES, recurrent_forward
+
+NORM_TYPES = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.LayerNorm)
+
+
+class Tap:
+    """One parameterised op. ``kind``: "linear" (also unfolded Conv2d), "norm" or "embedding".
+
+    ``names`` maps the op's roles ("weight", "bias") to full parameter names; ``kfac`` tells whether the
+    op may take Kronecker factors (``nn.Linear`` and ``nn.Conv2d`` only).
+    """
+
+    def __init__(self, kind: str, names: dict[str, str], label: str, kfac: bool = False,
+                 num_embeddings: int = 0, padding_idx: int | None = None):
+        self.kind, self.names, self.label, self.kfac = kind, names, label, kfac
+        self.num_embeddings, self.padding_idx = num_embeddings, padding_idx
+        self.inputs: list[Tensor] = []       # one [B, S_call, in] per call
+        self.outputs: list[Tensor] = []      # the raw outputs, for anchoring the backward pass
+        self.versions: list[int] = []
+        self.grads: list[dict[int, Tensor]] = []  # per backward vector: call index -> [B, S_call, out]
+        self.anchor: Tensor | None = None    # a parameter upstream of the output (in-place fallback)
+
+    def clear(self) -> None:
+        self.inputs, self.outputs, self.versions, self.grads = [], [], [], []
+
+    def record(self, a: Tensor, out: Tensor, to_bso: Callable[[Tensor], Tensor]) -> None:
+        """Store the input ``a`` ([B, S, in]) and hook ``out``; ``to_bso`` maps its gradient to [B, S, out]."""
+        i = len(self.inputs)
+        self.inputs.append(a.detach())
+        self.outputs.append(out)
+        self.versions.append(out._version)
+
+        def hook(g: Tensor) -> None:
+            if self.grads:
+                self.grads[-1][i] = to_bso(g.detach())
+
+        out.register_hook(hook)
+
+    def input(self) -> Tensor:
+        """All calls' inputs, ``[B, S, in]``."""
+        return self.inputs[0] if len(self.inputs) == 1 else torch.cat(self.inputs, 1)
+
+    def output_grads(self) -> list[Tensor]:
+        """Per backward vector, the output gradient ``[B, S, out]`` (zero where nothing flowed)."""
+        result = []
+        for per_call in self.grads:
+            parts = []
+            for i, a in enumerate(self.inputs):
+                g = per_call.get(i)
+                if g is None:  # this call did not reach the model output
+                    g = torch.zeros(a.shape[0], a.shape[1], self._out_width(), dtype=a.dtype,
+                                    device=a.device)
+                parts.append(g)
+            result.append(parts[0] if len(parts) == 1 else torch.cat(parts, 1))
+        return result
+
+    def _out_width(self) -> int:
+        for per_call in self.grads:
+            for g in per_call.values():
+                return g.shape[-1]
+        return 1
+
+
+class TapSet:
+    """The taps of one model; ``attach`` installs them, ``recording`` switches them on."""
+
+    def __init__(self) -> None:
+        self.taps: list[Tap] = []
+        self.recording = False
+        self.covered: set[str] = set()
+
+    def clear(self) -> None:
+        for t in self.taps:
+            t.clear()
+
+    def new_vector(self) -> None:
+        for t in self.taps:
+            t.grads.append({})
+
+    def anchors(self) -> list[Tensor]:
+        """Tensors to differentiate with respect to so that every hooked output gets its gradient."""
+        out: list[Tensor] = []
+        for t in self.taps:
+            for o, v in zip(t.outputs, t.versions):
+                if o._version == v:
+                    out.append(o)
+                elif t.anchor is not None:
+                    out.append(t.anchor)
+        return out
+
+    def linear(self, tap: Tap | None, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        """``F.linear`` that records into ``tap`` when recording (used inside recurrent layers)."""
+        out = F.linear(x, weight, bias)
+        if tap is not None and self.recording:
+            tap.record(x.reshape(x.shape[0], -1, x.shape[-1]), out,
+                       lambda g: g.reshape(g.shape[0], -1, g.shape[-1]))
+        return out
+
+
+def _unrollable(m: nn.Module) -> bool:
+    """Recurrent layers whose forward can be swapped for the unrolled one of ``recurrent.py``."""
+    return (type(m) in RECURRENT_TYPES and "forward" not in m.__dict__
+            and getattr(m, "proj_size", 0) == 0)
+
+
+def _padding_ok(m: nn.Conv2d) -> bool:
+    return m.groups == 1 and m.padding_mode == "zeros" and not isinstance(m.padding, str)
+
+
+def _conv_record(m: nn.Conv2d) -> Callable[[Tap, Tensor, Tensor], None]:
+    def rec(tap: Tap, x: Tensor, out: Tensor) -> None:
+        if x.dim() == 3:
+            raise ValueError(f"{tap.label}: unbatched Conv2d input is not supported")
+        a = F.unfold(x, m.kernel_size, m.dilation, m.padding, m.stride).transpose(1, 2)
+        tap.record(a, out, lambda g: g.flatten(2).transpose(1, 2))
+    return rec
+
+
+def _norm_input(m: nn.Module, x: Tensor) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
+    """Normalised input ``x̂`` as [B, S, C] and the map of an output gradient to the same layout."""
+    if isinstance(m, nn.LayerNorm):
+        k = len(m.normalized_shape)
+        xhat = F.layer_norm(x, m.normalized_shape, eps=m.eps)
+        flat = lambda t: t.reshape(t.shape[0], -1, *t.shape[t.dim() - k:]).flatten(2)  # noqa: E731
+        return flat(xhat), flat
+    shape = [1, -1] + [1] * (x.dim() - 2)
+    if m.track_running_stats and not m.training:
+        mean, var = m.running_mean.view(shape), m.running_var.view(shape)
+    else:  # batch statistics: samples interact; the diagonal treats the statistics as constants
+        dims = [0] + list(range(2, x.dim()))
+        mean, var = x.mean(dims, keepdim=True), x.var(dims, unbiased=False, keepdim=True)
+    xhat = (x - mean) / torch.sqrt(var + m.eps)
+    chan_last = lambda t: t.reshape(t.shape[0], t.shape[1], -1).transpose(1, 2)  # noqa: E731
+    return chan_last(xhat), chan_last
+
+
+def _make_module_tap(name: str, m: nn.Module, selected: set[str]) -> tuple[Tap, Callable] | None:
+    """A tap and its forward hook for a module with a fast kernel, or None."""
+    pname = lambda p: f"{name}.{p}" if name else p  # noqa: E731
+    names = {r: pname(r) for r, p in m.named_parameters(recurse=False) if pname(r) in selected}
+    if not names:
+        return None
+    t = type(m)
+    if t is nn.Linear:
+        tap = Tap("linear", names, name, kfac=True)
+
+        def hook(mod, args, out):
+            x = args[0]
+            tap.record(x.reshape(x.shape[0], -1, x.shape[-1]) if x.dim() > 1 else x[:, None, None],
+                       out, lambda g: g.reshape(g.shape[0], -1, g.shape[-1]))
+    elif t is nn.Conv2d and _padding_ok(m):
+        tap = Tap("linear", names, name, kfac=True)
+        rec = _conv_record(m)
+
+        def hook(mod, args, out):
+            rec(tap, args[0], out)
+    elif t in NORM_TYPES and getattr(m, "elementwise_affine", getattr(m, "affine", True)):
+        tap = Tap("norm", names, name)
+
+        def hook(mod, args, out):
+            xhat, to_bsc = _norm_input(mod, args[0])
+            tap.record(xhat, out, to_bsc)
+    elif t is nn.Embedding and m.max_norm is None:
+        tap = Tap("embedding", names, name, num_embeddings=m.num_embeddings,
+                  padding_idx=m.padding_idx)
+
+        def hook(mod, args, out):
+            idx = args[0]
+            tap.record(idx.reshape(idx.shape[0], -1), out,
+                       lambda g: g.reshape(g.shape[0], -1, g.shape[-1]))
+    else:
+        return None
+    tap.anchor = m.weight if "weight" in names else m.bias
+    return tap, hook
+
+
+@contextmanager
+def attach(model: nn.Module, selected: set[str]) -> Iterator[TapSet]:
+    """Install taps on every module of ``model`` that has a fast kernel; remove them on exit.
+
+    Recurrent layers (``nn.LSTM``, ``nn.GRU``) get an equivalent unrolled forward for the duration, so
+    that their weights are seen as ordinary linear ops. The model's parameters are never touched.
+    """
+    taps = TapSet()
+    handles, overridden = [], []
+    try:
+        for name, m in model.named_modules():
+            made = _make_module_tap(name, m, selected)
+            if made is not None:
+                tap, hook = made
+
+                def guarded(mod, args, out, _hook=hook):
+                    if taps.recording:
+                        _hook(mod, args, out)
+
+                handles.append(m.register_forward_hook(guarded))
+                taps.taps.append(tap)
+                taps.covered.update(tap.names.values())
+            elif _unrollable(m):
+                inner = {}
+                for pn, p in m.named_parameters(recurse=False):
+                    full = f"{name}.{pn}" if name else pn
+                    if full in selected and pn.startswith("weight_"):
+                        role_b = pn.replace("weight_", "bias_")
+                        names = {"weight": full}
+                        bfull = f"{name}.{role_b}" if name else role_b
+                        if bfull in selected:
+                            names["bias"] = bfull
+                        tap = Tap("linear", names, f"{name}.{pn}")
+                        tap.anchor = p
+                        inner[pn] = tap
+                        taps.taps.append(tap)
+                        taps.covered.update(names.values())
+                m.forward = recurrent_forward(m, taps, inner)  # instance attribute, removed below
+                overridden.append(m)
+        yield taps
+    finally:
+        for h in handles:
+            h.remove()
+        for m in overridden:
+            del m.forward
+        taps.recording = False
+        taps.clear()

@@ -1,0 +1,223 @@
+"""The Laplace posterior ``N(θ_MAP, (N·F + τ·I)⁻¹)`` over the Bayesian parameters of a model."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import torch
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from .batches import Inputs, split_batch, to_device
+from .curvature.blocks import Block, DiagonalBlock, KroneckerBlock
+from .likelihood import GaussianLikelihood
+from .predictive import Prediction, eval_mode, moments, sampled_outputs
+
+FORMAT_VERSION = 1
+
+
+def _positive(name: str, value: float) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a positive number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+    return v
+
+
+def _generator(seed: int | torch.Generator) -> torch.Generator:
+    return seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(int(seed))
+
+
+class Posterior:
+    """Gaussian posterior with precision ``N·F + τ·I`` around θ_MAP, ``F`` split into blocks.
+
+    Made by :func:`laplace_toolkit.fit_laplace`. ``scale`` (N) and ``prior_precision`` (τ) can be set at
+    any time; everything that depends on them is closed-form in the stored curvature.
+    """
+
+    def __init__(self, model: nn.Module, blocks: list[Block], likelihood: GaussianLikelihood,
+                 num_train: int, noise_variance: Tensor, structure: str, fisher: str,
+                 scale: float | None = None, prior_precision: float = 1.0,
+                 map_params: dict[str, Tensor] | None = None):
+        self.model = model
+        self.blocks = blocks
+        self.likelihood = likelihood
+        self.num_train = int(num_train)
+        self.noise_variance = noise_variance
+        self.structure, self.fisher = structure, fisher
+        order = [n for n, _ in model.named_parameters()]
+        names = {n for b in blocks for n in b.names}
+        self.names = [n for n in order if n in names]
+        params = dict(model.named_parameters())
+        self.map_params = map_params or {n: params[n].detach().clone() for n in self.names}
+        self.scale = self.num_train if scale is None else scale
+        self.prior_precision = prior_precision
+
+    # -- hyperparameters -------------------------------------------------------------------------
+    @property
+    def scale(self) -> float:
+        """N, the multiplier of the Fisher (default: the number of training samples)."""
+        return self._scale
+
+    @scale.setter
+    def scale(self, value: float) -> None:
+        self._scale = _positive("scale (N)", value)
+
+    @property
+    def prior_precision(self) -> float:
+        """τ, the prior precision added to the diagonal (default 1)."""
+        return self._prior
+
+    @prior_precision.setter
+    def prior_precision(self, value: float) -> None:
+        self._prior = _positive("prior_precision (tau)", value)
+
+    @property
+    def num_params(self) -> int:
+        """Number of Bayesian parameters (every selected parameter gets curvature)."""
+        return sum(self.map_params[n].numel() for n in self.names)
+
+    # -- curvature and marginals -----------------------------------------------------------------
+    def _merge(self, parts: Iterable[dict[str, Tensor]]) -> dict[str, Tensor]:
+        merged: dict[str, Tensor] = {}
+        for p in parts:
+            merged.update(p)
+        return {n: merged[n] for n in self.names}
+
+    def fisher_diagonal(self) -> dict[str, Tensor]:
+        """{name: diagonal of F} (of ``G ⊗ A`` for Kronecker layers), shaped like the parameters."""
+        return self._merge(b.fisher_diagonal() for b in self.blocks)
+
+    def variance(self) -> dict[str, Tensor]:
+        """{name: marginal variance}, the exact diagonal of ``(N·F + τI)⁻¹``."""
+        return self._merge(b.variance(self.scale, self.prior_precision) for b in self.blocks)
+
+    def log_det_precision(self) -> Tensor:
+        """``log det(N·F + τI)``."""
+        return sum(b.log_det_precision(self.scale, self.prior_precision) for b in self.blocks)
+
+    # -- sampling --------------------------------------------------------------------------------
+    def noise(self, n: int, seed: int | torch.Generator = 0) -> list[dict[str, Tensor]]:
+        """Standard-normal draws, one dict per block, to be turned into samples by :meth:`deviations`."""
+        if int(n) < 1:
+            raise ValueError(f"the number of samples must be at least 1, got {n}")
+        g = _generator(seed)
+        return [b.noise(int(n), g) for b in self.blocks]
+
+    def deviations(self, noise: list[dict[str, Tensor]], scale: float | None = None,
+                   prior_precision: float | None = None) -> dict[str, Tensor]:
+        """``{name: [n, *shape]}`` deviations from θ_MAP for given noise and (N, τ)."""
+        N = self.scale if scale is None else scale
+        tau = self.prior_precision if prior_precision is None else prior_precision
+        return self._merge(b.scale_noise(z, N, tau) for b, z in zip(self.blocks, noise))
+
+    def sample_stacked(self, n: int, seed: int | torch.Generator = 0) -> dict[str, Tensor]:
+        """``n`` parameter sets as ``{name: [n, *shape]}`` drawn from the posterior."""
+        dev = self.deviations(self.noise(n, seed))
+        return {k: self.map_params[k] + d.to(self.map_params[k]) for k, d in dev.items()}
+
+    def sample(self, n: int, seed: int | torch.Generator = 0) -> Iterator[dict[str, Tensor]]:
+        """Iterator over ``n`` parameter sets ``{name: tensor}`` (Bayesian parameters only)."""
+        stacked = self.sample_stacked(n, seed)
+        for i in range(int(n)):
+            yield {k: v[i] for k, v in stacked.items()}
+
+    # -- prediction ------------------------------------------------------------------------------
+    def predict(self, inputs: Inputs, n_samples: int = 30, seed: int | torch.Generator = 0,
+                chunk_size: int | None = None) -> Prediction:
+        """Monte-Carlo Bayesian model average over ``n_samples`` parameter sets (the paper's T = 30).
+
+        ``inputs`` as in a loader's item; returns a :class:`Prediction` shaped like the model output.
+        ``chunk_size`` bounds how many parameter sets run at once. Same seed, same result.
+        """
+        params = self.sample_stacked(n_samples, seed)
+        return self.predict_with(inputs, params, chunk_size)
+
+    def predict_with(self, inputs: Inputs, params: dict[str, Tensor],
+                     chunk_size: int | None = None) -> Prediction:
+        """The Bayesian model average for given stacked parameter sets ``{name: [T, *shape]}``."""
+        device = self.map_params[self.names[0]].device
+        with eval_mode(self.model):
+            outputs = sampled_outputs(self.model, to_device(inputs, device), params, chunk_size)
+        return moments(outputs, self.noise_variance)
+
+    def predict_loader(self, loader: Iterable, n_samples: int = 30, seed: int = 0,
+                       progress: bool = False) -> tuple[Prediction, Tensor]:
+        """Predict over a whole loader with one set of parameter samples; returns (prediction, targets)."""
+        params = self.sample_stacked(n_samples, seed)
+        preds, targets = [], []
+        for i, item in enumerate(tqdm(loader, desc="predict", disable=not progress, leave=False)):
+            x, y = split_batch(item, i)
+            preds.append(self.predict_with(x, params))
+            targets.append(y)
+        if not preds:
+            raise ValueError("the loader yielded no batch")
+        cat = lambda f: torch.cat([f(p) for p in preds])  # noqa: E731
+        return Prediction(cat(lambda p: p.mean), cat(lambda p: p.variance),
+                          cat(lambda p: p.total_variance)), torch.cat(targets)
+
+    # -- persistence -----------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything needed to rebuild the posterior beside the same model (plain tensors and lists)."""
+        return {
+            "format_version": FORMAT_VERSION,
+            "names": list(self.names),
+            "shapes": [list(self.map_params[n].shape) for n in self.names],
+            "map_params": {n: self.map_params[n] for n in self.names},
+            "blocks": [b.state_dict() for b in self.blocks],
+            "likelihood": self.likelihood.state_dict(),
+            "num_train": self.num_train,
+            "noise_variance": self.noise_variance,
+            "structure": self.structure,
+            "fisher": self.fisher,
+            "scale": self.scale,
+            "prior_precision": self.prior_precision,
+        }
+
+    def save(self, path: str | Path) -> None:
+        """Write :meth:`state_dict` with ``torch.save``."""
+        torch.save(self.state_dict(), path)
+
+    def __repr__(self) -> str:
+        return (f"Posterior(structure={self.structure!r}, fisher={self.fisher!r}, "
+                f"num_params={self.num_params}, scale={self.scale:.4g}, "
+                f"prior_precision={self.prior_precision:.4g})")
+
+
+def load_posterior(path: str | Path, model: nn.Module) -> Posterior:
+    """Load a posterior saved by :meth:`Posterior.save` for ``model``.
+
+    Uses ``torch.load(weights_only=True)``; refuses a file whose parameter names or shapes differ from
+    the model's, naming the first mismatch.
+    """
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(state, dict) or state.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path} is not a laplace_toolkit posterior (format {FORMAT_VERSION})")
+    params = dict(model.named_parameters())
+    for name, shape in zip(state["names"], state["shapes"]):
+        if name not in params:
+            raise ValueError(f"the posterior in {path} has parameter '{name}', which the model lacks")
+        if list(params[name].shape) != list(shape):
+            raise ValueError(
+                f"parameter '{name}' has shape {tuple(params[name].shape)} in the model but "
+                f"{tuple(shape)} in the posterior saved in {path}"
+            )
+    device = params[state["names"][0]].device
+    mv = lambda t: t.to(device)  # noqa: E731
+    blocks: list[Block] = []
+    for b in state["blocks"]:
+        if b["kind"] == "diag":
+            blocks.append(DiagonalBlock({n: mv(f) for n, f in b["fisher"].items()}))
+        else:
+            blocks.append(KroneckerBlock.from_state(
+                {k: mv(v) if isinstance(v, Tensor) else v for k, v in b.items()}))
+    return Posterior(
+        model, blocks, GaussianLikelihood(state["likelihood"]["precision"]), state["num_train"],
+        mv(state["noise_variance"]), state["structure"], state["fisher"], scale=state["scale"],
+        prior_precision=state["prior_precision"],
+        map_params={n: mv(t) for n, t in state["map_params"].items()},
+    )

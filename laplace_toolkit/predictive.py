@@ -1,0 +1,72 @@
+"""Monte-Carlo Bayesian model averaging: outputs under sampled parameter sets, and their moments.
+
+``mean = (1/T) Σ_t f(x; θ_t)``, ``variance = (1/(T−1)) Σ_t (f(x; θ_t) − mean)²`` (epistemic) and
+``total_variance = variance + noise_variance``. Sampled parameters go through
+``torch.func.functional_call``; the model is never written to.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Iterator
+
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call, vmap
+
+from .batches import Inputs, call
+
+
+@dataclass
+class Prediction:
+    """Predictive moments, each shaped like the model output ``[B, ...]``."""
+
+    mean: Tensor
+    variance: Tensor        # epistemic: variance of the output over parameter samples
+    total_variance: Tensor  # variance + the noise variance of the likelihood
+
+    @property
+    def std(self) -> Tensor:
+        """``sqrt(total_variance)``."""
+        return self.total_variance.sqrt()
+
+
+@contextmanager
+def eval_mode(model: nn.Module) -> Iterator[None]:
+    """Put every module in eval mode and restore each module's own flag on exit."""
+    flags = [(m, m.training) for m in model.modules()]
+    model.eval()
+    try:
+        yield
+    finally:
+        for m, flag in flags:
+            m.training = flag
+
+
+def _vmappable(model: nn.Module) -> bool:
+    # vmap has no batching rule for fused recurrent kernels: it would fall back to a slow loop
+    return not any(isinstance(m, nn.RNNBase) for m in model.modules())
+
+
+def sampled_outputs(model: nn.Module, inputs: Inputs, params: dict[str, Tensor],
+                    chunk_size: int | None = None) -> Tensor:
+    """``[T, B, ...]`` outputs for ``T`` parameter sets ``params`` ({name: [T, *shape]})."""
+    def run(p: dict[str, Tensor]) -> Tensor:
+        return call(lambda *a, **k: functional_call(model, p, a, k), inputs)
+
+    T = next(iter(params.values())).shape[0]
+    with torch.no_grad():
+        if _vmappable(model):
+            try:
+                return vmap(run, chunk_size=chunk_size)(params)
+            except (RuntimeError, NotImplementedError, ValueError):
+                pass  # an op without a batching rule: loop instead
+        return torch.stack([run({n: v[t] for n, v in params.items()}) for t in range(T)])
+
+
+def moments(outputs: Tensor, noise_variance: Tensor) -> Prediction:
+    """Mean, epistemic and total variance over dimension 0 of ``outputs`` ``[T, B, ...]``."""
+    mean = outputs.mean(0)
+    var = outputs.var(0) if outputs.shape[0] > 1 else torch.zeros_like(mean)
+    return Prediction(mean, var, var + noise_variance.to(var))

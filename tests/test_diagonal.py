@@ -1,0 +1,94 @@
+"""The diagonal Fisher of every type equals a brute-force dense computation."""
+
+import pytest
+import torch
+from dense import dense_fisher, flat
+from models import ConvBN, Custom, DictTupleModel, GRUHead, RecurrentAttention, mlp
+
+import laplace_toolkit as lt
+
+
+def _data(kind, B=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    if kind == "mlp":
+        return mlp(), r(B, 3), r(B, 2)
+    if kind == "conv":
+        return ConvBN().double(), r(B, 2, 8, 8), r(B, 2)
+    if kind == "lstm_mha":
+        return RecurrentAttention().double(), r(B, 5, 3), r(B, 5, 2)
+    if kind == "gru":
+        return GRUHead().double(), r(B, 4, 3), r(B, 2)
+    if kind == "custom":
+        return Custom().double(), r(B, 3), r(B, 2)
+    raise KeyError(kind)
+
+
+def _loader(x, y, bs=3):
+    return [(x[i:i + bs], y[i:i + bs]) for i in range(0, len(y), bs)]
+
+
+@pytest.mark.parametrize("kind", ["mlp", "conv", "lstm_mha", "gru", "custom"])
+@pytest.mark.parametrize("fisher", ["exact", "empirical", "mc"])
+def test_diagonal_matches_dense(kind, fisher):
+    torch.manual_seed(1)
+    model, x, y = _data(kind)
+    prec = torch.tensor([2.0, 0.5], dtype=torch.float64)
+    loader = _loader(x, y)
+    post = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(prec), fisher=fisher,
+                          mc_samples=2, seed=3, progress=False)
+    names = post.names
+    assert names == [n for n, _ in model.named_parameters()]
+    ref = torch.diagonal(dense_fisher(model, names, loader, prec, fisher, mc_samples=2, seed=3))
+    got = flat(post.fisher_diagonal(), names)
+    torch.testing.assert_close(got, ref, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("as_dict", [False, True])
+def test_dict_and_tuple_inputs(as_dict):
+    torch.manual_seed(2)
+    model = DictTupleModel().double()
+    x = torch.randn(6, 4, dtype=torch.float64)
+    idx = torch.tensor([[1, 2], [0, 3], [4, 4], [2, 0], [1, 1], [3, 2]])
+    y = torch.randn(6, 2, dtype=torch.float64)
+    batches = []
+    for i in (0, 3):
+        inp = {"x": x[i:i + 3], "idx": idx[i:i + 3]} if as_dict else (x[i:i + 3], idx[i:i + 3])
+        batches.append((inp, y[i:i + 3]))
+    post = lt.fit_laplace(model, batches, fisher="exact", progress=False)
+    ref = torch.diagonal(dense_fisher(model, post.names, batches, 1.0, "exact"))
+    torch.testing.assert_close(flat(post.fisher_diagonal(), post.names), ref)
+    # the padding row of the embedding never gets a gradient
+    assert post.fisher_diagonal()["emb.weight"][0].abs().max() == 0
+
+
+def test_mc_fisher_converges_to_exact():
+    model, x, y = _data("mlp", B=8)
+    loader = _loader(x, y, 4)
+    exact = flat(lt.fit_laplace(model, loader, fisher="exact", progress=False).fisher_diagonal(),
+                 [n for n, _ in model.named_parameters()])
+    mc = lt.fit_laplace(model, loader, fisher="mc", mc_samples=4000, seed=0, progress=False)
+    got = flat(mc.fisher_diagonal(), mc.names)
+    # relative error of an average of 4000 squared Gaussians: a few percent at most
+    assert ((got - exact).abs() / exact.clamp_min(1e-3)).max() < 0.1
+
+
+def test_subset_last_layer_only():
+    model, x, y = _data("mlp")
+    post = lt.fit_laplace(model, _loader(x, y), fisher="exact", subset="2", progress=False)
+    assert post.names == ["2.weight", "2.bias"]
+    assert post.num_params == 6 * 2 + 2
+    ref = torch.diagonal(dense_fisher(model, post.names, _loader(x, y), 1.0, "exact"))
+    torch.testing.assert_close(flat(post.fisher_diagonal(), post.names), ref)
+    post2 = lt.fit_laplace(model, _loader(x, y), subset=lambda n, p: n.endswith("bias"),
+                           progress=False)
+    assert post2.names == ["0.bias", "2.bias"]
+
+
+def test_noise_variance_is_training_mse():
+    model, x, y = _data("lstm_mha")
+    post = lt.fit_laplace(model, _loader(x, y), progress=False)
+    with torch.no_grad():
+        model.eval()
+        ref = ((model(x) - y) ** 2).reshape(-1, 2).mean(0)
+    torch.testing.assert_close(post.noise_variance, ref)
