@@ -1,0 +1,118 @@
+"""Posterior: marginal variances, sampling, N and τ, persistence and argument checks."""
+
+import pytest
+import torch
+from models import RecurrentAttention, mlp
+from torch import nn
+
+import laplace_toolkit as lt
+
+
+def _fit(model=None, n=12, **kw):
+    torch.manual_seed(0)
+    model = model or mlp()
+    x = torch.randn(n, 3, dtype=torch.float64)
+    y = torch.randn(n, 2, dtype=torch.float64)
+    loader = [(x[i:i + 4], y[i:i + 4]) for i in range(0, n, 4)]
+    kw.setdefault("progress", False)
+    return lt.fit_laplace(model, loader, **kw), loader
+
+
+def test_diag_variance_formula_and_defaults():
+    post, _ = _fit(fisher="exact")
+    assert post.scale == 12 and post.prior_precision == 1.0
+    f = post.fisher_diagonal()
+    post.scale, post.prior_precision = 3.5, 0.25
+    for n, v in post.variance().items():
+        torch.testing.assert_close(v, 1.0 / (3.5 * f[n] + 0.25))
+
+
+def test_diag_samples_have_the_posterior_moments():
+    post, _ = _fit(fisher="exact")
+    post.scale = 2.0
+    s = post.sample_stacked(40000, seed=1)
+    for n, v in post.variance().items():
+        torch.testing.assert_close(s[n].mean(0), post.map_params[n], atol=4 * v.max().sqrt().item() / 200 + 1e-3, rtol=0)
+        torch.testing.assert_close(s[n].var(0), v, rtol=0.05, atol=1e-6)
+
+
+def test_sample_is_reproducible_and_an_iterator():
+    post, _ = _fit()
+    a = list(post.sample(3, seed=7))
+    b = list(post.sample(3, seed=7))
+    c = list(post.sample(3, seed=8))
+    assert len(a) == 3 and set(a[0]) == set(post.names)
+    assert all(torch.equal(a[i][n], b[i][n]) for i in range(3) for n in post.names)
+    assert not torch.equal(a[0]["0.weight"], c[0]["0.weight"])
+
+
+@pytest.mark.parametrize("structure", ["diag", "kfac"])
+def test_save_load_round_trip(tmp_path, structure):
+    post, loader = _fit(structure=structure)
+    post.scale, post.prior_precision = 5.0, 2.0
+    path = tmp_path / "post.pt"
+    post.save(path)
+    back = lt.load_posterior(path, post.model)
+    assert (back.scale, back.prior_precision, back.structure) == (5.0, 2.0, structure)
+    for n in post.names:
+        torch.testing.assert_close(back.variance()[n], post.variance()[n], rtol=0, atol=0)
+    x = loader[0][0]
+    torch.testing.assert_close(back.predict(x, seed=3).mean, post.predict(x, seed=3).mean)
+
+
+def test_load_refuses_other_model(tmp_path):
+    post, _ = _fit()
+    path = tmp_path / "post.pt"
+    post.save(path)
+    with pytest.raises(ValueError, match=r"'0\.weight'.*shape"):
+        lt.load_posterior(path, mlp(h=7))
+    other = nn.Sequential(nn.Linear(3, 6)).double()
+    with pytest.raises(ValueError, match=r"'2\.weight'.*lacks"):
+        lt.load_posterior(path, other)
+
+
+def test_bad_arguments_fail_clearly():
+    model = mlp()
+    x, y = torch.randn(4, 3, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="structure='full'"):
+        lt.fit_laplace(model, [(x, y)], structure="full")
+    with pytest.raises(ValueError, match="fisher='ggn'"):
+        lt.fit_laplace(model, [(x, y)], fisher="ggn")
+    with pytest.raises(ValueError, match="no batch"):
+        lt.fit_laplace(model, [], progress=False)
+    with pytest.raises(ValueError, match=r"shape \(4, 3\).*\(4, 2\)"):
+        lt.fit_laplace(model, [(x, torch.randn(4, 3, dtype=torch.float64))], progress=False)
+    bad = x.clone()
+    bad[1, 1] = float("nan")
+    with pytest.raises(ValueError, match="inputs of batch 0 contain NaN"):
+        lt.fit_laplace(model, [(bad, y)], progress=False)
+    bad_y = y.clone()
+    bad_y[0, 0] = float("inf")
+    with pytest.raises(ValueError, match="targets of batch 0"):
+        lt.fit_laplace(model, [(x, bad_y)], progress=False)
+    with pytest.raises(ValueError, match="mc_samples"):
+        lt.fit_laplace(model, [(x, y)], mc_samples=0)
+    with pytest.raises(ValueError, match="matches no trainable parameter"):
+        lt.fit_laplace(model, [(x, y)], subset="encoder")
+    post = lt.fit_laplace(model, [(x, y)], progress=False)
+    with pytest.raises(ValueError, match="scale"):
+        post.scale = -1.0
+    with pytest.raises(ValueError, match="prior_precision"):
+        post.prior_precision = 0.0
+    with pytest.raises(ValueError, match="positive"):
+        lt.GaussianLikelihood([1.0, -2.0])
+    with pytest.raises(ValueError, match="3 precisions"):
+        lt.fit_laplace(model, [(x, y)], likelihood=lt.GaussianLikelihood([1.0, 1.0, 1.0]),
+                       progress=False)
+
+
+def test_fit_leaves_model_bit_identical_and_in_its_mode():
+    model = RecurrentAttention().double()
+    model.train()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    x, y = torch.randn(4, 5, 3, dtype=torch.float64), torch.randn(4, 5, 2, dtype=torch.float64)
+    lt.fit_laplace(model, [(x, y)], progress=False)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert all(m.training for m in model.modules())
+    assert "forward" not in model.lstm.__dict__
+    assert not model.lstm._forward_hooks and not model.head._forward_hooks

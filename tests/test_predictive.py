@@ -1,0 +1,86 @@
+"""Monte-Carlo predictive: closed form for a linear model, reproducibility, the model untouched."""
+
+import pytest
+import torch
+from models import RecurrentAttention
+from torch import nn
+
+import laplace_toolkit as lt
+
+
+def test_linear_model_mc_variance_matches_closed_form():
+    torch.manual_seed(0)
+    model = nn.Linear(3, 2).double()
+    x = torch.randn(32, 3, dtype=torch.float64)
+    y = model(x).detach() + 0.1 * torch.randn(32, 2, dtype=torch.float64)
+    post = lt.fit_laplace(model, [(x, y)], fisher="exact", progress=False)
+    post.scale = 3.0
+    var = post.variance()
+    xt = torch.randn(5, 3, dtype=torch.float64)
+    # f_j(x) = Σ_i W_ji x_i + b_j with independent Gaussian weights: Var f_j = Σ_i x_i² σ²_ji + σ²_bj
+    closed = (xt ** 2) @ var["weight"].T + var["bias"]
+    pred = post.predict(xt, n_samples=40000, seed=0)
+    torch.testing.assert_close(pred.variance, closed, rtol=0.04, atol=0)
+    torch.testing.assert_close(pred.mean, model(xt).detach(), atol=4 * closed.max().sqrt().item() / 150, rtol=0)
+    torch.testing.assert_close(pred.total_variance, pred.variance + post.noise_variance)
+
+
+def test_predictions_reproducible_and_model_untouched():
+    model = RecurrentAttention().double()
+    x, y = torch.randn(6, 5, 3, dtype=torch.float64), torch.randn(6, 5, 2, dtype=torch.float64)
+    post = lt.fit_laplace(model, [(x, y)], progress=False)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    a = post.predict(x, n_samples=5, seed=1)
+    b = post.predict(x, n_samples=5, seed=1)
+    c = post.predict(x, n_samples=5, seed=2)
+    assert torch.equal(a.mean, b.mean) and torch.equal(a.variance, b.variance)
+    assert not torch.equal(a.mean, c.mean)
+    assert a.mean.shape == (6, 5, 2)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
+class Fragile(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(3, 2)
+
+    def forward(self, x):
+        out = self.lin(x)
+        if x.abs().max() > 100:
+            raise RuntimeError("boom inside forward")
+        return out
+
+
+def test_model_bit_identical_after_exception_in_forward():
+    model = Fragile().double()
+    x = torch.randn(4, 3, dtype=torch.float64)
+    post = lt.fit_laplace(model, [(x, torch.randn(4, 2, dtype=torch.float64))], progress=False)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    model.train()
+    with pytest.raises(RuntimeError, match="boom"):
+        post.predict(1000 * x, n_samples=4)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert model.training
+
+
+def test_vmap_and_loop_paths_agree():
+    model = nn.Sequential(nn.Linear(3, 5), nn.Tanh(), nn.Linear(5, 2)).double()
+    x = torch.randn(7, 3, dtype=torch.float64)
+    post = lt.fit_laplace(model, [(x, torch.randn(7, 2, dtype=torch.float64))], progress=False)
+    params = post.sample_stacked(6, seed=0)
+    vm = post.predict_with(x, params)
+    loop = torch.stack([torch.func.functional_call(model, {k: v[t] for k, v in params.items()}, (x,))
+                        for t in range(6)]).detach()
+    torch.testing.assert_close(vm.mean, loop.mean(0))
+    torch.testing.assert_close(vm.variance, loop.var(0))
+
+
+def test_predict_loader_concatenates():
+    model = nn.Linear(3, 2).double()
+    x, y = torch.randn(10, 3, dtype=torch.float64), torch.randn(10, 2, dtype=torch.float64)
+    loader = [(x[:4], y[:4]), (x[4:], y[4:])]
+    post = lt.fit_laplace(model, loader, progress=False)
+    pred, targets = post.predict_loader(loader, n_samples=8, seed=0)
+    whole = post.predict(x, n_samples=8, seed=0)
+    torch.testing.assert_close(pred.mean, whole.mean)
+    assert torch.equal(targets, y)
