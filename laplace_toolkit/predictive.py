@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, vmap
 
-from .batches import Inputs, call
+from .batches import Inputs, batch_size, call
 
 
 @dataclass
@@ -44,9 +44,19 @@ def eval_mode(model: nn.Module) -> Iterator[None]:
             m.training = flag
 
 
-def _vmappable(model: nn.Module) -> bool:
+#: batches up to this size run all parameter sets at once with ``vmap``; larger ones loop (on a CPU
+#: the loop keeps activations in cache and is as fast as plain forward passes)
+VMAP_MAX_BATCH = 64
+
+
+def _vmappable(model: nn.Module, inputs: Inputs) -> bool:
     # vmap has no batching rule for fused recurrent kernels: it would fall back to a slow loop
-    return not any(isinstance(m, nn.RNNBase) for m in model.modules())
+    if any(isinstance(m, nn.RNNBase) for m in model.modules()):
+        return False
+    try:
+        return batch_size(inputs) <= VMAP_MAX_BATCH
+    except ValueError:
+        return False
 
 
 def sampled_outputs(model: nn.Module, inputs: Inputs, params: dict[str, Tensor],
@@ -57,7 +67,7 @@ def sampled_outputs(model: nn.Module, inputs: Inputs, params: dict[str, Tensor],
 
     T = next(iter(params.values())).shape[0]
     with torch.no_grad():
-        if _vmappable(model):
+        if _vmappable(model, inputs):
             try:
                 return vmap(run, chunk_size=chunk_size)(params)
             except (RuntimeError, NotImplementedError, ValueError):

@@ -102,27 +102,22 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
 
             vectors, ws = backward_vectors(output.detach(), targets, likelihood, fisher, mc_samples,
                                            generator)
-            anchors = taps.anchors()
-            if anchors:
-                for k in range(vectors.shape[0]):
-                    taps.new_vector()
-                    torch.autograd.grad(output, anchors, vectors[k], retain_graph=True,
-                                        allow_unused=True)
+            taps.backward(output, vectors)
+            wt = torch.tensor(ws, dtype=vectors.dtype, device=device)
             for tap in taps.taps:
                 if not tap.inputs:
                     continue  # the op was not used in this forward: no curvature
                 if tap in kfac_taps:
-                    A, G = kernels.kronecker_factors(tap, ws)
+                    A, G = kernels.kronecker_factors(tap, wt)
                     acc = factors.setdefault(id(tap), [torch.zeros_like(A), torch.zeros_like(G)])
                     acc[0] += A
                     acc[1] += G
                 else:
-                    for n, s in kernels.squared_gradients(tap, ws, shapes).items():
+                    for n, s in kernels.squared_gradients(tap, wt, shapes).items():
                         diag[n] += s
             del output
             if leftover:
-                sq = fallback.squared_gradients(model, leftover, inputs, vectors,
-                                                torch.tensor(ws, dtype=vectors.dtype, device=device))
+                sq = fallback.squared_gradients(model, leftover, inputs, vectors, wt)
                 for n, s in sq.items():
                     diag[n] += s
             count += B

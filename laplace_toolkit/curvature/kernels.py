@@ -1,7 +1,7 @@
 """Per-sample squared-gradient kernels and Kronecker factors, from what a :class:`Tap` recorded.
 
-Notation: ``a`` is a tap's input ``[B, S, in]``, ``g_k`` the output gradient ``[B, S, out]`` of backward
-vector ``k`` with weight ``w_k``. The per-sample weight gradient of a linear op is
+Notation: ``a`` is a tap's input ``[B, S, in]``, ``gs`` the output gradients ``[K, B, S, out]`` of the K
+backward vectors with weights ``ws`` ``[K]``. The per-sample weight gradient of a linear op is
 ``G_n = Σ_s g_ns a_nsᵀ``; the diagonal kernel returns ``Σ_k w_k Σ_n G_n ⊙ G_n``.
 """
 
@@ -22,12 +22,12 @@ def _chunks(batch: int, per_sample: int):
         yield slice(start, min(batch, start + step))
 
 
-def linear_squared(a: Tensor, gs: list[Tensor], ws: list[float]) -> tuple[Tensor, Tensor]:
+def linear_squared(a: Tensor, gs: Tensor, ws: Tensor) -> tuple[Tensor, Tensor]:
     """Weight ``[out, in]`` and bias ``[out]`` sums of squared per-sample gradients."""
     if a.shape[1] == 1:  # no weight sharing: Σ_n g_n² a_n²ᵀ is one matrix product
-        g2 = sum(w * g[:, 0] ** 2 for g, w in zip(gs, ws))
+        g2 = torch.tensordot(ws, gs[:, :, 0] ** 2, dims=1)
         return g2.T @ (a[:, 0] ** 2), g2.sum(0)
-    out_w, in_w = gs[0].shape[-1], a.shape[-1]
+    out_w, in_w = gs.shape[-1], a.shape[-1]
     W = a.new_zeros(out_w, in_w)
     b = a.new_zeros(out_w)
     for c in _chunks(a.shape[0], out_w * in_w):
@@ -38,7 +38,7 @@ def linear_squared(a: Tensor, gs: list[Tensor], ws: list[float]) -> tuple[Tensor
     return W, b
 
 
-def elementwise_squared(u: Tensor, gs: list[Tensor], ws: list[float]) -> tuple[Tensor, Tensor]:
+def elementwise_squared(u: Tensor, gs: Tensor, ws: Tensor) -> tuple[Tensor, Tensor]:
     """Scale ``[C]`` and shift ``[C]`` sums for ``y = u ⊙ γ + β`` (norm layers): ``G_n = Σ_s g_ns ⊙ u_ns``."""
     gamma = u.new_zeros(u.shape[-1])
     beta = u.new_zeros(u.shape[-1])
@@ -48,14 +48,14 @@ def elementwise_squared(u: Tensor, gs: list[Tensor], ws: list[float]) -> tuple[T
     return gamma, beta
 
 
-def embedding_squared(idx: Tensor, gs: list[Tensor], ws: list[float], num_embeddings: int,
+def embedding_squared(idx: Tensor, gs: Tensor, ws: Tensor, num_embeddings: int,
                       padding_idx: int | None) -> Tensor:
-    """``[V, D]`` sums; a sample's gradient of row ``r`` is the sum of ``g`` over its positions with index r."""
+    """``[V, D]`` sums; a sample's gradient of row r sums ``g`` over its positions with index r."""
     B, S = idx.shape
     keys = (torch.arange(B, device=idx.device)[:, None] * num_embeddings + idx).reshape(-1)
     uniq, inv = torch.unique(keys, return_inverse=True)
     rows = uniq % num_embeddings
-    out = gs[0].new_zeros(num_embeddings, gs[0].shape[-1])
+    out = gs.new_zeros(num_embeddings, gs.shape[-1])
     for g, w in zip(gs, ws):
         summed = g.new_zeros(uniq.numel(), g.shape[-1]).index_add_(0, inv, g.reshape(B * S, -1))
         out.index_add_(0, rows, w * summed ** 2)
@@ -64,7 +64,7 @@ def embedding_squared(idx: Tensor, gs: list[Tensor], ws: list[float], num_embedd
     return out
 
 
-def squared_gradients(tap: Tap, ws: list[float], shapes: dict[str, torch.Size]) -> dict[str, Tensor]:
+def squared_gradients(tap: Tap, ws: Tensor, shapes: dict[str, torch.Size]) -> dict[str, Tensor]:
     """Sums of squared per-sample gradients of the tap's parameters, shaped like the parameters."""
     a, gs = tap.input(), tap.output_grads()
     if tap.kind == "linear":
@@ -80,7 +80,7 @@ def squared_gradients(tap: Tap, ws: list[float], shapes: dict[str, torch.Size]) 
     return {name: parts[role].reshape(shapes[name]) for role, name in tap.names.items()}
 
 
-def kronecker_factors(tap: Tap, ws: list[float]) -> tuple[Tensor, Tensor]:
+def kronecker_factors(tap: Tap, ws: Tensor) -> tuple[Tensor, Tensor]:
     """Sums for ``A = Σ_{n,s} ã ãᵀ / S`` (``ã = [a, 1]`` with a bias) and ``G = Σ_k w_k Σ_{n,s} g gᵀ``.
 
     The *expand* convention for weight sharing (Eschenhagen et al., 2023, "Kronecker-Factored
@@ -93,6 +93,7 @@ def kronecker_factors(tap: Tap, ws: list[float]) -> tuple[Tensor, Tensor]:
         a = torch.cat([a, a.new_ones(*a.shape[:-1], 1)], -1)
     a = a.reshape(-1, a.shape[-1])
     A = a.T @ a / S
-    G = sum(w * (g.reshape(-1, g.shape[-1]).T @ g.reshape(-1, g.shape[-1]))
-            for g, w in zip(tap.output_grads(), ws))
+    gs = tap.output_grads()
+    g = (gs * ws.sqrt().view(-1, 1, 1, 1)).reshape(-1, gs.shape[-1])
+    G = g.T @ g
     return A, G

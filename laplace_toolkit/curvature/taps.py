@@ -37,11 +37,16 @@ class Tap:
         self.inputs: list[Tensor] = []       # one [B, S_call, in] per call
         self.outputs: list[Tensor] = []      # the raw outputs, for anchoring the backward pass
         self.versions: list[int] = []
+        self.transforms: list[Callable[[Tensor], Tensor]] = []
+        self.muted = False  # set while a batched backward fills ``batched`` directly
+        self.batched: dict[int, Tensor] | None = None  # call index -> [K, B, S, out]
         self.grads: list[dict[int, Tensor]] = []  # per backward vector: call index -> [B, S_call, out]
         self.anchor: Tensor | None = None    # a parameter upstream of the output (in-place fallback)
 
     def clear(self) -> None:
         self.inputs, self.outputs, self.versions, self.grads = [], [], [], []
+        self.transforms = []
+        self.batched = None
 
     def record(self, a: Tensor, out: Tensor, to_bso: Callable[[Tensor], Tensor]) -> None:
         """Store the input ``a`` ([B, S, in]) and hook ``out``; ``to_bso`` maps its gradient to [B, S, out]."""
@@ -49,9 +54,10 @@ class Tap:
         self.inputs.append(a.detach())
         self.outputs.append(out)
         self.versions.append(out._version)
+        self.transforms.append(to_bso)
 
         def hook(g: Tensor) -> None:
-            if self.grads:
+            if self.grads and not self.muted:
                 self.grads[-1][i] = to_bso(g.detach())
 
         out.register_hook(hook)
@@ -60,25 +66,23 @@ class Tap:
         """All calls' inputs, ``[B, S, in]``."""
         return self.inputs[0] if len(self.inputs) == 1 else torch.cat(self.inputs, 1)
 
-    def output_grads(self) -> list[Tensor]:
-        """Per backward vector, the output gradient ``[B, S, out]`` (zero where nothing flowed)."""
-        result = []
-        for per_call in self.grads:
+    def output_grads(self) -> Tensor:
+        """Output gradients ``[K, B, S, out]`` of the K backward vectors (zero where nothing flowed)."""
+        if self.batched is not None:
+            parts = [self.batched.get(i) for i in range(len(self.inputs))]
+            K = next(p.shape[0] for p in parts if p is not None)
+        else:
+            K = len(self.grads)
             parts = []
-            for i, a in enumerate(self.inputs):
-                g = per_call.get(i)
-                if g is None:  # this call did not reach the model output
-                    g = torch.zeros(a.shape[0], a.shape[1], self._out_width(), dtype=a.dtype,
-                                    device=a.device)
-                parts.append(g)
-            result.append(parts[0] if len(parts) == 1 else torch.cat(parts, 1))
-        return result
-
-    def _out_width(self) -> int:
-        for per_call in self.grads:
-            for g in per_call.values():
-                return g.shape[-1]
-        return 1
+            for i in range(len(self.inputs)):
+                got = [per_call.get(i) for per_call in self.grads]
+                parts.append(None if all(g is None for g in got) else torch.stack(
+                    [g if g is not None else torch.zeros_like(next(x for x in got if x is not None))
+                     for g in got]))
+        width = next((p.shape[-1] for p in parts if p is not None), 1)
+        full = [p if p is not None else a.new_zeros(K, a.shape[0], a.shape[1], width)
+                for p, a in zip(parts, self.inputs)]
+        return full[0] if len(full) == 1 else torch.cat(full, 2)
 
 
 class TapSet:
@@ -97,16 +101,39 @@ class TapSet:
         for t in self.taps:
             t.grads.append({})
 
-    def anchors(self) -> list[Tensor]:
-        """Tensors to differentiate with respect to so that every hooked output gets its gradient."""
-        out: list[Tensor] = []
-        for t in self.taps:
-            for o, v in zip(t.outputs, t.versions):
-                if o._version == v:
-                    out.append(o)
-                elif t.anchor is not None:
-                    out.append(t.anchor)
-        return out
+    def backward(self, output: Tensor, vectors: Tensor) -> None:
+        """Fill every tap's ``grads`` with the output gradients of ``vᵀ f`` for each ``v`` in ``vectors``.
+
+        ``vectors``: ``[K, *output.shape]``. When no hooked output was changed in place, all K backward
+        passes run at once (``is_grads_batched``); otherwise one pass per vector, caught by the hooks.
+        """
+        K = vectors.shape[0]
+        calls = [(t, i, o) for t in self.taps for i, o in enumerate(t.outputs)]
+        if not calls:
+            return
+        if K > 1 and all(o._version == t.versions[i] for t, i, o in calls):
+            for t in self.taps:
+                t.muted = True
+            try:
+                grads = torch.autograd.grad(output, [o for _, _, o in calls], vectors, retain_graph=True,
+                                            allow_unused=True, is_grads_batched=True)
+            except RuntimeError:
+                grads = None  # an op without a batching rule for its backward: one pass per vector
+            finally:
+                for t in self.taps:
+                    t.muted = False
+            if grads is not None:
+                for t in self.taps:
+                    t.batched = {}
+                for (t, i, _), g in zip(calls, grads):
+                    if g is not None:
+                        t.batched[i] = t.transforms[i](g.flatten(0, 1)).unflatten(0, (K, -1))
+                return
+        anchors = [o if o._version == t.versions[i] else t.anchor for t, i, o in calls]
+        anchors = [a for a in anchors if a is not None]
+        for k in range(K):
+            self.new_vector()
+            torch.autograd.grad(output, anchors, vectors[k], retain_graph=True, allow_unused=True)
 
     def linear(self, tap: Tap | None, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         """``F.linear`` that records into ``tap`` when recording (used inside recurrent layers)."""
