@@ -5,6 +5,7 @@ from .fit import fit_laplace
 from .likelihood import GaussianLikelihood
 from .posterior import Posterior, load_posterior
 from .predictive import Prediction
+from .tuning import TuneResult, tune
 
 __version__ = "0.1.0"
 
@@ -13,6 +14,8 @@ __all__ = [
     "GaussianLikelihood",
     "Posterior",
     "Prediction",
+    "TuneResult",
     "fit_laplace",
     "load_posterior",
+    "tune",
 ]

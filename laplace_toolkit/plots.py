@@ -15,12 +15,18 @@ def _np(t) -> np.ndarray:
 
 
 def plot_band(x, mean, std, k: float = 2.0, x_train=None, y_train=None, truth=None,
-              title: str | None = None) -> Figure:
-    """1-D predictive: ``mean ± k·std`` over sorted ``x`` ``[M]``, with optional data and truth."""
+              title: str | None = None, ax=None) -> Figure:
+    """1-D predictive: ``mean ± k·std`` over sorted ``x`` ``[M]``, with optional data and truth.
+
+    Draws into ``ax`` when given (e.g. one panel of a larger figure), else into a new figure.
+    """
     x, mean, std = _np(x), _np(mean), _np(std)
     order = np.argsort(x)
     x, mean, std = x[order], mean[order], std[order]
-    fig, ax = plt.subplots(figsize=(8, 4))
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(8, 4))
+    else:
+        fig = ax.figure
     ax.fill_between(x, mean - k * std, mean + k * std, color="tab:blue", alpha=0.25,
                     label=f"mean ± {k:g}σ")
     ax.plot(x, mean, color="tab:blue", lw=2, label="predictive mean")
@@ -32,6 +38,74 @@ def plot_band(x, mean, std, k: float = 2.0, x_train=None, y_train=None, truth=No
     ax.set_ylabel("y")
     if title:
         ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_calibration(mean, variance, target, n_levels: int = 19, title: str | None = None) -> Figure:
+    """Observed coverage of central intervals against their nominal level (the diagonal is calibrated)."""
+    import torch
+
+    from .metrics import coverage, miscalibration_area
+
+    mean, variance, target = (torch.as_tensor(t) for t in (mean, variance, target))
+    levels = torch.linspace(0, 1, n_levels + 2, dtype=mean.dtype)[1:-1]
+    cov = coverage(mean, variance, target, levels)
+    area = float(miscalibration_area(mean, variance, target))
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    ax.plot([0, 1], [0, 1], color="0.5", ls="--", label="calibrated")
+    ax.plot(_np(levels), _np(cov), marker="o", color="tab:blue", label=f"observed (area {area:.3f})")
+    ax.set_xlabel("nominal level of the central interval")
+    ax.set_ylabel("fraction of targets inside")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_title(title or "Calibration")
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _trials(study):
+    import optuna
+
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    if not done:
+        raise ValueError("the study has no completed trial to plot")
+    return done
+
+
+def plot_tuning_history(study, title: str | None = None) -> Figure:
+    """Objective of each completed trial and the best value so far, against the trial number."""
+    done = _trials(study)
+    num = np.array([t.number for t in done])
+    val = np.array([t.value for t in done])
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.scatter(num, val, s=12, color="tab:blue", label="trial")
+    ax.step(num, np.minimum.accumulate(val), where="post", color="tab:red", label="best so far")
+    ax.set_xlabel("trial")
+    ax.set_ylabel("objective (lower is better)")
+    ax.set_title(title or "Tuning history")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_tuning_landscape(study, title: str | None = None) -> Figure:
+    """Trials in the (log10 N, log10 τ) plane coloured by objective; the best one starred."""
+    done = _trials(study)
+    ln = np.array([t.params["log10_scale"] for t in done])
+    lt_ = np.array([t.params["log10_prior"] for t in done])
+    val = np.array([t.value for t in done])
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    lo, hi = np.percentile(val, [0, 90])
+    sc = ax.scatter(ln, lt_, c=np.clip(val, lo, hi), cmap="viridis_r", s=30, edgecolors="k", linewidths=0.3)
+    b = int(np.argmin(val))
+    ax.scatter([ln[b]], [lt_[b]], marker="*", s=250, color="tab:red", edgecolors="k", label="best")
+    fig.colorbar(sc, ax=ax, label="objective (clipped at 90th percentile)")
+    ax.set_xlabel("log10 N (scale)")
+    ax.set_ylabel("log10 τ (prior precision)")
+    ax.set_title(title or "Tuning landscape")
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     return fig

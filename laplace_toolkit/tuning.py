@@ -1,0 +1,188 @@
+"""Optuna tuning of N (``scale``) and τ (``prior_precision``) on a validation split.
+
+A trial never touches the training data, never refits and never re-decomposes: the validation batches
+and the posterior's standard-normal draws are fixed once (common random numbers), so the objective is
+a deterministic, smooth function of (N, τ), and a trial costs one prediction over the validation set.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+from dataclasses import dataclass
+from typing import Callable, Iterable
+
+import optuna
+import torch
+from torch import Tensor
+
+from . import metrics
+from .batches import split_batch, to_device
+from .posterior import Posterior
+from .predictive import Prediction
+
+Objective = Callable[[Prediction, Tensor], float]
+
+#: log-uniform search ranges: 14 orders of magnitude, covering the 8 seen in practice with margin
+DEFAULT_SCALE_RANGE = (1e-4, 1e10)
+DEFAULT_PRIOR_RANGE = (1e-4, 1e10)
+
+
+def _nll(pred: Prediction, y: Tensor) -> float:
+    return float(metrics.gaussian_nll(pred.mean, pred.total_variance, y))
+
+
+def _crps(pred: Prediction, y: Tensor) -> float:
+    return float(metrics.crps(pred.mean, pred.total_variance, y))
+
+
+def _calibration(pred: Prediction, y: Tensor) -> float:
+    return float(metrics.miscalibration_area(pred.mean, pred.total_variance, y))
+
+
+OBJECTIVES: dict[str, Objective] = {"nll": _nll, "crps": _crps, "calibration": _calibration}
+
+
+@dataclass
+class TuneResult:
+    """Best (N, τ) found, its objective value, the value at the posterior's starting (N, τ), the study."""
+
+    scale: float
+    prior_precision: float
+    value: float
+    initial_value: float
+    study: optuna.Study
+
+
+def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
+    try:
+        lo, hi = float(r[0]), float(r[1])
+    except (TypeError, ValueError, IndexError):
+        raise TypeError(f"{name} must be a (low, high) pair of numbers, got {r!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo <= 0 or hi <= 0:
+        raise ValueError(f"{name} bounds must be positive and finite, got {r!r}")
+    if lo >= hi:
+        raise ValueError(f"{name} needs low < high, got {r!r}")
+    return lo, hi
+
+
+def _objective_fn(objective: str | Objective) -> Objective:
+    if callable(objective):
+        return objective
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective={objective!r} is not one of {tuple(OBJECTIVES)} or a callable")
+    return OBJECTIVES[objective]
+
+
+class ValidationEvaluator:
+    """Evaluates (N, τ) on fixed validation batches with fixed noise draws (common random numbers)."""
+
+    def __init__(self, posterior: Posterior, val_loader: Iterable, n_samples: int = 30, seed: int = 0):
+        device = posterior.map_params[posterior.names[0]].device
+        self.posterior = posterior
+        self.batches = []
+        for i, item in enumerate(val_loader):
+            x, y = split_batch(item, i)
+            self.batches.append((to_device(x, device), y.to(device)))
+        if not self.batches:
+            raise ValueError("the validation loader yielded no batch")
+        self.targets = torch.cat([y for _, y in self.batches])
+        self.noise = posterior.noise(n_samples, seed)
+
+    def predictions(self, scale: float, prior_precision: float) -> Iterable[Prediction]:
+        """One :class:`Prediction` per validation batch, for the given (N, τ)."""
+        dev = self.posterior.deviations(self.noise, scale, prior_precision)
+        mp = self.posterior.map_params
+        params = {k: mp[k] + d.to(mp[k]) for k, d in dev.items()}
+        for x, _ in self.batches:
+            yield self.posterior.predict_with(x, params)
+
+    def evaluate(self, scale: float, prior_precision: float, objective: str | Objective = "nll",
+                 report: Callable[[float, int], None] | None = None) -> float:
+        """The objective over the whole validation set; ``report(value_so_far, step)`` after each batch."""
+        fn = _objective_fn(objective)
+        preds: list[Prediction] = []
+        seen = 0
+        for step, pred in enumerate(self.predictions(scale, prior_precision)):
+            preds.append(pred)
+            seen += pred.mean.shape[0]
+            if report is not None and step < len(self.batches) - 1:
+                report(fn(_cat(preds), self.targets[:seen]), step)
+        return fn(_cat(preds), self.targets)
+
+
+def _cat(preds: list[Prediction]) -> Prediction:
+    if len(preds) == 1:
+        return preds[0]
+    return Prediction(torch.cat([p.mean for p in preds]), torch.cat([p.variance for p in preds]),
+                      torch.cat([p.total_variance for p in preds]))
+
+
+def tune(posterior: Posterior, val_loader: Iterable, n_trials: int = 50, objective: str | Objective = "nll",
+         n_samples: int = 30, seed: int = 0, storage: str | optuna.storages.BaseStorage | None = None,
+         study_name: str | None = None, scale_range: tuple[float, float] = DEFAULT_SCALE_RANGE,
+         prior_range: tuple[float, float] = DEFAULT_PRIOR_RANGE, sampler: optuna.samplers.BaseSampler | None = None,
+         pruner: optuna.pruners.BasePruner | None = None, timeout: float | None = None,
+         progress: bool = True) -> TuneResult:
+    """Tune N and τ by minimising ``objective`` on ``val_loader``; sets them on ``posterior``.
+
+    Args:
+        objective: ``"nll"`` (Gaussian NLL of ``total_variance``), ``"crps"``, ``"calibration"``
+            (miscalibration area), or a callable ``(Prediction, targets) -> float``; always minimised.
+        n_trials: trials run by this call (a resumed or shared study keeps its earlier trials).
+        n_samples, seed: posterior samples per prediction (the paper's T = 30) and their seed.
+        storage: None (in memory) or an Optuna storage URL, e.g. ``"sqlite:///tune.db"``: resumable,
+            and several processes may tune one study together.
+        study_name: the study's name in ``storage`` (default ``"laplace_toolkit"``).
+        scale_range, prior_range: log-uniform ranges for N and τ (default 1e-4 … 1e10 each).
+        sampler: default ``GPSampler(seed=seed)`` (Gaussian-process Bayesian optimisation: the
+            objective is smooth and deterministic); pruner: default none (``optuna.pruners`` prune
+            over validation batches).
+        timeout: seconds for this call. progress: Optuna's progress bar.
+
+    The first trial of a new study is the posterior's current (N, τ), so the result is never worse
+    than the starting point. NaN or inf objective values mark a trial as failed; the study goes on.
+    """
+    s_lo, s_hi = _check_range("scale_range", scale_range)
+    p_lo, p_hi = _check_range("prior_range", prior_range)
+    if not isinstance(n_trials, int) or n_trials < 1:
+        raise ValueError(f"n_trials must be a positive integer, got {n_trials!r}")
+    fn = _objective_fn(objective)
+    evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed)
+    start = (posterior.scale, posterior.prior_precision)
+    initial = evaluator.evaluate(*start, fn)
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(
+        storage=storage, study_name=study_name or ("laplace_toolkit" if storage is not None else None),
+        load_if_exists=storage is not None, direction="minimize",
+        sampler=sampler or optuna.samplers.GPSampler(seed=seed),
+        pruner=pruner or optuna.pruners.NopPruner(),
+    )
+    if not study.trials and s_lo <= start[0] <= s_hi and p_lo <= start[1] <= p_hi:
+        study.enqueue_trial({"log10_scale": math.log10(start[0]), "log10_prior": math.log10(start[1])})
+
+    def run(trial: optuna.Trial) -> float:
+        log_n = trial.suggest_float("log10_scale", math.log10(s_lo), math.log10(s_hi))
+        log_t = trial.suggest_float("log10_prior", math.log10(p_lo), math.log10(p_hi))
+
+        def report(value: float, step: int) -> None:
+            if math.isfinite(value):
+                trial.report(value, step)
+                if trial.should_prune():
+                    raise optuna.TrialPruned()
+
+        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+        value = evaluator.evaluate(10.0 ** log_n, 10.0 ** log_t, fn, report)
+        return value if math.isfinite(value) else float("nan")  # NaN → the trial is recorded as failed
+
+    study.optimize(run, n_trials=n_trials, timeout=timeout, show_progress_bar=progress,
+                   catch=(FloatingPointError, ValueError))
+    completed = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    if not completed:
+        raise RuntimeError("no tuning trial completed; the posterior keeps its (N, tau)")
+    best = study.best_trial
+    posterior.scale = 10.0 ** best.params["log10_scale"]
+    posterior.prior_precision = 10.0 ** best.params["log10_prior"]
+    return TuneResult(posterior.scale, posterior.prior_precision, float(best.value), initial, study)

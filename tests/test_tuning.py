@@ -1,0 +1,156 @@
+"""Tuning N and τ: reproducible, resumable, shared between processes, robust to failed trials."""
+
+import math
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import optuna
+import pytest
+import torch
+from torch import nn
+
+import laplace_toolkit as lt
+from laplace_toolkit.tuning import ValidationEvaluator
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def problem(seed=0):
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(160, 1, generator=g) * 6
+    y = torch.sin(x) + 0.1 * torch.randn(160, 1, generator=g)
+    model = nn.Sequential(nn.Linear(1, 16), nn.Tanh(), nn.Linear(16, 1))
+    opt = torch.optim.Adam(model.parameters(), lr=0.02)
+    for _ in range(300):
+        opt.zero_grad()
+        ((model(x[:120]) - y[:120]) ** 2).mean().backward()
+        opt.step()
+    train = [(x[i:i + 40], y[i:i + 40]) for i in range(0, 120, 40)]
+    val = [(x[120:140], y[120:140]), (x[140:], y[140:])]
+    return lt.fit_laplace(model, train, progress=False), val
+
+
+def test_tuning_is_reproducible_and_sets_the_posterior():
+    post, val = problem()
+    a = lt.tune(post, val, n_trials=12, progress=False)
+    assert (post.scale, post.prior_precision) == (a.scale, a.prior_precision)
+    assert a.value <= a.initial_value
+    post2, val2 = problem()
+    b = lt.tune(post2, val2, n_trials=12, progress=False)
+    assert (a.scale, a.prior_precision, a.value) == (b.scale, b.prior_precision, b.value)
+    # the reported value is the objective recomputed at the chosen point
+    ev = ValidationEvaluator(post, val, 30, 0)
+    assert math.isclose(ev.evaluate(a.scale, a.prior_precision), a.value, rel_tol=1e-6)
+
+
+def test_common_random_numbers_make_the_objective_deterministic():
+    post, val = problem()
+    ev = ValidationEvaluator(post, val, 30, 0)
+    assert ev.evaluate(50.0, 2.0) == ev.evaluate(50.0, 2.0)
+
+
+def test_sqlite_study_resumes(tmp_path):
+    url = f"sqlite:///{tmp_path / 'tune.db'}"
+    post, val = problem()
+    lt.tune(post, val, n_trials=4, storage=url, study_name="s", progress=False)
+    r = lt.tune(post, val, n_trials=3, storage=url, study_name="s", progress=False)
+    nums = [t.number for t in r.study.trials]
+    assert nums == list(range(7))
+
+
+WORKER = textwrap.dedent("""
+    import sys
+    sys.path.insert(0, {tests!r})
+    from test_tuning import problem
+    import laplace_toolkit as lt
+    post, val = problem()
+    lt.tune(post, val, n_trials=4, storage=sys.argv[1], study_name="shared", progress=False, seed=int(sys.argv[2]))
+""")
+
+
+def test_two_processes_share_one_sqlite_study(tmp_path):
+    url = f"sqlite:///{tmp_path / 'shared.db'}"
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER.format(tests=str(ROOT / "tests")))
+    procs = [subprocess.Popen([sys.executable, str(script), url, str(s)]) for s in (1, 2)]
+    assert [p.wait(timeout=240) for p in procs] == [0, 0]
+    study = optuna.load_study(study_name="shared", storage=url)
+    assert len(study.trials) == 8
+    assert len({t.number for t in study.trials}) == 8
+    assert len({t.user_attrs["worker"] for t in study.trials if "worker" in t.user_attrs}) == 2
+
+
+def test_nan_and_inf_trials_fail_and_the_study_goes_on():
+    post, val = problem()
+
+    def fragile(pred, y):
+        v = float(((pred.mean - y) ** 2 / pred.total_variance).mean())
+        return float("nan") if post_scale_big(pred) else v
+
+    calls = {"n": 0}
+
+    def post_scale_big(pred):
+        calls["n"] += 1
+        return calls["n"] % 3 == 0
+
+    def inf_sometimes(pred, y):
+        calls["n"] += 1
+        return math.inf if calls["n"] % 4 == 0 else float(pred.total_variance.mean())
+
+    for obj in (fragile, inf_sometimes):
+        r = lt.tune(post, val, n_trials=9, objective=obj, progress=False)
+        states = [t.state for t in r.study.trials]
+        assert len(states) == 9
+        assert optuna.trial.TrialState.FAIL in states
+        assert optuna.trial.TrialState.COMPLETE in states
+        assert math.isfinite(r.value)
+
+
+def test_bad_ranges_and_objectives():
+    post, val = problem()
+    with pytest.raises(ValueError, match="low < high"):
+        lt.tune(post, val, scale_range=(10.0, 1.0))
+    with pytest.raises(ValueError, match="positive"):
+        lt.tune(post, val, prior_range=(0.0, 1.0))
+    with pytest.raises(ValueError, match="positive"):
+        lt.tune(post, val, scale_range=(-1.0, 1.0))
+    with pytest.raises(ValueError, match="objective='mse'"):
+        lt.tune(post, val, objective="mse")
+    with pytest.raises(ValueError, match="no batch"):
+        lt.tune(post, [])
+
+
+@pytest.mark.parametrize("objective", ["crps", "calibration"])
+def test_other_objectives_improve_on_the_start(objective):
+    post, val = problem()
+    r = lt.tune(post, val, n_trials=10, objective=objective, progress=False)
+    assert r.value <= r.initial_value
+
+
+def test_pruner_prunes_over_validation_batches():
+    post, val = problem()
+    r = lt.tune(post, val, n_trials=12, progress=False,
+                pruner=optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=0))
+    states = {t.state for t in r.study.trials}
+    assert optuna.trial.TrialState.PRUNED in states
+
+
+@pytest.mark.slow
+def test_quickstart_tuning_beats_defaults_and_matches_a_grid():
+    sys.path.insert(0, str(ROOT / "examples"))
+    import quickstart as q
+
+    x, y = q.make_data(400)
+    is_val = torch.arange(len(x)) % 4 == 1
+    xv, yv, x, y = x[is_val], y[is_val], x[~is_val], y[~is_val]
+    model = q.train(x, y)
+    post = lt.fit_laplace(model, q.loader(x, y), structure="kfac", subset="head", progress=False)
+    ev = ValidationEvaluator(post, q.loader(xv, yv), 30, 0)
+    grid = torch.logspace(-4, 10, 15)
+    best_grid = min(ev.evaluate(float(n), float(t)) for n in grid for t in grid)
+    r = lt.tune(post, q.loader(xv, yv), n_trials=40, progress=False)
+    assert r.value < r.initial_value
+    assert r.value <= best_grid + 0.02 * abs(best_grid)
