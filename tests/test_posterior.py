@@ -32,7 +32,8 @@ def test_diag_samples_have_the_posterior_moments():
     post.scale = 2.0
     s = post.sample_stacked(40000, seed=1)
     for n, v in post.variance().items():
-        torch.testing.assert_close(s[n].mean(0), post.map_params[n], atol=4 * v.max().sqrt().item() / 200 + 1e-3, rtol=0)
+        tol = 4 * v.max().sqrt().item() / 200 + 1e-3  # 4 standard errors of a mean of 40,000 draws
+        torch.testing.assert_close(s[n].mean(0), post.map_params[n], atol=tol, rtol=0)
         torch.testing.assert_close(s[n].var(0), v, rtol=0.05, atol=1e-6)
 
 

@@ -113,8 +113,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
                     acc[0] += A
                     acc[1] += G
                 else:
-                    for n, s in kernels.squared_gradients(tap, wt, shapes).items():
-                        diag[n] += s
+                    kernels.add_squared_gradients(tap, wt, diag)
             del output
             if leftover:
                 sq = fallback.squared_gradients(model, leftover, inputs, vectors, wt)
@@ -133,7 +132,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
             blocks.append(KroneckerBlock(tap.label, w, tap.names.get("bias"), shapes[w],
                                          A / count, G / count))
             in_kfac.update(tap.names.values())
-    rest = {n: diag[n] / count for n in names if n not in in_kfac}
+    rest = {n: diag[n].div_(count) for n in names if n not in in_kfac}
     for n, f in rest.items():
         if not torch.isfinite(f).all():
             raise FloatingPointError(f"the Fisher of parameter '{n}' contains NaN or inf")

@@ -22,20 +22,20 @@ def _chunks(batch: int, per_sample: int):
         yield slice(start, min(batch, start + step))
 
 
-def linear_squared(a: Tensor, gs: Tensor, ws: Tensor) -> tuple[Tensor, Tensor]:
-    """Weight ``[out, in]`` and bias ``[out]`` sums of squared per-sample gradients."""
-    if a.shape[1] == 1:  # no weight sharing: Σ_n g_n² a_n²ᵀ is one matrix product
+def linear_squared(a: Tensor, gs: Tensor, ws: Tensor, W: Tensor, b: Tensor | None) -> None:
+    """Add the weight ``[out, in]`` and bias ``[out]`` sums of squared per-sample gradients to ``W``, ``b``."""
+    if a.shape[1] == 1:  # no weight sharing: Σ_n g_n² a_n²ᵀ is one matrix product, added in place
         g2 = torch.tensordot(ws, gs[:, :, 0] ** 2, dims=1)
-        return g2.T @ (a[:, 0] ** 2), g2.sum(0)
-    out_w, in_w = gs.shape[-1], a.shape[-1]
-    W = a.new_zeros(out_w, in_w)
-    b = a.new_zeros(out_w)
-    for c in _chunks(a.shape[0], out_w * in_w):
+        W.addmm_(g2.T, a[:, 0] ** 2)
+        if b is not None:
+            b += g2.sum(0)
+        return
+    for c in _chunks(a.shape[0], W.numel()):
         for g, w in zip(gs, ws):
             per = torch.einsum("bso,bsi->boi", g[c], a[c])
             W += w * (per ** 2).sum(0)
-            b += w * (g[c].sum(1) ** 2).sum(0)
-    return W, b
+            if b is not None:
+                b += w * (g[c].sum(1) ** 2).sum(0)
 
 
 def elementwise_squared(u: Tensor, gs: Tensor, ws: Tensor) -> tuple[Tensor, Tensor]:
@@ -64,20 +64,23 @@ def embedding_squared(idx: Tensor, gs: Tensor, ws: Tensor, num_embeddings: int,
     return out
 
 
-def squared_gradients(tap: Tap, ws: Tensor, shapes: dict[str, torch.Size]) -> dict[str, Tensor]:
-    """Sums of squared per-sample gradients of the tap's parameters, shaped like the parameters."""
+def add_squared_gradients(tap: Tap, ws: Tensor, acc: dict[str, Tensor]) -> None:
+    """Add the sums of squared per-sample gradients of the tap's parameters to ``acc`` (in place)."""
     a, gs = tap.input(), tap.output_grads()
     if tap.kind == "linear":
-        W, b = linear_squared(a, gs, ws)
-        parts = {"weight": W, "bias": b}
-    elif tap.kind == "norm":
+        W = acc[tap.names["weight"]].view(gs.shape[-1], a.shape[-1]) if "weight" in tap.names else \
+            a.new_zeros(gs.shape[-1], a.shape[-1])
+        linear_squared(a, gs, ws, W, acc.get(tap.names.get("bias", "")))
+        return
+    if tap.kind == "norm":
         gamma, beta = elementwise_squared(a, gs, ws)
         parts = {"weight": gamma, "bias": beta}
     elif tap.kind == "embedding":
         parts = {"weight": embedding_squared(a, gs, ws, tap.num_embeddings, tap.padding_idx)}
     else:  # pragma: no cover - a tap of unknown kind is a programming error
         raise AssertionError(tap.kind)
-    return {name: parts[role].reshape(shapes[name]) for role, name in tap.names.items()}
+    for role, name in tap.names.items():
+        acc[name] += parts[role].reshape(acc[name].shape)
 
 
 def kronecker_factors(tap: Tap, ws: Tensor) -> tuple[Tensor, Tensor]:
@@ -89,11 +92,18 @@ def kronecker_factors(tap: Tap, ws: Tensor) -> tuple[Tensor, Tensor]:
     """
     a = tap.input()
     S = a.shape[1]
-    if "bias" in tap.names:
-        a = torch.cat([a, a.new_ones(*a.shape[:-1], 1)], -1)
-    a = a.reshape(-1, a.shape[-1])
-    A = a.T @ a / S
+    a2 = a.reshape(-1, a.shape[-1])
+    A = a2.T @ a2
+    if "bias" in tap.names:  # [[aᵀa, Σa], [Σaᵀ, count]] without copying a next to a column of ones
+        total = a2.sum(0)
+        full = A.new_empty(A.shape[0] + 1, A.shape[1] + 1)
+        full[:-1, :-1], full[:-1, -1], full[-1, :-1], full[-1, -1] = A, total, total, a2.shape[0]
+        A = full
     gs = tap.output_grads()
-    g = (gs * ws.sqrt().view(-1, 1, 1, 1)).reshape(-1, gs.shape[-1])
-    G = g.T @ g
-    return A, G
+    if bool((ws == ws[0]).all()):  # the usual case: one weight for every vector
+        g = gs.reshape(-1, gs.shape[-1])
+        G = ws[0] * (g.T @ g)
+    else:
+        g = (gs * ws.sqrt().view(-1, 1, 1, 1)).reshape(-1, gs.shape[-1])
+        G = g.T @ g
+    return A / S, G
