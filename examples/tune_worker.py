@@ -1,0 +1,45 @@
+"""One worker of a shared tuning study: run several of these at once on one storage.
+
+    python examples/tune_worker.py --storage sqlite:///tune.db --study quickstart --trials 10 --seed 1 &
+    python examples/tune_worker.py --storage sqlite:///tune.db --study quickstart --trials 10 --seed 2 &
+    wait
+
+Each worker rebuilds the quickstart's posterior (deterministic: same data, same training) and adds
+``--trials`` trials to the study; Optuna's storage hands out trial numbers, so the workers never
+collide. Across machines, use a server URL such as ``postgresql://user:password@host/db``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+import quickstart as q  # noqa: E402
+
+import laplace_toolkit as lt  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--storage", required=True, help="Optuna storage URL, e.g. sqlite:///tune.db")
+    ap.add_argument("--study", default="quickstart", help="study name inside the storage")
+    ap.add_argument("--trials", type=int, default=10, help="trials this worker adds")
+    ap.add_argument("--seed", type=int, default=0, help="sampler seed of this worker (differ per worker)")
+    args = ap.parse_args(argv)
+    x, y = q.make_data(400)
+    is_val = torch.arange(len(x)) % 4 == 1
+    model = q.train(x[~is_val], y[~is_val])
+    post = lt.fit_laplace(model, q.loader(x[~is_val], y[~is_val]), structure="kfac", subset="head",
+                          progress=False)
+    r = lt.tune(post, q.loader(x[is_val], y[is_val]), n_trials=args.trials, storage=args.storage,
+                study_name=args.study, seed=args.seed, progress=False)
+    print(f"worker seed {args.seed}: study has {len(r.study.trials)} trials; best NLL {r.value:.4f} at "
+          f"N={r.scale:.3g}, tau={r.prior_precision:.3g}")
+
+
+if __name__ == "__main__":
+    main()
