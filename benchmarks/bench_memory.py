@@ -3,8 +3,9 @@
     python benchmarks/bench_memory.py
 
 Each measurement runs in a fresh subprocess and reads the peak resident set size (``ru_maxrss``): first
-after building the model, data and one forward+backward pass of one batch (the baseline, which holds
-the parameters, their gradients and one batch's activations), then after ``fit_laplace``. The growth
+after a warm-up fit of a tiny model (one-time imports and initialisation), building the model and data
+and one forward+backward pass of one batch (the baseline, which holds the parameters, their gradients
+and one batch's activations), then after ``fit_laplace``. The growth
 of the peak during the fit is compared with the parameter memory plus one batch's activations.
 Workload: MLP 16→2048→2048→6 (4.2 M parameters, 17 MB), 4,096 samples, batch 256.
 """
@@ -24,6 +25,9 @@ torch.manual_seed(0)
 model = nn.Sequential(nn.Linear(16, 2048), nn.Tanh(), nn.Linear(2048, 2048), nn.Tanh(), nn.Linear(2048, 6))
 X, Y = torch.randn(4096, 16), torch.randn(4096, 6)
 loader = [(X[i:i + 256], Y[i:i + 256]) for i in range(0, 4096, 256)]
+# warm up the same code paths on a tiny model first, so one-time imports and initialisation are not counted
+tiny = nn.Sequential(nn.Linear(16, 4), nn.Tanh(), nn.Linear(4, 6))
+lt.fit_laplace(tiny, loader[:1], structure=sys.argv[1], fisher=sys.argv[2], progress=False)
 out = model(X[:256])
 ((out - Y[:256]) ** 2).sum().backward()
 acts = 256 * (16 + 2048 * 4 + 6) * 4  # inputs, pre- and post-activations of both hidden layers, output

@@ -32,6 +32,12 @@ def make_data(n: int = 300, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     return x, y
 
 
+def split_validation(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``(x_train, y_train, x_val, y_val)``: every fourth point, from the same regions, for tuning."""
+    is_val = torch.arange(len(x)) % 4 == 1
+    return x[~is_val], y[~is_val], x[is_val], y[is_val]
+
+
 def train(x: torch.Tensor, y: torch.Tensor, epochs: int = 1500, seed: int = 0) -> nn.Module:
     torch.manual_seed(seed)
     model = nn.Sequential(OrderedDict(
@@ -57,9 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--trials", type=int, default=40, help="Optuna trials for N and tau")
     args = ap.parse_args(argv)
     start = time.perf_counter()
-    x, y = make_data(400)
-    is_val = torch.arange(len(x)) % 4 == 1  # a quarter of the points, from the same regions, for tuning
-    xv, yv, x, y = x[is_val], y[is_val], x[~is_val], y[~is_val]
+    x, y, xv, yv = split_validation(*make_data(400))
     model = train(x, y)
     post = lt.fit_laplace(model, loader(x, y), structure="kfac", subset="head", progress=False)
     grid = torch.linspace(-3, 11, 400)[:, None]

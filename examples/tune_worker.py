@@ -15,8 +15,6 @@ import argparse
 import sys
 from pathlib import Path
 
-import torch
-
 sys.path.insert(0, str(Path(__file__).parent))
 import quickstart as q  # noqa: E402
 
@@ -30,12 +28,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--trials", type=int, default=10, help="trials this worker adds")
     ap.add_argument("--seed", type=int, default=0, help="sampler seed of this worker (differ per worker)")
     args = ap.parse_args(argv)
-    x, y = q.make_data(400)
-    is_val = torch.arange(len(x)) % 4 == 1
-    model = q.train(x[~is_val], y[~is_val])
-    post = lt.fit_laplace(model, q.loader(x[~is_val], y[~is_val]), structure="kfac", subset="head",
-                          progress=False)
-    r = lt.tune(post, q.loader(x[is_val], y[is_val]), n_trials=args.trials, storage=args.storage,
+    x, y, xv, yv = q.split_validation(*q.make_data(400))
+    model = q.train(x, y)
+    post = lt.fit_laplace(model, q.loader(x, y), structure="kfac", subset="head", progress=False)
+    r = lt.tune(post, q.loader(xv, yv), n_trials=args.trials, storage=args.storage,
                 study_name=args.study, seed=args.seed, progress=False)
     print(f"worker seed {args.seed}: study has {len(r.study.trials)} trials; best NLL {r.value:.4f} at "
           f"N={r.scale:.3g}, tau={r.prior_precision:.3g}")

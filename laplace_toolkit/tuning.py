@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import time
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -119,6 +120,21 @@ def _cat(preds: list[Prediction]) -> Prediction:
                       torch.cat([p.total_variance for p in preds]))
 
 
+def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int = 8) -> optuna.Study:
+    """Create or load the study; retried because workers that create one new SQLite file at the same
+    moment race in Optuna's schema set-up (``UNIQUE constraint failed: alembic_version``)."""
+    name = study_name or ("laplace_toolkit" if storage is not None else None)
+    for attempt in range(attempts):
+        try:
+            return optuna.create_study(storage=storage, study_name=name, load_if_exists=storage is not None,
+                                       direction="minimize", sampler=sampler, pruner=pruner)
+        except Exception as e:  # sqlalchemy's IntegrityError / OperationalError, without importing it
+            if storage is None or attempt == attempts - 1 or "sqlalchemy" not in type(e).__module__:
+                raise
+            time.sleep(0.2 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
 def tune(posterior: Posterior, val_loader: Iterable, n_trials: int = 50, objective: str | Objective = "nll",
          n_samples: int = 30, seed: int = 0, storage: str | optuna.storages.BaseStorage | None = None,
          study_name: str | None = None, scale_range: tuple[float, float] = DEFAULT_SCALE_RANGE,
@@ -154,12 +170,8 @@ def tune(posterior: Posterior, val_loader: Iterable, n_trials: int = 50, objecti
     initial = evaluator.evaluate(*start, fn)
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = optuna.create_study(
-        storage=storage, study_name=study_name or ("laplace_toolkit" if storage is not None else None),
-        load_if_exists=storage is not None, direction="minimize",
-        sampler=sampler or optuna.samplers.GPSampler(seed=seed),
-        pruner=pruner or optuna.pruners.NopPruner(),
-    )
+    study = _open_study(storage, study_name, sampler or optuna.samplers.GPSampler(seed=seed),
+                        pruner or optuna.pruners.NopPruner())
     if not study.trials and s_lo <= start[0] <= s_hi and p_lo <= start[1] <= p_hi:
         study.enqueue_trial({"log10_scale": math.log10(start[0]), "log10_prior": math.log10(start[1])})
 

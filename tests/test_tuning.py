@@ -143,9 +143,7 @@ def test_quickstart_tuning_beats_defaults_and_matches_a_grid():
     sys.path.insert(0, str(ROOT / "examples"))
     import quickstart as q
 
-    x, y = q.make_data(400)
-    is_val = torch.arange(len(x)) % 4 == 1
-    xv, yv, x, y = x[is_val], y[is_val], x[~is_val], y[~is_val]
+    x, y, xv, yv = q.split_validation(*q.make_data(400))
     model = q.train(x, y)
     post = lt.fit_laplace(model, q.loader(x, y), structure="kfac", subset="head", progress=False)
     ev = ValidationEvaluator(post, q.loader(xv, yv), 30, 0)
