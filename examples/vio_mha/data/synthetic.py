@@ -1,0 +1,130 @@
+"""A synthetic KITTI-format driving world, written in KITTI's on-disk layout so ``kitti.py`` reads it unchanged.
+
+Per sequence: a smooth random drive (``trajectory.py``), the exact 100 Hz IMU with noise and drifting biases,
+10 Hz camera images of a textured ground plane with poles and pillars (``render.py``), KITTI poses of the
+camera, ``times.txt``, raw OXTS files of the drive named in ``KITTI_DRIVES`` and the ``imus/XX.mat`` form.
+Deterministic for a seed; a finished tree carries ``synthetic.json`` and is re-used when it matches.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from scipy.io import savemat
+from tqdm.auto import tqdm
+
+from ..kitti_metrics import write_poses
+from .kitti import KITTI_DRIVES, SAMPLES_PER_FRAME
+from .render import BODY_FROM_CAMERA, random_world, render
+from .trajectory import IMU_RATE, IMUNoise, random_trajectory
+
+FORMAT_VERSION = 1
+CAMERA_RATE = 10.0
+# frames per sequence (KITTI's lengths divided by about 5, at least 300 so every test sequence has 100 m segments)
+DEFAULT_FRAMES = {"00": 900, "01": 300, "02": 900, "03": 300, "04": 300, "05": 600, "06": 400, "07": 400,
+                  "08": 800, "09": 500, "10": 500}
+QUICK_FRAMES = {"00": 160, "01": 120, "02": 160, "04": 140, "05": 120, "06": 140, "07": 140, "08": 120,
+                "09": 120, "10": 140}
+TRAIN_SEQUENCES = ("00", "01", "02", "05", "08", "09")
+TEST_SEQUENCES = ("04", "06", "07", "10")
+
+
+@dataclass
+class SyntheticConfig:
+    """What to generate. ``frames``: {sequence: frame count}; ``image_size``: (H, W) of the written PNGs."""
+
+    frames: dict[str, int] = field(default_factory=lambda: dict(DEFAULT_FRAMES))
+    image_size: tuple[int, int] = (64, 192)
+    seed: int = 0
+    noise: IMUNoise = field(default_factory=IMUNoise)
+
+    def as_json(self) -> dict:
+        d = asdict(self)
+        d["image_size"] = list(self.image_size)
+        d["version"] = FORMAT_VERSION
+        return d
+
+
+def _timestamp(base: np.datetime64, seconds: np.ndarray) -> list[str]:
+    stamps = base + (np.round(seconds * 1e9)).astype("timedelta64[ns]")
+    return [str(s).replace("T", " ") for s in stamps]
+
+
+def _oxts_lines(pose: np.ndarray, vel_w: np.ndarray, imu: np.ndarray, angles: np.ndarray) -> list[str]:
+    """30-field OXTS lines (lat, lon, alt, roll, pitch, yaw, vn, ve, vf, vl, vu, ax, ay, az, af, al, au,
+    wx, wy, wz, wf, wl, wu, pos_acc, vel_acc, navstat, numsats, posmode, velmode, orimode)."""
+    lat0, lon0, r_earth = 49.0, 8.4, 6378137.0
+    lat = lat0 + np.degrees(pose[:, 1, 3] / r_earth)
+    lon = lon0 + np.degrees(pose[:, 0, 3] / (r_earth * np.cos(np.radians(lat0))))
+    vel_b = np.einsum("nji,nj->ni", pose[:, :3, :3], vel_w)
+    lines = []
+    for i in range(len(pose)):
+        fields = [lat[i], lon[i], pose[i, 2, 3], *angles[i], vel_w[i, 1], vel_w[i, 0], *vel_b[i],
+                  *imu[i, :3], *imu[i, :3], *imu[i, 3:], *imu[i, 3:], 0.05, 0.02, 4, 10, 5, 5, 6]
+        lines.append(" ".join(f"{x:.10g}" for x in fields))
+    return lines
+
+
+def write_sequence(root: Path, name: str, frames: int, config: SyntheticConfig, rng: np.random.Generator,
+                   bar: tqdm | None = None) -> None:
+    """Generate and write one sequence (images, poses, times, raw OXTS and imus/XX.mat) under ``root``."""
+    duration = (frames - 1) / CAMERA_RATE
+    traj = random_trajectory(duration + 0.5, rng)
+    t_imu = np.arange(0, round(duration * IMU_RATE) + 1) / IMU_RATE
+    t_cam = np.arange(frames) / CAMERA_RATE
+    body = traj.pose(t_cam)
+    cam = body @ BODY_FROM_CAMERA
+    world = random_world(traj.position(np.arange(0, traj.duration, 0.1))[:, :2], rng)
+    seq_dir = root / "sequences" / name
+    (seq_dir / "image_2").mkdir(parents=True, exist_ok=True)
+    for i in range(frames):
+        Image.fromarray(render(world, cam[i], config.image_size)).save(seq_dir / "image_2" / f"{i:06d}.png")
+        if bar is not None:
+            bar.update(1)
+    np.savetxt(seq_dir / "times.txt", t_cam, fmt="%.6e")
+    write_poses(root / "poses" / f"{name}.txt", np.linalg.inv(cam[0]) @ cam)
+    imu = config.noise.apply(traj.imu(t_imu), rng)
+    (root / "imus").mkdir(exist_ok=True)
+    savemat(root / "imus" / f"{name}.mat", {"imu_data_interp": imu[: (frames - 1) * SAMPLES_PER_FRAME + 1]})
+    if name not in KITTI_DRIVES:  # like KITTI's 03: no raw drive
+        return
+    date, drive, first, _ = KITTI_DRIVES[name]
+    drive_dir = root / "raw" / date / f"{date}_drive_{drive}_extract"
+    (drive_dir / "oxts" / "data").mkdir(parents=True, exist_ok=True)
+    (drive_dir / "image_02").mkdir(parents=True, exist_ok=True)
+    base = np.datetime64(f"{date.replace('_', '-')}T12:00:00", "ns")
+    # raw image rows before the odometry range exist in KITTI; their times precede the OXTS recording
+    raw_cam = np.arange(-first, frames) / CAMERA_RATE
+    (drive_dir / "image_02" / "timestamps.txt").write_text("\n".join(_timestamp(base, raw_cam)) + "\n")
+    (drive_dir / "oxts" / "timestamps.txt").write_text("\n".join(_timestamp(base, t_imu)) + "\n")
+    pose_imu = traj.pose(t_imu)
+    lines = _oxts_lines(pose_imu, traj.velocity(t_imu), imu, traj.angles(t_imu))
+    for i, line in enumerate(lines):
+        (drive_dir / "oxts" / "data" / f"{i:010d}.txt").write_text(line + "\n")
+
+
+def generate(root: str | Path, config: SyntheticConfig | None = None, progress: bool = True,
+             force: bool = False) -> Path:
+    """Write the synthetic world to ``root`` (re-used when ``root/synthetic.json`` matches ``config``)."""
+    root = Path(root)
+    config = config or SyntheticConfig()
+    stamp = root / "synthetic.json"
+    if not force and stamp.is_file() and json.loads(stamp.read_text()) == config.as_json():
+        return root
+    if root.exists():
+        for sub in ("sequences", "poses", "imus", "raw"):
+            shutil.rmtree(root / sub, ignore_errors=True)
+        stamp.unlink(missing_ok=True)
+    root.mkdir(parents=True, exist_ok=True)
+    total = sum(config.frames.values())
+    with tqdm(total=total, desc="rendering synthetic world", unit="frame", disable=not progress) as bar:
+        for name, frames in sorted(config.frames.items()):
+            rng = np.random.default_rng([config.seed, int(name)])
+            write_sequence(root, name, frames, config, rng, bar)
+    stamp.write_text(json.dumps(config.as_json(), indent=1))
+    return root

@@ -1,0 +1,120 @@
+"""Windows of consecutive frames, and the tensors a network eats.
+
+A window ``(sequence, start, length)`` covers frames ``start … start + length`` (``length`` relative poses).
+``WindowData`` holds one sequence's images (uint8, at the model's size), IMU and relative poses in memory
+and cuts windows out of them:
+
+- images (T+1, 3, H, W) float in [−0.5, 0.5]
+- imu (T, S, 6): accelerometer / g and gyroscope rad/s
+- targets (T, 6): relative poses ``inv(P_{i−1})·P_i`` as ``[tx, ty, tz, rx, ry, rz]``
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..geometry import relative_poses
+from .kitti import Sequence, load_image
+
+GRAVITY = 9.81
+
+
+@dataclass
+class SequenceTensors:
+    """A sequence ready for windowing: images (F, 3, H, W) uint8, imu (F−1, S, 6), targets (F−1, 6)."""
+
+    name: str
+    images: Tensor
+    imu: Tensor
+    targets: Tensor
+    poses: np.ndarray    # (F, 4, 4) ground truth
+    imu_gaps: np.ndarray  # (F−1,) bool
+
+    @property
+    def frames(self) -> int:
+        return self.images.shape[0]
+
+    def window(self, start: int, length: int) -> tuple[tuple[Tensor, Tensor], Tensor]:
+        """((images (T+1, 3, H, W), imu (T, S, 6)), targets (T, 6)) for frames ``start … start + length``."""
+        if start < 0 or length < 1 or start + length >= self.frames:
+            raise ValueError(f"window start={start} length={length} does not fit {self.frames} frames of {self.name}")
+        images = self.images[start:start + length + 1].float() / 255.0 - 0.5
+        return (images, self.imu[start:start + length]), self.targets[start:start + length]
+
+
+def sequence_tensors(seq: Sequence, image_size: tuple[int, int], samples: int = 10) -> SequenceTensors:
+    """Load the images of ``seq`` at ``image_size`` (progress-free; a few ms per frame) and cut its IMU."""
+    images = torch.from_numpy(np.stack([load_image(p, image_size) for p in seq.image_paths]))
+    imu = np.asarray(seq.imu, dtype=np.float32)[:-1].reshape(seq.frames - 1, samples, 6).copy()
+    imu[..., :3] /= GRAVITY
+    targets = relative_poses(torch.from_numpy(seq.poses)).float()
+    return SequenceTensors(seq.name, images, torch.from_numpy(imu), targets, seq.poses, seq.imu_gaps)
+
+
+def contiguous_windows(frames: int, length: int) -> list[tuple[int, int]]:
+    """(start, length) windows covering all ``frames − 1`` relative poses once, the last one shorter."""
+    steps = frames - 1
+    return [(s, min(length, steps - s)) for s in range(0, steps, length)]
+
+
+def random_windows(frames: int, lengths: tuple[int, int], rng: np.random.Generator, count: int | None = None
+                   ) -> list[tuple[int, int]]:
+    """``count`` (default: about one pass over the sequence) windows of random length in ``lengths``."""
+    lo, hi = lengths
+    if lo < 1 or hi < lo or hi >= frames:
+        raise ValueError(f"window lengths {lengths} must satisfy 1 ≤ min ≤ max < frames ({frames})")
+    count = count or max(1, (frames - 1) * 2 // (lo + hi))
+    out = []
+    for _ in range(count):
+        length = int(rng.integers(lo, hi + 1))
+        out.append((int(rng.integers(0, frames - length)), length))
+    return out
+
+
+def stack_windows(items: list[tuple[tuple[Tensor, Tensor], Tensor]]) -> tuple[tuple[Tensor, Tensor], Tensor]:
+    """Batch windows of equal length: ((B, T+1, 3, H, W), (B, T, S, 6)), (B, T, 6)."""
+    images = torch.stack([i[0][0] for i in items])
+    imu = torch.stack([i[0][1] for i in items])
+    return (images, imu), torch.stack([i[1] for i in items])
+
+
+class WindowLoader:
+    """An iterable of ``((images, imu), targets)`` batches over fixed windows; every batch has one length.
+
+    Windows are grouped by length (so they stack), then cut into batches of ``batch_size``; ``shuffle`` with
+    ``seed`` reorders them each epoch (``set_epoch``). ``degrade(inputs, generator) → inputs`` is applied on
+    the fly when given.
+    """
+
+    def __init__(self, data: dict[str, SequenceTensors], windows: list[tuple[str, int, int]], batch_size: int = 8,
+                 shuffle: bool = False, seed: int = 0, degrade=None):
+        self.data, self.windows, self.batch_size = data, list(windows), batch_size
+        self.shuffle, self.seed, self.epoch, self.degrade = shuffle, seed, 0, degrade
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def batches(self) -> list[list[tuple[str, int, int]]]:
+        by_len: dict[int, list] = {}
+        for w in self.windows:
+            by_len.setdefault(w[2], []).append(w)
+        out = [ws[i:i + self.batch_size] for _, ws in sorted(by_len.items()) for i in range(0, len(ws), self.batch_size)]
+        if self.shuffle:
+            rng = np.random.default_rng([self.seed, self.epoch])
+            out = [out[i] for i in rng.permutation(len(out))]
+        return out
+
+    def __len__(self) -> int:
+        return len(self.batches())
+
+    def __iter__(self):
+        gen = torch.Generator().manual_seed(self.seed * 1000 + self.epoch)
+        for group in self.batches():
+            (images, imu), targets = stack_windows([self.data[s].window(st, ln) for s, st, ln in group])
+            if self.degrade is not None:
+                images, imu = self.degrade(images, imu, gen)
+            yield (images, imu), targets

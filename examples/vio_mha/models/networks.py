@@ -1,0 +1,146 @@
+"""The paper's MHA-VIO network and its three baselines, built from one preset.
+
+Every network maps a window of frames to the relative poses between consecutive frames:
+``model(images, imu)`` with images (B, T+1, 3, H, W) and IMU (B, T, S, 6) → poses (B, T, 6) as
+``[tx, ty, tz, rx, ry, rz]`` (see ``geometry.py``).
+
+=========  ============================================  ===========================================
+name       fusion of visual v and inertial u features     core
+=========  ============================================  ===========================================
+deepvo     none (vision only)                             2-layer LSTM
+vinet      concat(v, u)                                   2-layer bidirectional LSTM
+soft       x ⊙ sigmoid(W x), x = concat(W_v v, W_u u)     2-layer bidirectional LSTM
+mha        W · MultiHeadSelfAttention(x) over time        2-layer bidirectional LSTM
+=========  ============================================  ===========================================
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .encoders import FlowNetEncoder, IMUEncoder
+from .presets import Preset, get_preset
+
+MODEL_NAMES = ("deepvo", "vinet", "soft", "mha")
+DISPLAY_NAMES = {"deepvo": "DeepVO", "vinet": "VINet", "soft": "VIO Soft", "mha": "MHA"}
+
+
+class SoftFusion(nn.Module):
+    """Soft feature selection: ``x ⊙ sigmoid(Linear(x))``. (B, T, D) → (B, T, D)."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.mask = nn.Linear(width, width)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x * torch.sigmoid(self.mask(x))
+
+
+class AttentionFusion(nn.Module):
+    """Multi-head self-attention over the window's time steps, then one Linear: (B, T, D) → (B, T, D).
+
+    ``causal=True`` masks future steps, for online use.
+    """
+
+    def __init__(self, width: int, heads: int, causal: bool = False):
+        super().__init__()
+        if width % heads:
+            raise ValueError(f"the fused width {width} must be divisible by heads={heads}")
+        self.attention = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.linear = nn.Linear(width, width)
+        self.causal = causal
+
+    def forward(self, x: Tensor) -> Tensor:
+        mask = None
+        if self.causal:
+            t = x.shape[1]
+            mask = torch.triu(torch.ones(t, t, dtype=torch.bool, device=x.device), diagonal=1)
+        attended, _ = self.attention(x, x, x, attn_mask=mask, need_weights=False)
+        return self.linear(attended)
+
+
+class OdometryNet(nn.Module):
+    """One of the four networks (``kind`` in ``MODEL_NAMES``) at the sizes of ``preset``."""
+
+    def __init__(self, kind: str, preset: Preset | str = "tiny", heads: int | None = None, causal: bool = False):
+        super().__init__()
+        if kind not in MODEL_NAMES:
+            raise ValueError(f"unknown model {kind!r}; choose one of {MODEL_NAMES}")
+        preset = get_preset(preset)
+        self.kind, self.preset = kind, preset
+        self.visual = FlowNetEncoder(preset)
+        v, u = preset.visual_features, preset.inertial_features
+        bidirectional = kind != "deepvo"
+        if kind == "deepvo":
+            width = v
+        else:
+            self.inertial = IMUEncoder(preset)
+            width = v + u
+        if kind in ("soft", "mha"):
+            self.project_visual = nn.Linear(v, preset.modality_width)
+            self.project_inertial = nn.Linear(u, preset.modality_width)
+            width = 2 * preset.modality_width
+            if kind == "soft":
+                self.fusion = SoftFusion(width)
+            else:
+                self.fusion = AttentionFusion(width, heads or preset.heads, causal)
+        self.core = nn.LSTM(width, preset.core_hidden, preset.core_layers, batch_first=True,
+                            bidirectional=bidirectional)
+        self.dropout = nn.Dropout(preset.core_dropout)
+        self.head = nn.Linear(preset.core_hidden * (2 if bidirectional else 1), 6)
+
+    def fused_features(self, images: Tensor, imu: Tensor) -> Tensor:
+        """The core LSTM's input (B, T, D) for images (B, T+1, 3, H, W) and IMU (B, T, S, 6)."""
+        b, t1 = images.shape[:2]
+        t = t1 - 1
+        pairs = torch.cat([images[:, :-1], images[:, 1:]], dim=2).flatten(0, 1)  # (B·T, 6, H, W)
+        v = self.visual(pairs).view(b, t, -1)
+        if self.kind == "deepvo":
+            return v
+        u = self.inertial(imu.flatten(0, 1)).view(b, t, -1)
+        if self.kind == "vinet":
+            return torch.cat([v, u], dim=-1)
+        x = torch.cat([self.project_visual(v), self.project_inertial(u)], dim=-1)
+        return self.fusion(x)
+
+    def forward(self, images: Tensor, imu: Tensor) -> Tensor:
+        if images.dim() != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be (B, T+1, 3, H, W), got {tuple(images.shape)}")
+        if imu.dim() != 4 or imu.shape[:2] != (images.shape[0], images.shape[1] - 1) or imu.shape[-1] != 6:
+            raise ValueError(f"imu must be (B, T, S, 6) with B, T = {images.shape[0]}, {images.shape[1] - 1}; "
+                             f"got {tuple(imu.shape)}")
+        out, _ = self.core(self.fused_features(images, imu))
+        return self.head(self.dropout(out))
+
+    def fusion_parameters(self) -> int:
+        """Parameters of the fusion block (VINet's concatenation has none; its width is reported instead)."""
+        return sum(p.numel() for p in self.fusion.parameters()) if hasattr(self, "fusion") else 0
+
+
+def build_model(kind: str, preset: Preset | str = "tiny", **kwargs) -> OdometryNet:
+    """``OdometryNet(kind, preset)``; see the module docstring for the four kinds."""
+    return OdometryNet(kind, preset, **kwargs)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def parameter_table(preset: Preset | str = "paper") -> list[dict]:
+    """Rows ``{model, total, fusion}`` of the paper's parameter table for ``preset``.
+
+    Built on the meta device, so the 295-million-parameter paper VINet costs no memory.
+    """
+    rows = []
+    with torch.device("meta"):
+        for kind in MODEL_NAMES:
+            m = build_model(kind, preset)
+            if kind == "vinet":
+                fusion = f"{m.preset.visual_features + m.preset.inertial_features:,} (concat width)"
+            elif kind == "deepvo":
+                fusion = "N/A"
+            else:
+                fusion = f"{m.fusion_parameters():,}"
+            rows.append({"model": DISPLAY_NAMES[kind], "total": count_parameters(m), "fusion": fusion})
+    return rows
