@@ -76,6 +76,19 @@ def to_device(inputs: Inputs, device: torch.device) -> Inputs:
     return map_inputs(lambda t: t.to(device), inputs)
 
 
+def concat_outputs(tensors: list[Tensor]) -> Tensor:
+    """Concatenate per-batch outputs or targets along dimension 0.
+
+    When their shapes beyond dimension 0 differ (sequence outputs of varying length, ``[B, T, D]``), each
+    is flattened to ``[B·T, D]`` first, so every output element stays one row.
+    """
+    if len({t.shape[1:] for t in tensors}) <= 1:
+        return torch.cat(tensors)
+    if len({t.shape[-1] for t in tensors}) != 1:
+        raise ValueError(f"outputs of the batches differ in their last dimension: {[tuple(t.shape) for t in tensors]}")
+    return torch.cat([t.reshape(-1, t.shape[-1]) for t in tensors])
+
+
 def check_finite(tensors: Iterable[Tensor], what: str, index: int) -> None:
     """Raise if a floating tensor holds NaN or inf (batch ``index``)."""
     for t in tensors:

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from .batches import Inputs, split_batch, to_device
+from .batches import Inputs, concat_outputs, split_batch, to_device
 from .curvature.blocks import Block, DiagonalBlock, KroneckerBlock
 from .likelihood import GaussianLikelihood
 from .predictive import Prediction, eval_mode, moments, sampled_outputs
@@ -156,9 +156,9 @@ class Posterior:
             targets.append(y)
         if not preds:
             raise ValueError("the loader yielded no batch")
-        cat = lambda f: torch.cat([f(p) for p in preds])  # noqa: E731
+        cat = lambda f: concat_outputs([f(p) for p in preds])  # noqa: E731
         return Prediction(cat(lambda p: p.mean), cat(lambda p: p.variance),
-                          cat(lambda p: p.total_variance)), torch.cat(targets)
+                          cat(lambda p: p.total_variance)), concat_outputs(targets)
 
     # -- persistence -----------------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -15,11 +15,10 @@ from dataclasses import dataclass
 from typing import Callable, Iterable
 
 import optuna
-import torch
 from torch import Tensor
 
 from . import metrics
-from .batches import split_batch, to_device
+from .batches import concat_outputs, split_batch, to_device
 from .posterior import Posterior
 from .predictive import Prediction
 
@@ -88,7 +87,7 @@ class ValidationEvaluator:
             self.batches.append((to_device(x, device), y.to(device)))
         if not self.batches:
             raise ValueError("the validation loader yielded no batch")
-        self.targets = torch.cat([y for _, y in self.batches])
+        self.targets = concat_outputs([y for _, y in self.batches])
         self.noise = posterior.noise(n_samples, seed)
 
     def predictions(self, scale: float, prior_precision: float) -> Iterable[Prediction]:
@@ -104,20 +103,18 @@ class ValidationEvaluator:
         """The objective over the whole validation set; ``report(value_so_far, step)`` after each batch."""
         fn = _objective_fn(objective)
         preds: list[Prediction] = []
-        seen = 0
         for step, pred in enumerate(self.predictions(scale, prior_precision)):
             preds.append(pred)
-            seen += pred.mean.shape[0]
             if report is not None and step < len(self.batches) - 1:
-                report(fn(_cat(preds), self.targets[:seen]), step)
+                report(fn(_cat(preds), concat_outputs([y for _, y in self.batches[:step + 1]])), step)
         return fn(_cat(preds), self.targets)
 
 
 def _cat(preds: list[Prediction]) -> Prediction:
     if len(preds) == 1:
         return preds[0]
-    return Prediction(torch.cat([p.mean for p in preds]), torch.cat([p.variance for p in preds]),
-                      torch.cat([p.total_variance for p in preds]))
+    return Prediction(concat_outputs([p.mean for p in preds]), concat_outputs([p.variance for p in preds]),
+                      concat_outputs([p.total_variance for p in preds]))
 
 
 def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int = 8) -> optuna.Study:

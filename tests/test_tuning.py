@@ -152,3 +152,21 @@ def test_quickstart_tuning_beats_defaults_and_matches_a_grid():
     r = lt.tune(post, q.loader(xv, yv), n_trials=40, progress=False)
     assert r.value < r.initial_value
     assert r.value <= best_grid + 0.02 * abs(best_grid)
+
+
+def test_sequence_batches_of_different_lengths():
+    """Validation windows of varying length T (outputs [B, T, D]) are pooled element by element."""
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 2))
+    g = torch.Generator().manual_seed(1)
+    batches = [(torch.randn(4, t, 3, generator=g), torch.randn(4, t, 2, generator=g)) for t in (3, 5, 3)]
+    post = lt.fit_laplace(model, batches, progress=False)
+    ev = ValidationEvaluator(post, batches, n_samples=6, seed=0)
+    value = ev.evaluate(2.0, 3.0, "nll")
+    total, count = 0.0, 0
+    for pred, (_, y) in zip(ev.predictions(2.0, 3.0), batches):
+        total += float(lt.metrics.gaussian_nll(pred.mean, pred.total_variance, y)) * y.numel()
+        count += y.numel()
+    assert value == pytest.approx(total / count, rel=1e-6)
+    result = lt.tune(post, batches, n_trials=3, progress=False)
+    assert math.isfinite(result.value)

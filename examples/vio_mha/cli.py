@@ -1,5 +1,180 @@
-"""The pipeline sub-commands (generate, train, evaluate, uncertainty, demo); filled in by part 2."""
+"""The pipeline sub-commands: generate, train, evaluate, uncertainty, demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from .data.degrade import DEGRADATIONS
+from .data.synthetic import DEFAULT_FRAMES, QUICK_FRAMES, SyntheticConfig, generate
+from .models import MODEL_NAMES, get_preset
+
+
+def _common(p: argparse.ArgumentParser, data: bool = True) -> None:
+    if data:
+        p.add_argument("--data-root", default="vio_data/synthetic",
+                       help="KITTI odometry tree (sequences/, poses/, raw/ or imus/); default: the synthetic world")
+        p.add_argument("--imu", default="oxts", choices=["oxts", "mat"],
+                       help="IMU source: raw OXTS drives (raw/…/oxts) or pre-synchronised imus/XX.mat")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "paper"], help="network sizes")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--out", default="vio_out", help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _models(text: str) -> tuple[str, ...]:
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [n for n in names if n not in MODEL_NAMES]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown model(s) {bad}; choose from {MODEL_NAMES}")
+    return names
+
+
+def _data(args):
+    from .pipeline import Data
+
+    return Data.load(args.data_root, args.preset, args.imu, progress=not args.quiet)
+
+
+def cmd_generate(args) -> int:
+    frames = dict(QUICK_FRAMES if args.quick else DEFAULT_FRAMES)
+    size = tuple(args.image_size) if args.image_size else get_preset(args.preset).image_size
+    root = generate(args.out, SyntheticConfig(frames=frames, image_size=size, seed=args.seed), progress=not args.quiet)
+    print(f"synthetic world in {root} ({sum(frames.values())} frames at {size[0]}×{size[1]})")
+    return 0
+
+
+def cmd_train(args) -> int:
+    from .pipeline import run_train
+
+    data = _data(args)
+    run_train(data, Path(args.out), args.preset, args.models, args.device, not args.no_resume, not args.quiet,
+              epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, time_budget=args.time_budget)
+    print(f"checkpoints in {args.out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .evaluate import table_markdown
+    from .pipeline import load_models, run_evaluate
+
+    data = _data(args)
+    models = load_models(Path(args.checkpoints), args.models, args.device)
+    ev = run_evaluate(data, models, Path(args.out), tuple(args.degradations), args.device)
+    print(table_markdown(ev))
+    return 0
+
+
+def _uncertainty_config(args):
+    from .pipeline import UncertaintyConfig
+
+    return UncertaintyConfig(structure=args.structure, trials=args.trials, samples=args.samples,
+                             tune_samples=args.tune_samples, objective=args.objective)
+
+
+def cmd_uncertainty(args) -> int:
+    from .pipeline import run_uncertainty, uncertainty_markdown
+    from .train import load_model
+
+    data = _data(args)
+    model = load_model(args.checkpoint, args.device)
+    report = run_uncertainty(data, model, Path(args.out), _uncertainty_config(args), args.device, not args.quiet)
+    print(uncertainty_markdown(report))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .pipeline import Data, run_evaluate, run_train, run_uncertainty, write_report
+
+    if "mha" not in args.models:
+        raise SystemExit("error: the demo's uncertainty step needs the MHA model; add mha to --models")
+    out = Path(args.out)
+    timings = {}
+    t = time.perf_counter()
+    frames = dict(QUICK_FRAMES if args.quick else DEFAULT_FRAMES)
+    root = Path(args.data_root) if args.data_root else out / ("synthetic_quick" if args.quick else "synthetic")
+    print(f"[1/4] synthetic world → {root}")
+    generate(root, SyntheticConfig(frames=frames, image_size=get_preset(args.preset).image_size, seed=args.seed),
+             progress=not args.quiet)
+    data = Data.load(root, args.preset, args.imu, progress=not args.quiet)
+    timings["generate + load"] = time.perf_counter() - t
+    t = time.perf_counter()
+    print(f"[2/4] training {', '.join(args.models)}")
+    epochs = args.epochs or (2 if args.quick else None)
+    histories = run_train(data, out / "checkpoints", args.preset, args.models, args.device, True, not args.quiet,
+                          epochs=epochs)
+    timings["train"] = time.perf_counter() - t
+    from .pipeline import load_models
+
+    models = load_models(out / "checkpoints", args.models, args.device)
+    t = time.perf_counter()
+    print("[3/4] evaluating under", ", ".join(DEGRADATIONS))
+    ev = run_evaluate(data, models, out, tuple(DEGRADATIONS), args.device)
+    timings["evaluate"] = time.perf_counter() - t
+    t = time.perf_counter()
+    print("[4/4] Laplace posterior of MHA: fit, tune N and τ, sample")
+    config = _uncertainty_config(args)
+    if args.quick:
+        config.trials, config.samples, config.tune_samples = 4, 8, 4
+    report = run_uncertainty(data, models["mha"], out / "uncertainty", config, args.device, not args.quiet)
+    timings["uncertainty"] = time.perf_counter() - t
+    timings["total"] = sum(timings.values())
+    path = write_report(out, ev, report, timings, histories, args.preset)
+    (out / "timings.json").write_text(json.dumps(timings, indent=1))
+    print(f"report: {path} ({timings['total']:.0f} s)")
+    return 0
+
+
+def _uncertainty_args(p) -> None:
+    p.add_argument("--structure", default="diag", choices=["diag", "kfac"], help="posterior structure")
+    p.add_argument("--trials", type=int, default=15, help="Optuna trials tuning N and τ")
+    p.add_argument("--samples", type=int, default=30, help="posterior samples T for the predictions")
+    p.add_argument("--tune-samples", type=int, default=10, help="posterior samples per tuning trial")
+    p.add_argument("--objective", default="nll", choices=["nll", "crps", "calibration"], help="tuning objective")
 
 
 def add_pipeline_commands(sub) -> None:
-    return None
+    p = sub.add_parser("generate", help="write the synthetic KITTI-format world")
+    _common(p, data=False)
+    p.set_defaults(out="vio_data/synthetic")
+    p.add_argument("--quick", action="store_true", help="short sequences (for tests)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), help="default: the preset's")
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("train", help="train the networks (checkpoints <out>/<model>.pt, resumable)")
+    _common(p)
+    p.set_defaults(out="vio_out/checkpoints")
+    p.add_argument("--models", type=_models, default=MODEL_NAMES, help="comma-separated: deepvo,vinet,soft,mha")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--time-budget", type=float, help="seconds per model")
+    p.add_argument("--no-resume", action="store_true", help="start afresh even if a checkpoint exists")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="t_rel / r_rel table under the degradation presets, trajectory figures")
+    _common(p)
+    p.add_argument("--checkpoints", default="vio_out/checkpoints")
+    p.add_argument("--models", type=_models, default=MODEL_NAMES)
+    p.add_argument("--degradations", nargs="+", default=list(DEGRADATIONS), choices=list(DEGRADATIONS))
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("uncertainty", help="Laplace posterior of a trained model: fit, tune, sample, figures")
+    _common(p)
+    p.set_defaults(out="vio_out/uncertainty")
+    p.add_argument("--checkpoint", default="vio_out/checkpoints/mha.pt")
+    _uncertainty_args(p)
+    p.set_defaults(func=cmd_uncertainty)
+
+    p = sub.add_parser("demo", help="everything on the synthetic world with the tiny preset; writes report.md")
+    _common(p)
+    p.set_defaults(data_root=None)
+    p.add_argument("--quick", action="store_true", help="a small world and 2 epochs (about a minute)")
+    p.add_argument("--models", type=_models, default=MODEL_NAMES)
+    p.add_argument("--epochs", type=int, help="default: the preset's")
+    p.add_argument("--seed", type=int, default=0)
+    _uncertainty_args(p)
+    p.set_defaults(func=cmd_demo)

@@ -44,11 +44,12 @@ class TrainConfig:
     seed: int = 0
     time_budget: float | None = None  # seconds; stop after the epoch that passes it
     grad_clip: float = 10.0
+    cosine: bool = False  # anneal the learning rate to 5 % of lr over the epochs
 
 
 TRAIN_PRESETS = {
     "paper": TrainConfig(),
-    "tiny": TrainConfig(epochs=12, batch_size=8, lr=2e-3, window_lengths=(5, 7)),
+    "tiny": TrainConfig(epochs=15, batch_size=8, lr=1e-3, window_lengths=(5, 7), cosine=True),
 }
 
 
@@ -112,7 +113,7 @@ def _init_head(model: OdometryNet, data: dict[str, SequenceTensors]) -> None:
     """Start the pose head at the mean training motion (the network then learns deviations from it)."""
     mean = torch.cat([d.targets for d in data.values()]).mean(0)
     with torch.no_grad():
-        model.head.bias.copy_(mean.to(model.head.bias))
+        model.head.bias.copy_((mean / model.output_scale.cpu()).to(model.head.bias))
 
 
 def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, SequenceTensors], preset: str = "tiny",
@@ -140,6 +141,9 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
     val_data = eval_loader(val, config.val_window, config.batch_size)
     t0 = time.perf_counter() - history["seconds"]
     for epoch in range(start, config.epochs):
+        if config.cosine:
+            for group in optimiser.param_groups:
+                group["lr"] = config.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * epoch / config.epochs)))
         model.train()
         loader = train_loader(train, config, epoch)
         running = []

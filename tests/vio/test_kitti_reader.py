@@ -83,8 +83,8 @@ def test_mat_form_and_tensors(tmp_path):
     np.testing.assert_allclose(seq.imu, expected_imu())
     st = sequence_tensors(seq, (8, 12))
     assert st.images.shape == (FRAMES, 3, 8, 12) and st.imu.shape == (FRAMES - 1, 10, 6)
-    # interval k holds rows 10k … 10k+9, accelerometer divided by g
-    np.testing.assert_allclose(st.imu[2, :, 3].numpy(), expected_imu()[20:30, 3], rtol=1e-6)
+    # interval k holds rows 10k … 10k+9, accelerometer in g, gyroscope in rad per 0.1 s
+    np.testing.assert_allclose(st.imu[2, :, 3].numpy(), 10 * expected_imu()[20:30, 3], rtol=1e-6)
     np.testing.assert_allclose(st.imu[0, 0, 2].item(), 1.0, rtol=1e-6)
     (images, imu), y = st.window(1, 3)
     assert images.shape == (4, 3, 8, 12) and imu.shape == (3, 10, 6) and y.shape == (3, 6)
@@ -115,7 +115,8 @@ def test_synchronise_linear_signal_directly():
     (lambda r, d: (r / "poses/07.txt").write_text("1 2 3\n"), "07.txt:1: .*12 numbers"),
     (lambda r, d: (r / "poses/07.txt").write_text((r / "poses/07.txt").read_text().split("\n", 1)[1]), "5 poses but 6"),
     (lambda r, d: (d / "oxts/data/0000000004.txt").write_text("1 2 3\n"), "0000000004.txt:1: .*30 fields, found 3"),
-    (lambda r, d: (r / "sequences/07/times.txt").write_text("0\n0.1\n0.05\n0.3\n0.4\n0.5\n"), "times.txt:3: times must"),
+    (lambda r, d: (r / "sequences/07/times.txt").write_text("0\n0.1\n0.05\n0.3\n0.4\n0.5\n"),
+     "times.txt:3: times must"),
     (lambda r, d: (d / "oxts/timestamps.txt").write_text(
         "\n".join(reversed((d / "oxts/timestamps.txt").read_text().split("\n")[:-1])) + "\n"), "timestamps.txt:2:"),
 ])

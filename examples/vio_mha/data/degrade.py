@@ -1,8 +1,9 @@
 """Sensor degradations of the paper's supplementary, applied on the fly to batches of windows.
 
 Every function is pure (returns new tensors), seeded through a ``torch.Generator``, and works on the
-network's inputs: images (B, T+1, 3, H, W) in [−0.5, 0.5] and IMU (B, T, S, 6) (accelerometer / g,
-gyroscope rad/s). Each corruption hits a frame (image) or a frame interval (IMU) with probability ``prob``.
+network's inputs: images (B, T+1, 3, H, W) in [−0.5, 0.5] and IMU (B, T, S, 6) in the units of
+``windows.py`` (intensities are given in m/s² and rad/s and converted). Each corruption hits a frame
+(image) or a frame interval (IMU) with probability ``prob``.
 
 - ``occlude``: a black patch of 200×200 pixels at KITTI's 376×1241 resolution, scaled to the image size.
 - ``salt_pepper_blur``: Gaussian blur, then a fraction ``amount`` of pixels set to black or white.
@@ -19,9 +20,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .windows import ACCEL_SCALE, GYRO_SCALE
+
 KITTI_SIZE = (376, 1241)
 OCCLUSION_SIDE = 200
-GRAVITY = 9.81
 
 
 def _hit(shape: tuple[int, ...], prob: float, gen: torch.Generator) -> Tensor:
@@ -88,8 +90,8 @@ def imu_noise_bias(imu: Tensor, prob: float, gen: torch.Generator, accel_noise: 
     drawn as ±``gyro_bias`` rad/s per axis."""
     b, t, s, _ = imu.shape
     hits = _hit((b, t), prob, gen)[:, :, None, None].to(imu)
-    noise = torch.randn(b, t, s, 3, generator=gen).to(imu) * (accel_noise / GRAVITY)
-    bias = (torch.randint(0, 2, (b, 1, 1, 3), generator=gen).to(imu) * 2 - 1) * gyro_bias
+    noise = torch.randn(b, t, s, 3, generator=gen).to(imu) * (accel_noise * ACCEL_SCALE)
+    bias = (torch.randint(0, 2, (b, 1, 1, 3), generator=gen).to(imu) * 2 - 1) * (gyro_bias * GYRO_SCALE)
     return imu + hits * torch.cat([noise, bias.expand(b, t, s, 3)], dim=-1)
 
 

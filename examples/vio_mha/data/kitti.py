@@ -144,7 +144,8 @@ def read_imu_mat(path: str | Path, frames: int, samples: int = SAMPLES_PER_FRAME
 
     data = loadmat(str(path))
     if "imu_data_interp" not in data:
-        raise ValueError(f"{path}: no key 'imu_data_interp' (found {sorted(k for k in data if not k.startswith('__'))})")
+        keys = sorted(k for k in data if not k.startswith("__"))
+        raise ValueError(f"{path}: no key 'imu_data_interp' (found {keys})")
     imu = np.asarray(data["imu_data_interp"], dtype=np.float64)
     want = ((frames - 1) * samples + 1, 6)
     if imu.shape != want:

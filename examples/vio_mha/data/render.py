@@ -117,8 +117,13 @@ def render(world: World, world_from_camera: np.ndarray, size: tuple[int, int]) -
     if world._tree is not None:
         near = world._tree.query_ball_point(origin[:2], VIEW_DISTANCE)
         cyl = world.cylinders[near]
-        forward = rot[:2, 2]
-        cyl = cyl[((cyl[:, :2] - origin[:2]) @ forward) > -cyl[:, 2]]
+        # keep the cylinders inside the horizontal field of view (plus their angular radius and a margin)
+        forward = rot[:2, 2] / (np.linalg.norm(rot[:2, 2]) + 1e-12)
+        rel = cyl[:, :2] - origin[:2]
+        dist = np.linalg.norm(rel, axis=1) + 1e-9
+        cos_off = (rel @ forward) / dist
+        half_fov = np.arctan(0.5 * w / k[0, 0]) + 0.1
+        cyl = cyl[np.arccos(np.clip(cos_off, -1, 1)) < half_fov + np.arcsin(np.clip(cyl[:, 2] / dist, 0, 1))]
         if len(cyl):
             oc = origin[None, :2] - cyl[:, :2]                     # (M, 2)
             a = (d[:, :2] ** 2).sum(1)[:, None]                     # (n, 1)

@@ -83,11 +83,13 @@ def random_trajectory(duration: float, rng: np.random.Generator) -> Trajectory:
     kappa = _smooth(rng, duration, 4.0, curvature, fine)
     kappa = np.clip(kappa, -1 / 12.0, 1 / 12.0)
     dt = 1.0 / FINE_RATE
-    yaw = rng.uniform(-np.pi, np.pi) + np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] * kappa[1:] + speed[:-1] * kappa[:-1]) * dt)])
+    yaw_rate = speed * kappa
+    yaw = rng.uniform(-np.pi, np.pi) + np.concatenate([[0.0], np.cumsum(0.5 * (yaw_rate[1:] + yaw_rate[:-1]) * dt)])
     pitch = _smooth(rng, duration, 10.0, lambda k: rng.normal(0.0, 0.006, k), fine)
     pitch -= pitch.mean()
     # banking into turns plus a little noise
-    roll = 0.02 * np.tanh(speed * speed * kappa / 9.81 * 3) + _smooth(rng, duration, 5.0, lambda k: rng.normal(0, 0.003, k), fine)
+    wobble = _smooth(rng, duration, 5.0, lambda k: rng.normal(0, 0.003, k), fine)
+    roll = 0.02 * np.tanh(speed * speed * kappa / 9.81 * 3) + wobble
     angles = np.stack([roll, pitch, yaw], axis=1)
     forward = euler_zyx(angles)[:, :, 0]  # body x axis in the world
     vel = speed[:, None] * forward

@@ -5,7 +5,8 @@ A window ``(sequence, start, length)`` covers frames ``start … start + length`
 and cuts windows out of them:
 
 - images (T+1, 3, H, W) float in [−0.5, 0.5]
-- imu (T, S, 6): accelerometer / g and gyroscope rad/s
+- imu (T, S, 6): accelerometer in g (``ACCEL_SCALE``) and gyroscope in rad per 0.1 s (``GYRO_SCALE``), so both
+  channels are of order one
 - targets (T, 6): relative poses ``inv(P_{i−1})·P_i`` as ``[tx, ty, tz, rx, ry, rz]``
 """
 
@@ -21,6 +22,8 @@ from ..geometry import relative_poses
 from .kitti import Sequence, load_image
 
 GRAVITY = 9.81
+ACCEL_SCALE = 1.0 / GRAVITY  # network units per m/s²
+GYRO_SCALE = 10.0            # network units per rad/s
 
 
 @dataclass
@@ -50,7 +53,8 @@ def sequence_tensors(seq: Sequence, image_size: tuple[int, int], samples: int = 
     """Load the images of ``seq`` at ``image_size`` (progress-free; a few ms per frame) and cut its IMU."""
     images = torch.from_numpy(np.stack([load_image(p, image_size) for p in seq.image_paths]))
     imu = np.asarray(seq.imu, dtype=np.float32)[:-1].reshape(seq.frames - 1, samples, 6).copy()
-    imu[..., :3] /= GRAVITY
+    imu[..., :3] *= ACCEL_SCALE
+    imu[..., 3:] *= GYRO_SCALE
     targets = relative_poses(torch.from_numpy(seq.poses)).float()
     return SequenceTensors(seq.name, images, torch.from_numpy(imu), targets, seq.poses, seq.imu_gaps)
 
@@ -102,7 +106,8 @@ class WindowLoader:
         by_len: dict[int, list] = {}
         for w in self.windows:
             by_len.setdefault(w[2], []).append(w)
-        out = [ws[i:i + self.batch_size] for _, ws in sorted(by_len.items()) for i in range(0, len(ws), self.batch_size)]
+        bs = self.batch_size
+        out = [ws[i:i + bs] for _, ws in sorted(by_len.items()) for i in range(0, len(ws), bs)]
         if self.shuffle:
             rng = np.random.default_rng([self.seed, self.epoch])
             out = [out[i] for i in rng.permutation(len(out))]

@@ -89,6 +89,8 @@ class OdometryNet(nn.Module):
                             bidirectional=bidirectional)
         self.dropout = nn.Dropout(preset.core_dropout)
         self.head = nn.Linear(preset.core_hidden * (2 if bidirectional else 1), 6)
+        scale = torch.tensor([1.0, 1.0, 1.0] + [preset.rotation_scale] * 3)
+        self.register_buffer("output_scale", scale, persistent=False)
 
     def fused_features(self, images: Tensor, imu: Tensor) -> Tensor:
         """The core LSTM's input (B, T, D) for images (B, T+1, 3, H, W) and IMU (B, T, S, 6)."""
@@ -111,7 +113,7 @@ class OdometryNet(nn.Module):
             raise ValueError(f"imu must be (B, T, S, 6) with B, T = {images.shape[0]}, {images.shape[1] - 1}; "
                              f"got {tuple(imu.shape)}")
         out, _ = self.core(self.fused_features(images, imu))
-        return self.head(self.dropout(out))
+        return self.head(self.dropout(out)) * self.output_scale
 
     def fusion_parameters(self) -> int:
         """Parameters of the fusion block (VINet's concatenation has none; its width is reported instead)."""

@@ -24,6 +24,9 @@ class Preset:
         core_hidden, core_layers: the core LSTM (bidirectional except DeepVO's).
         heads: attention heads of the MHA fusion.
         core_dropout: dropout before the pose head.
+        rotation_scale: fixed factor on the head's three rotation outputs (no parameters); below 1 it lets
+            a small network emit the small per-frame rotations (~0.01 rad) at the same weight scale as the
+            translations (~1 m).
     """
 
     name: str
@@ -40,6 +43,7 @@ class Preset:
     core_layers: int = 2
     heads: int = 8
     core_dropout: float = 0.2
+    rotation_scale: float = 1.0
 
     def feature_size(self) -> tuple[int, int, int]:
         """(channels, height, width) of the visual encoder's output for ``image_size`` inputs."""
@@ -80,6 +84,7 @@ TINY = Preset(
     core_layers=2,
     heads=4,
     core_dropout=0.0,
+    rotation_scale=0.1,
 )
 
 PRESETS = {p.name: p for p in (PAPER, TINY)}

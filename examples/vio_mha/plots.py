@@ -1,0 +1,140 @@
+"""Figures of the VIO showcase (PNG, Agg): the paper's Fig. 2 (trajectories), Fig. 4 (±2σ region), Fig. 5
+(uncertainty against error), a calibration curve and the training curves.
+
+Trajectories are drawn top-down in KITTI's camera frame (x right, z forward), ground truth in green as in
+the paper.
+"""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.patches import Patch, Polygon  # noqa: E402
+
+from laplace_toolkit.plots import plot_calibration  # noqa: E402
+
+from .models import DISPLAY_NAMES  # noqa: E402
+
+GT_COLOUR = "tab:green"
+MODEL_COLOURS = {"mha": "tab:red", "soft": "tab:blue", "vinet": "tab:orange", "deepvo": "tab:purple",
+                 "constant velocity": "0.55"}
+NOMINAL_COLOUR, DEGRADED_COLOUR = "tab:green", "tab:blue"
+
+
+def _xz(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return poses[:, 0, 3], poses[:, 2, 3]
+
+
+def plot_trajectories(trajectories: dict[str, dict[str, dict[str, np.ndarray]]], ground_truth: dict[str, np.ndarray],
+                      sequence: str, degradations=("nominal", "vision")) -> Figure:
+    """Top-down trajectories of every model against ground truth, one panel per degradation (Fig. 2)."""
+    fig, axes = plt.subplots(1, len(degradations), figsize=(5.2 * len(degradations), 5.0), squeeze=False)
+    for ax, deg in zip(axes[0], degradations):
+        ax.plot(*_xz(ground_truth[sequence]), color=GT_COLOUR, lw=2.5, label="ground truth")
+        for kind, by_deg in trajectories.items():
+            if deg in by_deg and sequence in by_deg[deg]:
+                ax.plot(*_xz(by_deg[deg][sequence]), color=MODEL_COLOURS.get(kind), lw=1.3,
+                        ls="--" if kind == "constant velocity" else "-", label=DISPLAY_NAMES.get(kind, kind))
+        ax.plot(0, 0, "ko", ms=4)
+        ax.set_title(f"sequence {sequence}, {deg}")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("z (m)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _band(x: np.ndarray, z: np.ndarray, cov_xz: np.ndarray, k: float = 2.0) -> np.ndarray:
+    """Polygon (2n, 2) around the path offset by ±k σ along the local normal (σ² = nᵀ Σ n)."""
+    d = np.gradient(np.stack([x, z], 1), axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
+    normal = np.stack([-d[:, 1], d[:, 0]], 1)
+    sigma = np.sqrt(np.einsum("ni,nij,nj->n", normal, cov_xz, normal))
+    left = np.stack([x, z], 1) + k * sigma[:, None] * normal
+    right = np.stack([x, z], 1) - k * sigma[:, None] * normal
+    return np.concatenate([left, right[::-1]])
+
+
+def plot_uncertain_trajectory(samples: np.ndarray, ground_truth: np.ndarray, title: str, k: float = 2.0,
+                              ax=None) -> Figure:
+    """Mean of sampled trajectories (S, F, 4, 4) with a shaded ±kσ region, against ground truth (Fig. 4)."""
+    fig = None
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(5.5, 5.0))
+    p = samples[:, :, [0, 2], 3]  # (S, F, 2)
+    mean = p.mean(0)
+    centred = p - mean
+    cov = np.einsum("sni,snj->nij", centred, centred) / max(len(p) - 1, 1)
+    ax.add_patch(Polygon(_band(mean[:, 0], mean[:, 1], cov, k), closed=True, facecolor="0.6", alpha=0.45,
+                         edgecolor="none", label=f"±{k:g}σ"))
+    ax.plot(*_xz(ground_truth), color=GT_COLOUR, lw=2.2, label="ground truth")
+    ax.plot(mean[:, 0], mean[:, 1], color=MODEL_COLOURS["mha"], lw=1.4, label="MHA (posterior mean)")
+    ax.set_title(title)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    if fig is not None:
+        fig.tight_layout()
+    return fig if fig is not None else ax.figure
+
+
+def plot_error_boxes(nominal: tuple[np.ndarray, np.ndarray], degraded: tuple[np.ndarray, np.ndarray],
+                     dims: dict[str, int], bins: int = 5) -> Figure:
+    """Box plots of predicted std per error bin, nominal (green) vs degraded (blue) (Fig. 5).
+
+    ``nominal``, ``degraded``: (errors (n, 6), stds (n, 6)); ``dims``: {label: output index}. Bins are
+    quantiles of the pooled errors of each output.
+    """
+    fig, axes = plt.subplots(1, len(dims), figsize=(5.5 * len(dims), 4.2), squeeze=False)
+    for ax, (label, d) in zip(axes[0], dims.items()):
+        pooled = np.concatenate([nominal[0][:, d], degraded[0][:, d]])
+        edges = np.quantile(pooled, np.linspace(0, 1, bins + 1))
+        edges[-1] += 1e-12
+        positions, data, colours = [], [], []
+        for b in range(bins):
+            for j, (err, std) in enumerate((nominal, degraded)):
+                m = (err[:, d] >= edges[b]) & (err[:, d] < edges[b + 1])
+                data.append(std[m, d] if m.any() else np.array([np.nan]))
+                positions.append(b * 3 + j)
+                colours.append(NOMINAL_COLOUR if j == 0 else DEGRADED_COLOUR)
+        box = ax.boxplot(data, positions=positions, widths=0.8, patch_artist=True, showfliers=False)
+        for patch, c in zip(box["boxes"], colours):
+            patch.set_facecolor(c)
+            patch.set_alpha(0.6)
+        ax.set_xticks([b * 3 + 0.5 for b in range(bins)])
+        ax.set_xticklabels([f"{edges[b]:.2g}–{edges[b + 1]:.2g}" for b in range(bins)], rotation=20, fontsize=8)
+        ax.set_xlabel(f"absolute error of {label}")
+        ax.set_ylabel(f"predicted std of {label}")
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(handles=[Patch(color=NOMINAL_COLOUR, alpha=0.6, label="nominal"),
+                           Patch(color=DEGRADED_COLOUR, alpha=0.6, label="degraded")], fontsize=8, loc="upper left")
+    fig.tight_layout()
+    return fig
+
+
+def plot_training(histories: dict[str, dict]) -> Figure:
+    """Training and validation loss per epoch of every model."""
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for kind, h in histories.items():
+        c = MODEL_COLOURS.get(kind)
+        ax.plot(range(1, len(h["train"]) + 1), h["train"], color=c, lw=1.2, label=f"{DISPLAY_NAMES[kind]} train")
+        ax.plot(range(1, len(h["val"]) + 1), h["val"], color=c, lw=1.2, ls="--", label=f"{DISPLAY_NAMES[kind]} val")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("loss per window (paper's eq. 7)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return fig
+
+
+__all__ = ["plot_calibration", "plot_error_boxes", "plot_training", "plot_trajectories", "plot_uncertain_trajectory"]
