@@ -137,7 +137,8 @@ def run_uncertainty(data: Data, model, out: Path, config: UncertaintyConfig | No
     # figures: ±2σ trajectories, uncertainty vs error boxes, calibration
     for deg, items in per_deg.items():
         for u in items:
-            fig = plot_uncertain_trajectory(u.trajectories, data.test[u.name].poses, f"MHA ±2σ, sequence {u.name}, {deg}")
+            title = f"MHA ±2σ, sequence {u.name}, {deg}"
+            fig = plot_uncertain_trajectory(u.trajectories, data.test[u.name].poses, title)
             save_figure(fig, out / f"uncertainty_{u.name}_{deg}.png")
     pooled = {deg: (torch.cat([u.error for u in items]).numpy(), torch.cat([u.std for u in items]).numpy())
               for deg, items in per_deg.items()}
@@ -187,7 +188,7 @@ def write_report(out: Path, ev: Evaluation, unc: dict, timings: dict, histories:
              table_markdown(ev), "",
              "Training: " + ", ".join(f"{k} {len(h['train'])} epochs (best val {h['best_val']:.3f})"
                                       for k, h in histories.items()) + ".", "",
-             "![training](training.png)", "", "## Trajectories (Fig. 2)", ""]
+             "![training](checkpoints/training.png)", "", "## Trajectories (Fig. 2)", ""]
     lines += [f"![trajectories {n}](trajectories_{n}.png)" for n in ev.ground_truth]
     lines += ["", "## Laplace uncertainty (Fig. 4, Fig. 5)", "", uncertainty_markdown(unc), ""]
     degraded = unc["config"]["degraded"]

@@ -1,0 +1,46 @@
+"""End to end: ``demo --quick`` writes the table, every figure and the report; a trained tiny MHA model
+beats the constant-velocity reference on the synthetic test sequences."""
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    subprocess.run([sys.executable, "-m", "examples.vio_mha", "demo", "--quick", "--quiet", "--out", str(out)],
+                   cwd=ROOT, check=True, timeout=600)
+    return out
+
+
+@pytest.mark.slow
+def test_quick_demo_writes_table_figures_and_report(demo):
+    for name in ("table.md", "table.csv", "results.json", "report.md", "checkpoints/training.png", "timings.json",
+                 "uncertainty/uncertainty.json", "uncertainty/calibration.png", "uncertainty/uncertainty_vs_error.png",
+                 "uncertainty/posterior.pt", "checkpoints/mha.pt"):
+        assert (demo / name).is_file(), name
+    report = (demo / "report.md").read_text()
+    for image in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report):
+        assert (demo / image).is_file(), image
+    assert len(re.findall(r"trajectories_\d\d\.png", report)) == 4
+    table = (demo / "table.md").read_text()
+    for model in ("DeepVO", "VINet", "VIO Soft", "MHA", "constant velocity"):
+        assert model in table
+    deepvo = next(line for line in table.splitlines() if line.startswith("| DeepVO"))
+    assert deepvo.split("|")[6].strip() == "N/A"  # inertial t_rel: DeepVO sees no IMU
+
+
+@pytest.mark.slow
+def test_trained_mha_beats_constant_velocity(demo):
+    results = json.loads((demo / "results.json").read_text())
+    mha = results["mha"]["nominal"]["pooled"]
+    cv = results["constant velocity"]["nominal"]["pooled"]
+    assert mha["segments"] > 0
+    assert mha["t_rel"] < cv["t_rel"] and mha["r_rel"] < cv["r_rel"]
