@@ -102,7 +102,7 @@ def cmd_demo(args) -> int:
     timings["generate + load"] = time.perf_counter() - t
     t = time.perf_counter()
     print(f"[2/4] training {', '.join(args.models)}")
-    epochs = args.epochs or (2 if args.quick else None)
+    epochs = args.epochs or (4 if args.quick else None)
     histories = run_train(data, out / "checkpoints", args.preset, args.models, args.device, True, not args.quiet,
                           epochs=epochs)
     timings["train"] = time.perf_counter() - t
@@ -172,7 +172,7 @@ def add_pipeline_commands(sub) -> None:
     p = sub.add_parser("demo", help="everything on the synthetic world with the tiny preset; writes report.md")
     _common(p)
     p.set_defaults(data_root=None)
-    p.add_argument("--quick", action="store_true", help="a small world and 2 epochs (about a minute)")
+    p.add_argument("--quick", action="store_true", help="a small world and 4 epochs (about a minute)")
     p.add_argument("--models", type=_models, default=MODEL_NAMES)
     p.add_argument("--epochs", type=int, help="default: the preset's")
     p.add_argument("--seed", type=int, default=0)

@@ -162,7 +162,8 @@ def uncertainty_markdown(report: dict) -> str:
     """The uncertainty section of the report: tuned N, τ, Spearman and mean std nominal vs degraded."""
     s = report["summary"]
     degs = list(s)
-    lines = [f"Diagonal Laplace ({report['config']['fisher']} Fisher) over {report['num_params']:,} parameters; "
+    structure = {"diag": "Diagonal", "kfac": "KFAC"}[report["config"]["structure"]]
+    lines = [f"{structure} Laplace ({report['config']['fisher']} Fisher) over {report['num_params']:,} parameters; "
              f"N = {report['tuned'][0]:.3g}, τ = {report['tuned'][1]:.3g} tuned by validation "
              f"{report['config']['objective']} in {report['config']['trials']} trials "
              f"(fit {report['fit_seconds']:.1f} s, tuning {report['tune_seconds']:.1f} s).", "",
