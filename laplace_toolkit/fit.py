@@ -48,4 +48,4 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         est = estimate(model, train_loader, likelihood, names, structure, fisher, mc_samples, seed,
                        progress)
     return Posterior(model, est.blocks, likelihood, est.num_samples, est.noise_variance, structure,
-                     fisher, scale=scale, prior_precision=prior_precision)
+                     fisher, scale=scale, prior_precision=prior_precision, num_rows=est.num_rows)

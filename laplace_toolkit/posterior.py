@@ -42,11 +42,12 @@ class Posterior:
     def __init__(self, model: nn.Module, blocks: list[Block], likelihood: GaussianLikelihood,
                  num_train: int, noise_variance: Tensor, structure: str, fisher: str,
                  scale: float | None = None, prior_precision: float = 1.0,
-                 map_params: dict[str, Tensor] | None = None):
+                 map_params: dict[str, Tensor] | None = None, num_rows: int | None = None):
         self.model = model
         self.blocks = blocks
         self.likelihood = likelihood
         self.num_train = int(num_train)
+        self.num_rows = self.num_train if num_rows is None else int(num_rows)  # residual rows (samples × steps)
         self.noise_variance = noise_variance
         self.structure, self.fisher = structure, fisher
         order = [n for n, _ in model.named_parameters()]
@@ -96,9 +97,36 @@ class Posterior:
         """{name: marginal variance}, the exact diagonal of ``(N·F + τI)⁻¹``."""
         return self._merge(b.variance(self.scale, self.prior_precision) for b in self.blocks)
 
-    def log_det_precision(self) -> Tensor:
-        """``log det(N·F + τI)``."""
-        return sum(b.log_det_precision(self.scale, self.prior_precision) for b in self.blocks)
+    def log_det_precision(self, scale: float | None = None, prior_precision: float | None = None) -> Tensor:
+        """``log det(N·F + τI)`` (for the posterior's N and τ unless given)."""
+        N = self.scale if scale is None else scale
+        tau = self.prior_precision if prior_precision is None else prior_precision
+        return sum(b.log_det_precision(N, tau) for b in self.blocks)
+
+    def log_likelihood(self) -> float:
+        """``log p(D | θ*)`` of the training data at θ_MAP, from the residuals of the fitting pass:
+        ``R · Σ_d [½ log(λ_d / 2π) − ½ λ_d σ̂²_d]`` (R residual rows, λ the likelihood precision,
+        σ̂² the per-output residual variance)."""
+        lam = self.likelihood.precision_like(self.noise_variance.double()).expand_as(self.noise_variance)
+        nv = self.noise_variance.double()
+        return float(self.num_rows * (0.5 * torch.log(lam / (2 * math.pi)) - 0.5 * lam * nv).sum())
+
+    def log_evidence(self, scale: float | None = None, prior_precision: float | None = None) -> float:
+        """Laplace log marginal likelihood for (N, τ) (default: the posterior's), in O(P):
+
+        ``(N/n)·log p(D|θ*) + (P/2)·log τ − (τ/2)·‖θ*‖² − ½·log det(N·F + τI)``,
+
+        the prior ``N(0, τ⁻¹I)`` over the Bayesian parameters and the likelihood tempered by ``N/n`` (n the
+        training samples; with N = n it is the standard evidence). Only the last three terms depend on τ.
+        """
+        N = float(self.scale if scale is None else scale)
+        tau = float(self.prior_precision if prior_precision is None else prior_precision)
+        _positive("scale", N)
+        _positive("prior_precision", tau)
+        sq = sum(float((self.map_params[n].double() ** 2).sum()) for n in self.names)
+        logdet = float(self.log_det_precision(N, tau))
+        return (N / self.num_train) * self.log_likelihood() + 0.5 * self.num_params * math.log(tau) \
+            - 0.5 * tau * sq - 0.5 * logdet
 
     # -- sampling --------------------------------------------------------------------------------
     def noise(self, n: int, seed: int | torch.Generator = 0) -> list[dict[str, Tensor]]:
@@ -128,12 +156,22 @@ class Posterior:
 
     # -- prediction ------------------------------------------------------------------------------
     def predict(self, inputs: Inputs, n_samples: int = 30, seed: int | torch.Generator = 0,
-                chunk_size: int | None = None) -> Prediction:
-        """Monte-Carlo Bayesian model average over ``n_samples`` parameter sets (the paper's T = 30).
+                chunk_size: int | None = None, method: str = "mc") -> Prediction:
+        """Predictive mean and variance at ``inputs`` (as in a loader's item), shaped like the output.
 
-        ``inputs`` as in a loader's item; returns a :class:`Prediction` shaped like the model output.
-        ``chunk_size`` bounds how many parameter sets run at once. Same seed, same result.
+        ``method="mc"``: Monte-Carlo Bayesian model average over ``n_samples`` parameter sets (the paper's
+        T = 30); ``chunk_size`` bounds how many run at once; same seed, same result.
+        ``method="glm"``: the linearised predictive, mean ``f(x; θ*)`` and variance ``diag(J Σ Jᵀ)``
+        (no sampling; ``chunk_size`` bounds the samples whose Jacobians are held at once).
         """
+        if method == "glm":
+            from .linearized import predict_glm
+
+            device = self.map_params[self.names[0]].device
+            with eval_mode(self.model):
+                return predict_glm(self, to_device(inputs, device), chunk_size)
+        if method != "mc":
+            raise ValueError(f"method must be 'mc' or 'glm', got {method!r}")
         params = self.sample_stacked(n_samples, seed)
         return self.predict_with(inputs, params, chunk_size)
 
@@ -146,13 +184,13 @@ class Posterior:
         return moments(outputs, self.noise_variance)
 
     def predict_loader(self, loader: Iterable, n_samples: int = 30, seed: int = 0,
-                       progress: bool = False) -> tuple[Prediction, Tensor]:
-        """Predict over a whole loader with one set of parameter samples; returns (prediction, targets)."""
-        params = self.sample_stacked(n_samples, seed)
+                       progress: bool = False, method: str = "mc") -> tuple[Prediction, Tensor]:
+        """Predict over a whole loader (one set of parameter samples for ``"mc"``); returns (prediction, targets)."""
+        params = self.sample_stacked(n_samples, seed) if method == "mc" else None
         preds, targets = [], []
         for i, item in enumerate(tqdm(loader, desc="predict", disable=not progress, leave=False)):
             x, y = split_batch(item, i)
-            preds.append(self.predict_with(x, params))
+            preds.append(self.predict_with(x, params) if params is not None else self.predict(x, method=method))
             targets.append(y)
         if not preds:
             raise ValueError("the loader yielded no batch")
@@ -171,6 +209,7 @@ class Posterior:
             "blocks": [b.state_dict() for b in self.blocks],
             "likelihood": self.likelihood.state_dict(),
             "num_train": self.num_train,
+            "num_rows": self.num_rows,
             "noise_variance": self.noise_variance,
             "structure": self.structure,
             "fisher": self.fisher,
@@ -219,5 +258,5 @@ def load_posterior(path: str | Path, model: nn.Module) -> Posterior:
         model, blocks, GaussianLikelihood(state["likelihood"]["precision"]), state["num_train"],
         mv(state["noise_variance"]), state["structure"], state["fisher"], scale=state["scale"],
         prior_precision=state["prior_precision"],
-        map_params={n: mv(t) for n, t in state["map_params"].items()},
+        map_params={n: mv(t) for n, t in state["map_params"].items()}, num_rows=state.get("num_rows"),
     )

@@ -19,8 +19,10 @@ from torch import Tensor
 
 from . import metrics
 from .batches import concat_outputs, split_batch, to_device
+from .evidence import maximise_evidence
+from .linearized import jacobian_variance, jacobians
 from .posterior import Posterior
-from .predictive import Prediction
+from .predictive import Prediction, eval_mode
 
 Objective = Callable[[Prediction, Tensor], float]
 
@@ -52,7 +54,7 @@ class TuneResult:
     prior_precision: float
     value: float
     initial_value: float
-    study: optuna.Study
+    study: optuna.Study | None  # None for objective="evidence" (no trials)
 
 
 def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
@@ -78,7 +80,8 @@ def _objective_fn(objective: str | Objective) -> Objective:
 class ValidationEvaluator:
     """Evaluates (N, τ) on fixed validation batches with fixed noise draws (common random numbers)."""
 
-    def __init__(self, posterior: Posterior, val_loader: Iterable, n_samples: int = 30, seed: int = 0):
+    def __init__(self, posterior: Posterior, val_loader: Iterable, n_samples: int = 30, seed: int = 0,
+                 method: str = "mc"):
         device = posterior.map_params[posterior.names[0]].device
         self.posterior = posterior
         self.batches = []
@@ -88,10 +91,23 @@ class ValidationEvaluator:
         if not self.batches:
             raise ValueError("the validation loader yielded no batch")
         self.targets = concat_outputs([y for _, y in self.batches])
-        self.noise = posterior.noise(n_samples, seed)
+        if method not in ("mc", "glm"):
+            raise ValueError(f"method must be 'mc' or 'glm', got {method!r}")
+        self.method = method
+        if method == "glm":  # Jacobians do not depend on (N, τ): computed once, re-contracted per trial
+            with eval_mode(posterior.model):
+                self.jacobians = [jacobians(posterior, x) for x, _ in self.batches]
+        else:
+            self.noise = posterior.noise(n_samples, seed)
 
     def predictions(self, scale: float, prior_precision: float) -> Iterable[Prediction]:
         """One :class:`Prediction` per validation batch, for the given (N, τ)."""
+        if self.method == "glm":
+            noise = self.posterior.noise_variance
+            for mean, chunks in self.jacobians:
+                var = jacobian_variance(self.posterior, chunks, mean.shape[1:], scale, prior_precision)
+                yield Prediction(mean, var, var + noise.to(mean))
+            return
         dev = self.posterior.deviations(self.noise, scale, prior_precision)
         mp = self.posterior.map_params
         params = {k: mp[k] + d.to(mp[k]) for k, d in dev.items()}
@@ -132,17 +148,22 @@ def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int 
     raise AssertionError("unreachable")
 
 
-def tune(posterior: Posterior, val_loader: Iterable, n_trials: int = 50, objective: str | Objective = "nll",
+def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int = 50,
+         objective: str | Objective = "nll",
          n_samples: int = 30, seed: int = 0, storage: str | optuna.storages.BaseStorage | None = None,
          study_name: str | None = None, scale_range: tuple[float, float] = DEFAULT_SCALE_RANGE,
          prior_range: tuple[float, float] = DEFAULT_PRIOR_RANGE, sampler: optuna.samplers.BaseSampler | None = None,
          pruner: optuna.pruners.BasePruner | None = None, timeout: float | None = None,
-         progress: bool = True) -> TuneResult:
+         progress: bool = True, method: str = "mc") -> TuneResult:
     """Tune N and τ by minimising ``objective`` on ``val_loader``; sets them on ``posterior``.
 
     Args:
         objective: ``"nll"`` (Gaussian NLL of ``total_variance``), ``"crps"``, ``"calibration"``
             (miscalibration area), or a callable ``(Prediction, targets) -> float``; always minimised.
+            ``"evidence"``: τ maximising ``posterior.log_evidence()`` at the current N (no validation data,
+            no trials; ``value`` is −log evidence). ``"evidence+nll"``: τ by the evidence, then N alone by
+            validation NLL (see docs/tuning.md for when to prefer which).
+        method: the predictive the validation objective is computed with, ``"mc"`` or ``"glm"``.
         n_trials: trials run by this call (a resumed or shared study keeps its earlier trials).
         n_samples, seed: posterior samples per prediction (the paper's T = 30) and their seed.
         storage: None (in memory) or an Optuna storage URL, e.g. ``"sqlite:///tune.db"``: resumable,
@@ -161,20 +182,38 @@ def tune(posterior: Posterior, val_loader: Iterable, n_trials: int = 50, objecti
     p_lo, p_hi = _check_range("prior_range", prior_range)
     if not isinstance(n_trials, int) or n_trials < 1:
         raise ValueError(f"n_trials must be a positive integer, got {n_trials!r}")
+    fixed_prior = None
+    if objective in ("evidence", "evidence+nll"):
+        initial_evidence = posterior.log_evidence()
+        fixed_prior, log_z = maximise_evidence(posterior, (p_lo, p_hi))
+        if objective == "evidence":
+            posterior.prior_precision = fixed_prior
+            return TuneResult(posterior.scale, fixed_prior, -log_z, -initial_evidence, None)
+        objective = "nll"
+    if val_loader is None:
+        raise ValueError(f"objective={objective!r} needs a val_loader")
     fn = _objective_fn(objective)
-    evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed)
+    evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed, method)
     start = (posterior.scale, posterior.prior_precision)
     initial = evaluator.evaluate(*start, fn)
+    if fixed_prior is not None:
+        posterior.prior_precision = fixed_prior
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = _open_study(storage, study_name, sampler or optuna.samplers.GPSampler(seed=seed),
                         pruner or optuna.pruners.NopPruner())
     if not study.trials and s_lo <= start[0] <= s_hi and p_lo <= start[1] <= p_hi:
-        study.enqueue_trial({"log10_scale": math.log10(start[0]), "log10_prior": math.log10(start[1])})
+        first = {"log10_scale": math.log10(start[0])}
+        if fixed_prior is None:
+            first["log10_prior"] = math.log10(start[1])
+        study.enqueue_trial(first)
 
     def run(trial: optuna.Trial) -> float:
         log_n = trial.suggest_float("log10_scale", math.log10(s_lo), math.log10(s_hi))
-        log_t = trial.suggest_float("log10_prior", math.log10(p_lo), math.log10(p_hi))
+        if fixed_prior is None:
+            log_t = trial.suggest_float("log10_prior", math.log10(p_lo), math.log10(p_hi))
+        else:
+            log_t = math.log10(fixed_prior)
 
         def report(value: float, step: int) -> None:
             if math.isfinite(value):
@@ -193,5 +232,5 @@ def tune(posterior: Posterior, val_loader: Iterable, n_trials: int = 50, objecti
         raise RuntimeError("no tuning trial completed; the posterior keeps its (N, tau)")
     best = study.best_trial
     posterior.scale = 10.0 ** best.params["log10_scale"]
-    posterior.prior_precision = 10.0 ** best.params["log10_prior"]
+    posterior.prior_precision = fixed_prior if fixed_prior is not None else 10.0 ** best.params["log10_prior"]
     return TuneResult(posterior.scale, posterior.prior_precision, float(best.value), initial, study)

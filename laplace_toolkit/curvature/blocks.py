@@ -39,6 +39,10 @@ class DiagonalBlock:
         """``Δθ = z / sqrt(N·f + τ)``: a draw from ``N(0, (N·F + τI)⁻¹)``."""
         return {k: z[k] * torch.rsqrt(scale * f + prior) for k, f in self.fisher.items()}
 
+    def jacobian_variance(self, jac: dict[str, Tensor], scale: float, prior: float) -> Tensor:
+        """``J Σ Jᵀ`` for rows ``jac`` ({name: [C, *shape]}) → [C]: ``Σ_p J_p² / (N·f_p + τ)``."""
+        return sum((jac[k] ** 2 / (scale * f + prior)).flatten(1).sum(1) for k, f in self.fisher.items())
+
     def log_det_precision(self, scale: float, prior: float) -> Tensor:
         """``log det(N·F + τI)`` over this block."""
         return sum(torch.log(scale * f + prior).sum() for f in self.fisher.values())
@@ -118,6 +122,15 @@ class KroneckerBlock:
         """``ΔW = Q_G (Z ⊘ sqrt(N·λ_G λ_Aᵀ + τ)) Q_Aᵀ``: a draw from ``N(0, (N·G⊗A + τI)⁻¹)``."""
         Z = z[self.weight] * torch.rsqrt(self._eig_precision(scale, prior))
         return self._split(self.Q_G @ Z @ self.Q_A.T)
+
+    def jacobian_variance(self, jac: dict[str, Tensor], scale: float, prior: float) -> Tensor:
+        """``J Σ Jᵀ`` for rows ``jac`` → [C]: ``Σ (Q_Gᵀ [J_W, J_b] Q_A)² ⊘ (N·λ_G λ_Aᵀ + τ)``."""
+        c = jac[self.weight].shape[0]
+        M = jac[self.weight].reshape(c, self.G.shape[0], -1)
+        if self.bias is not None:
+            M = torch.cat([M, jac[self.bias].unsqueeze(-1)], dim=-1)
+        R = self.Q_G.T @ M.to(self.Q_A) @ self.Q_A
+        return (R ** 2 / self._eig_precision(scale, prior)).flatten(1).sum(1).to(jac[self.weight])
 
     def log_det_precision(self, scale: float, prior: float) -> Tensor:
         return torch.log(self._eig_precision(scale, prior)).sum()

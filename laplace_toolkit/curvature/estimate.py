@@ -36,6 +36,7 @@ class Estimate:
     blocks: list[Block]
     num_samples: int
     noise_variance: Tensor  # [D]
+    num_rows: int = 0       # residual rows behind noise_variance (samples × positions)
 
 
 def backward_vectors(output: Tensor, target: Tensor, likelihood: GaussianLikelihood, fisher: str,
@@ -138,4 +139,4 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
             raise FloatingPointError(f"the Fisher of parameter '{n}' contains NaN or inf")
     if rest:
         blocks.insert(0, DiagonalBlock(rest))
-    return Estimate(blocks, count, sq_sum / n_elem)
+    return Estimate(blocks, count, sq_sum / n_elem, n_elem)
