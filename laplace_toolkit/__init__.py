@@ -5,6 +5,7 @@ from .fit import fit_laplace
 from .likelihood import GaussianLikelihood
 from .posterior import Posterior, load_posterior
 from .predictive import Prediction
+from .splits import region_split
 from .tuning import TuneResult, tune
 
 __version__ = "0.1.0"
@@ -17,5 +18,6 @@ __all__ = [
     "TuneResult",
     "fit_laplace",
     "load_posterior",
+    "region_split",
     "tune",
 ]

@@ -31,6 +31,12 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         seed: seeds the MC targets.
         progress: show a progress bar over batches.
         scale, prior_precision: N (default: number of training samples) and τ (default 1).
+
+    Under ``torch.distributed`` (a process group initialised, e.g. by ``torchrun``), each rank passes its
+    own shard of the data (a ``DistributedSampler`` or any sharding); the sufficient statistics are
+    all-reduced once at the end, so every rank holds the posterior of the whole data, and N counts all
+    ranks' samples. MC draws are seeded per rank. A ``DistributedDataParallel`` model is unwrapped (the
+    posterior's names are those of ``model.module``).
     """
     likelihood = GaussianLikelihood() if likelihood is None else likelihood
     if not isinstance(likelihood, GaussianLikelihood):
@@ -43,6 +49,8 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         raise ValueError(f"mc_samples must be a positive integer, got {mc_samples!r}")
     if not isinstance(model, nn.Module):
         raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+    if isinstance(model, nn.parallel.DistributedDataParallel):
+        model = model.module
     names = select_parameters(model, subset)
     with eval_mode(model):
         est = estimate(model, train_loader, likelihood, names, structure, fisher, mc_samples, seed,

@@ -39,6 +39,38 @@ class Estimate:
     num_rows: int = 0       # residual rows behind noise_variance (samples × positions)
 
 
+def _rank_world() -> tuple[int, int]:
+    """(rank, world size) of the default process group, (0, 1) when torch.distributed is not in use."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def _all_reduce_statistics(diag: dict[str, Tensor], factors: dict[int, list[Tensor]], kfac_taps: list,
+                           count: int, n_elem: int, sq_sum: Tensor | None) -> tuple[int, int, Tensor]:
+    """Sum the sufficient statistics of every rank's shard in place (one all-reduce per tensor):
+    diagonal sums, Kronecker factor sums, sample and residual-row counts and residual sums."""
+    import torch.distributed as dist
+
+    counts = torch.tensor([float(count), float(n_elem)], dtype=torch.float64)
+    dist.all_reduce(counts)
+    if int(counts[0]) == 0:
+        raise ValueError("the training loaders of all ranks yielded no batch")
+    if count == 0:
+        raise ValueError(f"rank {dist.get_rank()}'s shard of the training loader yielded no batch; "
+                         "every rank needs at least one")
+    for t in diag.values():
+        dist.all_reduce(t)
+    for tap in kfac_taps:
+        if id(tap) not in factors:
+            raise ValueError(f"layer '{tap.label}' was not used on rank {dist.get_rank()}; under torch.distributed "
+                             "every rank must run every Kronecker-factored layer")
+        for t in factors[id(tap)]:
+            dist.all_reduce(t)
+    dist.all_reduce(sq_sum)
+    return int(counts[0]), int(counts[1]), sq_sum
+
+
 def backward_vectors(output: Tensor, target: Tensor, likelihood: GaussianLikelihood, fisher: str,
                      mc_samples: int, generator: torch.Generator) -> tuple[Tensor, list[float]]:
     """The vectors ``[K, *output.shape]`` and weights of one batch (see the module docstring)."""
@@ -63,7 +95,9 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
     params = dict(model.named_parameters())
     device = params[names[0]].device
     shapes = {n: params[n].shape for n in names}
-    generator = torch.Generator().manual_seed(seed)
+    rank, world = _rank_world()
+    # MC draws seeded per rank (rank 0 keeps the single-process stream): shards see independent draws
+    generator = torch.Generator().manual_seed(seed + 1_000_003 * rank)
     diag = {n: torch.zeros_like(params[n], dtype=params[n].dtype).detach() for n in names}
     factors: dict[int, list[Tensor]] = {}
     count = 0
@@ -121,6 +155,8 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
                 for n, s in sq.items():
                     diag[n] += s
             count += B
+        if world > 1:
+            count, n_elem, sq_sum = _all_reduce_statistics(diag, factors, kfac_taps, count, n_elem, sq_sum)
         if count == 0:
             raise ValueError("the training loader yielded no batch")
         blocks: list[Block] = []

@@ -1,0 +1,142 @@
+"""Uncertainty in and out of the training range: our configurations beside laplace-torch's.
+
+laplace-torch's 1-D regression showcase: y = sin(x) + 0.3·ε on x ∈ [0, 8] (150 samples), an MLP 1-50-50-1
+(tanh) trained by MSE, test NLL on x ∈ [0, 8] ("in") and x ∈ [8, 10] ("out"), several seeds.
+
+Every method gets the same MAP network, trained on a random 80 % of the 150 samples (120); the other 30 are
+the validation split of our NLL tuning (laplace-torch's marginal likelihood needs none).
+
+Ours: exact (GGN) Fisher, diagonal or KFAC, MC or GLM predictive, and N, τ tuned by validation NLL, by the
+evidence (τ; N = n), or by both (τ by evidence, then N by NLL); the likelihood precision is the inverse
+residual variance of the MAP fit. laplace-torch: diag / kron / full Hessian, prior precision and noise
+jointly by marginal likelihood (its README recipe), GLM and MC predictives.
+
+    python benchmarks/bench_ood.py --seeds 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import warnings
+
+import torch
+from torch import nn
+
+import laplace_toolkit as lt
+
+TRAIN_RANGE, OUT_RANGE = (0.0, 8.0), (8.0, 10.0)
+
+
+def data(seed: int, n: int = 150, n_test: int = 500):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 1, generator=g) * 8
+    y = torch.sin(x) + 0.3 * torch.randn(n, 1, generator=g)
+    x_in = torch.linspace(*TRAIN_RANGE, n_test)[:, None]
+    x_out = torch.linspace(*OUT_RANGE, n_test)[:, None]
+    noisy = lambda t: torch.sin(t) + 0.3 * torch.randn(t.shape, generator=g)  # noqa: E731
+    return x, y, (x_in, noisy(x_in)), (x_out, noisy(x_out))
+
+
+def train(x, y, seed: int, epochs: int = 1000) -> nn.Module:
+    torch.manual_seed(seed)
+    model = nn.Sequential(nn.Linear(1, 50), nn.Tanh(), nn.Linear(50, 50), nn.Tanh(), nn.Linear(50, 1))
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    for _ in range(epochs):
+        opt.zero_grad()
+        nn.functional.mse_loss(model(x), y).backward()
+        opt.step()
+    return model
+
+
+def nll(mean, var, y) -> float:
+    return float(lt.metrics.gaussian_nll(mean, var, y))
+
+
+def ours(model, x, y, val, tests, seed: int) -> dict[str, tuple[float, float]]:
+    """Every configuration of ours → (NLL in, NLL out)."""
+    with torch.no_grad():
+        noise = float(((model(x) - y) ** 2).mean())
+    lik = lt.GaussianLikelihood(1.0 / noise)  # the noise precision of the MAP fit's residuals
+    loader = [(x, y)]
+    out = {}
+    for structure in ("diag", "kfac"):
+        base = lt.fit_laplace(model, loader, likelihood=lik, structure=structure, fisher="exact", progress=False)
+        configs = {"nll": ("nll", [val]), "evidence": ("evidence", None), "evidence+nll": ("evidence+nll", [val])}
+        for method in ("mc", "glm"):
+            for label, (objective, val_loader) in configs.items():
+                base.scale, base.prior_precision = base.num_train, 1.0
+                lt.tune(base, val_loader, n_trials=25, objective=objective, method=method, n_samples=100, seed=seed,
+                        progress=False)
+                res = []
+                for xt, yt in tests:
+                    p = base.predict(xt, n_samples=100, seed=seed, method=method)
+                    res.append(nll(p.mean, p.total_variance, yt))
+                out[f"ours {structure} {method} {label}"] = tuple(res)
+    return out
+
+
+def laplace_torch(model, x, y, tests) -> dict[str, tuple[float, float]]:
+    """laplace-torch 0.5.1: prior precision and σ by marginal likelihood, GLM and MC predictives."""
+    try:
+        from laplace import Laplace
+    except ImportError as err:
+        return {"laplace-torch": (f"not installed ({err})",) * 2}
+    loader = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(x, y), batch_size=len(x))
+    out = {}
+    for structure in ("diag", "kron", "full"):
+        la = Laplace(model, "regression", subset_of_weights="all", hessian_structure=structure)
+        la.fit(loader)
+        log_prior, log_sigma = torch.ones(1, requires_grad=True), torch.ones(1, requires_grad=True)
+        opt = torch.optim.Adam([log_prior, log_sigma], lr=1e-1)
+        for _ in range(100):
+            opt.zero_grad()
+            (-la.log_marginal_likelihood(log_prior.exp(), log_sigma.exp())).backward()
+            opt.step()
+        sigma2 = float(log_sigma.exp()) ** 2
+        for pred_type, kwargs in (("glm", {}), ("nn", {"link_approx": "mc", "n_samples": 100})):
+            res = []
+            for xt, yt in tests:
+                f_mu, f_var = la(xt, pred_type=pred_type, **kwargs)
+                f_var = f_var.reshape(f_mu.shape) if f_var.dim() == f_mu.dim() else f_var.squeeze(-1)
+                res.append(nll(f_mu.detach(), f_var.detach() + sigma2, yt))
+            out[f"laplace-torch {structure} {pred_type} marglik"] = tuple(res)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--no-peer", action="store_true", help="skip laplace-torch")
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore")
+    torch.set_default_dtype(torch.float32)
+    results: dict[str, list[tuple[float, float]]] = {}
+    for seed in range(args.seeds):
+        x, y, t_in, t_out = data(seed)
+        train_idx, val_idx = lt.region_split(torch.rand(len(x), generator=torch.Generator().manual_seed(seed)), 0.2)
+        xt, yt = x[train_idx], y[train_idx]
+        model = train(xt, yt, seed)
+        rows = ours(model, xt, yt, (x[val_idx], y[val_idx]), (t_in, t_out), seed)
+        if not args.no_peer:
+            rows.update(laplace_torch(model, xt, yt, (t_in, t_out)))
+        for k, v in rows.items():
+            results.setdefault(k, []).append(v)
+        print(f"seed {seed} done", flush=True)
+    print(f"\ntest NLL, mean ± std over {args.seeds} seeds (lower is better)")
+    print(f"{'configuration':<52} {'in range [0, 8]':>18} {'out of range [8, 10]':>22}")
+    for k, vals in results.items():
+        if isinstance(vals[0][0], str):
+            print(f"{k:<52} {vals[0][0]}")
+            continue
+        cols = []
+        for j in range(2):
+            v = [r[j] for r in vals]
+            sd = statistics.stdev(v) if len(v) > 1 else math.nan
+            cols.append(f"{statistics.mean(v):8.3f} ± {sd:5.3f}")
+        print(f"{k:<52} {cols[0]:>18} {cols[1]:>22}")
+
+
+if __name__ == "__main__":
+    main()
