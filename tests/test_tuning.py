@@ -7,6 +7,7 @@ import textwrap
 from pathlib import Path
 
 import optuna
+import postgres
 import pytest
 import torch
 from torch import nn
@@ -71,8 +72,7 @@ WORKER = textwrap.dedent("""
 """)
 
 
-def test_two_processes_share_one_sqlite_study(tmp_path):
-    url = f"sqlite:///{tmp_path / 'shared.db'}"
+def _two_workers(tmp_path, url):
     script = tmp_path / "worker.py"
     script.write_text(WORKER.format(tests=str(ROOT / "tests")))
     procs = [subprocess.Popen([sys.executable, str(script), url, str(s)]) for s in (1, 2)]
@@ -81,6 +81,16 @@ def test_two_processes_share_one_sqlite_study(tmp_path):
     assert len(study.trials) == 8
     assert len({t.number for t in study.trials}) == 8
     assert len({t.user_attrs["worker"] for t in study.trials if "worker" in t.user_attrs}) == 2
+
+
+def test_two_processes_share_one_sqlite_study(tmp_path):
+    _two_workers(tmp_path, f"sqlite:///{tmp_path / 'shared.db'}")
+
+
+@pytest.mark.skipif(postgres.unavailable_reason() is not None, reason=str(postgres.unavailable_reason()))
+def test_two_processes_share_one_postgresql_study(tmp_path):
+    with postgres.postgres_server() as url:
+        _two_workers(tmp_path, url)
 
 
 def test_nan_and_inf_trials_fail_and_the_study_goes_on():
