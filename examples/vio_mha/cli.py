@@ -47,8 +47,12 @@ def cmd_generate(args) -> int:
 
 
 def cmd_train(args) -> int:
+    from .distributed import init_from_env
     from .pipeline import run_train
 
+    rank, world = init_from_env(args.device)  # under torchrun: DDP over `world` processes
+    if world > 1 and rank == 0:
+        print(f"DistributedDataParallel over {world} processes")
     data = _data(args)
     run_train(data, Path(args.out), args.preset, args.models, args.device, not args.no_resume, not args.quiet,
               epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, time_budget=args.time_budget)

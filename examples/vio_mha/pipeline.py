@@ -14,6 +14,7 @@ import laplace_toolkit as lt
 
 from .data.degrade import DEGRADATIONS
 from .data.synthetic import TEST_SEQUENCES, TRAIN_SEQUENCES
+from .distributed import rank_world
 from .evaluate import Evaluation, evaluate_models, seed_for, table_markdown, write_tables
 from .models import MODEL_NAMES, get_preset
 from .plots import plot_calibration, plot_error_boxes, plot_training, plot_trajectories, plot_uncertain_trajectory
@@ -66,10 +67,11 @@ def run_train(data: Data, out: Path, preset: str = "tiny", models=MODEL_NAMES, d
         _, history = train_model(kind, data.train, data.val, preset, config, out / f"{kind}.pt", resume, device,
                                  progress)
         histories[kind] = history
-        if progress:
+        if progress and rank_world()[0] == 0:
             print(f"  {kind:<7} {len(history['train'])} epochs, best validation loss {history['best_val']:.4f} "
                   f"(epoch {history['best_epoch'] + 1}), {time.perf_counter() - t0:.0f} s")
-    save_figure(plot_training(histories), out / "training.png")
+    if rank_world()[0] == 0:
+        save_figure(plot_training(histories), out / "training.png")
     return histories
 
 

@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 import laplace_toolkit as lt
 
 from .data.kitti import load_sequence
+from .distributed import barrier, rank_world, share, stop_all, wrap
 from .data.windows import SequenceTensors, WindowLoader, contiguous_windows, random_windows, sequence_tensors
 from .models import OdometryNet, build_model, get_preset
 
@@ -116,6 +117,33 @@ def _init_head(model: OdometryNet, data: dict[str, SequenceTensors]) -> None:
         model.head.bias.copy_((mean / model.output_scale.cpu()).to(model.head.bias))
 
 
+def train_step(net: torch.nn.Module, optimiser: torch.optim.Optimizer, likelihood: lt.GaussianLikelihood,
+               images: torch.Tensor, imu: torch.Tensor, y: torch.Tensor, grad_clip: float = 10.0,
+               device: str = "cpu") -> float:
+    """One optimiser step on a global batch; under a process group this rank takes its share of it.
+
+    The local loss is weighted by ``world · b_r / B`` so that DDP's gradient average is the gradient of the
+    global batch's mean loss. Returns this rank's (unweighted) mean loss.
+    """
+    rank, world = rank_world()
+    weight = 1.0
+    if world > 1:
+        sl = share(len(y), rank, world)
+        n = sl.stop - sl.start
+        if n == 0:  # fewer windows than ranks: join the collective with weight 0
+            sl, weight = slice(0, 1), 0.0
+        else:
+            weight = world * n / len(y)
+        images, imu, y = images[sl], imu[sl], y[sl]
+    out = net(images.to(device), imu.to(device))
+    loss = 2 * likelihood.loss(out, y.to(device))
+    optimiser.zero_grad(set_to_none=True)
+    (loss * weight).backward()
+    torch.nn.utils.clip_grad_norm_(net.parameters(), grad_clip)
+    optimiser.step()
+    return loss.item()
+
+
 def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, SequenceTensors], preset: str = "tiny",
                 config: TrainConfig | None = None, checkpoint: str | Path | None = None, resume: bool = True,
                 device: str = "cpu", progress: bool = True) -> tuple[OdometryNet, dict]:
@@ -125,9 +153,12 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
     ``resume`` an existing checkpoint continues (a finished run returns at once).
     """
     config = config or get_train_config(preset)
+    rank, world = rank_world()
+    progress = progress and rank == 0
     torch.manual_seed(config.seed)
     model = build_model(kind, get_preset(preset)).to(device)
     _init_head(model, train)
+    net = wrap(model, device) if world > 1 else model  # DDP over every rank's share of each batch
     likelihood = pose_likelihood(config.beta)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
     history = {"train": [], "val": [], "best_epoch": -1, "best_val": math.inf, "seconds": 0.0}
@@ -149,13 +180,7 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
         running = []
         bar = tqdm(loader, desc=f"{kind} epoch {epoch + 1}/{config.epochs}", disable=not progress, leave=False)
         for (images, imu), y in bar:
-            out = model(images.to(device), imu.to(device))
-            loss = 2 * likelihood.loss(out, y.to(device))
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optimiser.step()
-            running.append(loss.item())
+            running.append(train_step(net, optimiser, likelihood, images, imu, y, config.grad_clip, device))
             bar.set_postfix(loss=f"{np.mean(running[-20:]):.4f}")
         val_loss = validation_loss(model, val_data, likelihood, device)
         history["train"].append(float(np.mean(running)))
@@ -164,12 +189,13 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
             history["best_val"], history["best_epoch"] = val_loss, epoch
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         history["seconds"] = time.perf_counter() - t0
-        if checkpoint:
+        if checkpoint and rank == 0:
             checkpoint.parent.mkdir(parents=True, exist_ok=True)
             torch.save({"kind": kind, "preset": preset, "epoch": epoch, "last": model.state_dict(),
                         "best": best_state, "optimiser": optimiser.state_dict(), "history": history,
                         "config": asdict(config)}, checkpoint)
-        if config.time_budget is not None and history["seconds"] > config.time_budget:
+        barrier()
+        if stop_all(config.time_budget is not None and history["seconds"] > config.time_budget):
             break
     if best_state is not None:
         model.load_state_dict(best_state)
