@@ -13,7 +13,7 @@ from tqdm.auto import tqdm
 from .batches import Inputs, concat_outputs, split_batch, to_device
 from .curvature.blocks import Block, DiagonalBlock, KroneckerBlock
 from .likelihood import GaussianLikelihood
-from .predictive import Prediction, eval_mode, moments, sampled_outputs
+from .predictive import Prediction, StreamingMoments, eval_mode, moments, sampled_outputs
 
 FORMAT_VERSION = 1
 
@@ -160,7 +160,9 @@ class Posterior:
         """Predictive mean and variance at ``inputs`` (as in a loader's item), shaped like the output.
 
         ``method="mc"``: Monte-Carlo Bayesian model average over ``n_samples`` parameter sets (the paper's
-        T = 30); ``chunk_size`` bounds how many run at once; same seed, same result.
+        T = 30); ``chunk_size`` draws and runs that many parameter sets at a time and averages them as a
+        stream, so memory holds ``chunk_size`` sets, not ``n_samples`` (a 60-million-parameter model);
+        same seed and chunk size, same result.
         ``method="glm"``: the linearised predictive, mean ``f(x; θ*)`` and variance ``diag(J Σ Jᵀ)``
         (no sampling; ``chunk_size`` bounds the samples whose Jacobians are held at once).
         """
@@ -172,8 +174,27 @@ class Posterior:
                 return predict_glm(self, to_device(inputs, device), chunk_size)
         if method != "mc":
             raise ValueError(f"method must be 'mc' or 'glm', got {method!r}")
-        params = self.sample_stacked(n_samples, seed)
-        return self.predict_with(inputs, params, chunk_size)
+        if chunk_size is None:
+            return self.predict_with(inputs, self.sample_stacked(n_samples, seed))
+        device = self.map_params[self.names[0]].device
+        acc = StreamingMoments()
+        with eval_mode(self.model):
+            x = to_device(inputs, device)
+            for params in self.sample_chunks(n_samples, chunk_size, seed):
+                acc.add(sampled_outputs(self.model, x, params))
+        return acc.prediction(self.noise_variance)
+
+    def sample_chunks(self, n: int, chunk_size: int, seed: int | torch.Generator = 0) -> Iterator[dict[str, Tensor]]:
+        """``n`` parameter sets drawn ``chunk_size`` at a time from one generator: ``{name: [k, *shape]}``."""
+        if int(chunk_size) < 1:
+            raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
+        g = _generator(seed)
+        done = 0
+        while done < int(n):
+            k = min(int(chunk_size), int(n) - done)
+            dev = self.deviations(self.noise(k, g))
+            yield {name: self.map_params[name] + d.to(self.map_params[name]) for name, d in dev.items()}
+            done += k
 
     def predict_with(self, inputs: Inputs, params: dict[str, Tensor],
                      chunk_size: int | None = None) -> Prediction:
@@ -184,13 +205,25 @@ class Posterior:
         return moments(outputs, self.noise_variance)
 
     def predict_loader(self, loader: Iterable, n_samples: int = 30, seed: int = 0,
-                       progress: bool = False, method: str = "mc") -> tuple[Prediction, Tensor]:
-        """Predict over a whole loader (one set of parameter samples for ``"mc"``); returns (prediction, targets)."""
+                       progress: bool = False, method: str = "mc", chunk_size: int | None = None
+                       ) -> tuple[Prediction, Tensor]:
+        """Predict over a whole loader (one set of parameter samples for ``"mc"``); returns (prediction, targets).
+
+        With ``chunk_size`` the samples are streamed per batch (re-drawn from ``seed``, so every batch sees
+        the same parameter sets) and memory holds ``chunk_size`` of them at a time.
+        """
+        if chunk_size is not None:
+            method = "stream"
         params = self.sample_stacked(n_samples, seed) if method == "mc" else None
         preds, targets = [], []
         for i, item in enumerate(tqdm(loader, desc="predict", disable=not progress, leave=False)):
             x, y = split_batch(item, i)
-            preds.append(self.predict_with(x, params) if params is not None else self.predict(x, method=method))
+            if params is not None:
+                preds.append(self.predict_with(x, params))
+            elif method == "stream":
+                preds.append(self.predict(x, n_samples, seed, chunk_size))
+            else:
+                preds.append(self.predict(x, method=method))
             targets.append(y)
         if not preds:
             raise ValueError("the loader yielded no batch")

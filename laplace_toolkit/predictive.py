@@ -80,3 +80,28 @@ def moments(outputs: Tensor, noise_variance: Tensor) -> Prediction:
     mean = outputs.mean(0)
     var = outputs.var(0) if outputs.shape[0] > 1 else torch.zeros_like(mean)
     return Prediction(mean, var, var + noise_variance.to(var))
+
+
+class StreamingMoments:
+    """Mean and unbiased variance over parameter-set chunks ``[k, B, ...]`` without holding them all
+    (Chan et al.'s pairwise update of count, mean and sum of squared deviations)."""
+
+    def __init__(self) -> None:
+        self.n, self.mean, self.m2 = 0, None, None
+
+    def add(self, outputs: Tensor) -> None:
+        k = outputs.shape[0]
+        mean_b = outputs.mean(0)
+        m2_b = ((outputs - mean_b) ** 2).sum(0)
+        if self.mean is None:
+            self.n, self.mean, self.m2 = k, mean_b, m2_b
+            return
+        n = self.n + k
+        delta = mean_b - self.mean
+        self.mean = self.mean + delta * (k / n)
+        self.m2 = self.m2 + m2_b + delta ** 2 * (self.n * k / n)
+        self.n = n
+
+    def prediction(self, noise_variance: Tensor) -> Prediction:
+        var = self.m2 / (self.n - 1) if self.n > 1 else torch.zeros_like(self.mean)
+        return Prediction(self.mean, var, var + noise_variance.to(var))

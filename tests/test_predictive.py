@@ -84,3 +84,24 @@ def test_predict_loader_concatenates():
     whole = post.predict(x, n_samples=8, seed=0)
     torch.testing.assert_close(pred.mean, whole.mean)
     assert torch.equal(targets, y)
+
+
+def test_streamed_prediction_equals_the_stacked_one():
+    """chunk_size draws and averages parameter sets a chunk at a time; the moments equal those of the
+    same sets stacked at once (the pairwise update is exact)."""
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 2))
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.randn(20, 3, generator=g), torch.randn(20, 2, generator=g)
+    post = lt.fit_laplace(model, [(x, y)], progress=False)
+    post.prior_precision = 0.5
+    stream = post.predict(x, n_samples=11, seed=3, chunk_size=4)
+    chunks = list(post.sample_chunks(11, 4, seed=3))
+    assert [next(iter(c.values())).shape[0] for c in chunks] == [4, 4, 3]
+    stacked = {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
+    full = post.predict_with(x, stacked)
+    torch.testing.assert_close(stream.mean, full.mean)
+    torch.testing.assert_close(stream.variance, full.variance)
+    loader = [(x[:10], y[:10]), (x[10:], y[10:])]
+    pred, _ = post.predict_loader(loader, n_samples=11, seed=3, chunk_size=4)
+    torch.testing.assert_close(pred.variance, full.variance)

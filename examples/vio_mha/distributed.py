@@ -42,11 +42,15 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
     def forward(self, x: Tensor) -> Tensor:
         if not (self.training and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
+        import warnings
+
         from torch.distributed.nn.functional import all_reduce
 
         n = torch.tensor([x.numel() / x.shape[1]], dtype=x.dtype)
         stats = torch.cat([x.sum((0, 2, 3)), (x * x).sum((0, 2, 3)), n])
-        stats = all_reduce(stats)
+        with warnings.catch_warnings():  # deprecated in favour of a private module; still the autograd one
+            warnings.simplefilter("ignore", FutureWarning)
+            stats = all_reduce(stats)
         c = x.shape[1]
         count = stats[-1]
         mean = stats[:c] / count

@@ -20,8 +20,8 @@ from tqdm.auto import tqdm
 import laplace_toolkit as lt
 
 from .data.kitti import load_sequence
-from .distributed import barrier, rank_world, share, stop_all, wrap
 from .data.windows import SequenceTensors, WindowLoader, contiguous_windows, random_windows, sequence_tensors
+from .distributed import barrier, rank_world, share, stop_all, wrap
 from .models import OdometryNet, build_model, get_preset
 
 BETA = 1000.0
