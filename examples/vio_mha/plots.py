@@ -14,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Patch, Polygon  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from laplace_toolkit.plots import plot_calibration  # noqa: E402
 
@@ -129,6 +130,7 @@ def plot_training(histories: dict[str, dict]) -> Figure:
         ax.plot(range(1, len(h["train"]) + 1), h["train"], color=c, lw=1.2, label=f"{DISPLAY_NAMES[kind]} train")
         ax.plot(range(1, len(h["val"]) + 1), h["val"], color=c, lw=1.2, ls="--", label=f"{DISPLAY_NAMES[kind]} val")
     ax.set_yscale("log")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("epoch")
     ax.set_ylabel("loss per window (paper's eq. 7)")
     ax.grid(alpha=0.3)
