@@ -74,8 +74,9 @@ def cmd_evaluate(args) -> int:
 def _uncertainty_config(args):
     from .pipeline import UncertaintyConfig
 
+    subset = [t for t in args.subset.split(",") if t] if args.subset else None
     return UncertaintyConfig(structure=args.structure, trials=args.trials, samples=args.samples,
-                             tune_samples=args.tune_samples, objective=args.objective)
+                             tune_samples=args.tune_samples, objective=args.objective, subset=subset)
 
 
 def cmd_uncertainty(args) -> int:
@@ -137,6 +138,8 @@ def _uncertainty_args(p) -> None:
     p.add_argument("--samples", type=int, default=30, help="posterior samples T for the predictions")
     p.add_argument("--tune-samples", type=int, default=10, help="posterior samples per tuning trial")
     p.add_argument("--objective", default="nll", choices=["nll", "crps", "calibration"], help="tuning objective")
+    p.add_argument("--subset", help="comma-separated module names of the Bayesian part, e.g. "
+                                    "fusion,project_visual,project_inertial (default: every parameter)")
 
 
 def add_pipeline_commands(sub) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -107,7 +107,7 @@ class UncertaintyConfig:
     degraded: str = "vision"
     window: int = 10
     seed: int = 0
-    extra: dict = field(default_factory=dict)
+    subset: list[str] | None = None  # module / parameter names of the Bayesian part (None: all)
 
 
 def run_uncertainty(data: Data, model, out: Path, config: UncertaintyConfig | None = None, device: str = "cpu",
@@ -118,7 +118,8 @@ def run_uncertainty(data: Data, model, out: Path, config: UncertaintyConfig | No
     likelihood = pose_likelihood()
     t0 = time.perf_counter()
     post = lt.fit_laplace(model, eval_loader(data.train, config.window), likelihood=likelihood,
-                          structure=config.structure, fisher=config.fisher, seed=config.seed, progress=progress)
+                          structure=config.structure, fisher=config.fisher, subset=config.subset, seed=config.seed,
+                          progress=progress)
     fit_s = time.perf_counter() - t0
     # validation: the held-out ends of the training sequences, nominal and degraded
     val = ChainLoader(eval_loader(data.val, config.window),
@@ -174,8 +175,9 @@ def uncertainty_markdown(report: dict) -> str:
     for i, label in enumerate(report["labels"]):
         cells = [label] + [c for d in degs for c in (f"{s[d]['spearman'][i]:.2f}", f"{s[d]['mean_std'][i]:.3g}")]
         lines.append("| " + " | ".join(cells) + " |")
-    ratio = np.mean(s[degs[1]]["mean_std"]) / np.mean(s[degs[0]]["mean_std"])
-    lines += ["", f"Mean predicted std, {degs[1]} / {degs[0]}: **{ratio:.2f}×** (averaged over the six outputs); "
+    ratio = float(np.mean(np.array(s[degs[1]]["mean_std"]) / np.array(s[degs[0]]["mean_std"])))
+    lines += ["", f"Mean predicted std, {degs[1]} / {degs[0]}: **{ratio:.2f}×** (the ratio per output, averaged "
+              f"over the six outputs); "
               f"end-of-path position std {s[degs[0]]['end_position_std']:.2f} m ({degs[0]}) vs "
               f"{s[degs[1]]['end_position_std']:.2f} m ({degs[1]}). Test NLL {s[degs[0]]['nll']:.2f} ({degs[0]}), "
               f"{s[degs[1]]['nll']:.2f} ({degs[1]})."]
