@@ -21,7 +21,7 @@ def cmd_params(args) -> int:
 
 
 def cmd_kitti_eval(args) -> int:
-    from .kitti_metrics import evaluate_sequence, format_result, read_poses
+    from .kitti_metrics import evaluate_sequence, format_result, json_safe, read_poses
 
     gt, est = read_poses(args.gt), read_poses(args.est)
     if len(gt) != len(est):
@@ -29,8 +29,7 @@ def cmd_kitti_eval(args) -> int:
         return 2
     res = evaluate_sequence(gt, est, args.name)
     if args.json:
-        d = res.as_dict()
-        print(json.dumps({k: (None if isinstance(v, float) and v != v else v) for k, v in d.items()}, indent=1))
+        print(json.dumps(json_safe(res.as_dict()), indent=1))
     else:
         print(format_result(res))
     return 0

@@ -13,9 +13,9 @@ import torch
 from torch import nn
 
 from .data.degrade import DEGRADATIONS, Degradation
-from .data.windows import SequenceTensors, contiguous_windows
+from .data.windows import SequenceTensors, contiguous_windows, stack_windows
 from .geometry import integrate
-from .kitti_metrics import SequenceResult, evaluate_sequences
+from .kitti_metrics import SequenceResult, evaluate_sequences, json_safe
 from .models import DISPLAY_NAMES, OdometryNet, count_parameters
 
 CONSTANT_VELOCITY = "constant velocity"
@@ -32,12 +32,10 @@ def window_batches(seq: SequenceTensors, window: int, batch_size: int, degrade: 
         else:
             groups.append([w])
     for group in groups:
-        items = [seq.window(s, ln) for s, ln in group]
-        images = torch.stack([i[0][0] for i in items])
-        imu = torch.stack([i[0][1] for i in items])
+        (images, imu), targets = stack_windows([seq.window(s, ln) for s, ln in group])
         if degrade is not None:
             images, imu = degrade(images, imu, gen)
-        yield (images, imu), torch.stack([i[1] for i in items]), [s for s, _ in group]
+        yield (images, imu), targets, [s for s, _ in group]
 
 
 @torch.no_grad()
@@ -146,17 +144,6 @@ def per_sequence_markdown(ev: Evaluation, degradation: str = "nominal") -> str:
     return "\n".join(lines)
 
 
-def _finite(obj):
-    """JSON-safe copy: NaN / inf become null."""
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
-
-
 def write_tables(ev: Evaluation, out: str | Path) -> dict[str, Path]:
     """Write ``table.md``, ``table.csv`` and ``results.json`` (per sequence, per length) under ``out``."""
     out = Path(out)
@@ -170,5 +157,5 @@ def write_tables(ev: Evaluation, out: str | Path) -> dict[str, Path]:
         writer.writerows(rows)
     payload = {kind: {deg: {"pooled": pooled.as_dict(), "sequences": [r.as_dict() for r in per]}
                       for deg, (per, pooled) in by_deg.items()} for kind, by_deg in ev.results.items()}
-    paths["json"].write_text(json.dumps(_finite(payload), indent=1))
+    paths["json"].write_text(json.dumps(json_safe(payload), indent=1))
     return paths

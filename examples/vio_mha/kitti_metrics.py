@@ -178,6 +178,17 @@ def evaluate_sequences(pairs: dict[str, tuple[np.ndarray, np.ndarray]]) -> tuple
     return results, SequenceResult("all", pooled.t_rel, pooled.r_rel, ate, pooled)
 
 
+def json_safe(obj):
+    """A copy for JSON: NaN / inf (an undefined t_rel, r_rel) become null, tuples become lists."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
 def format_result(result: SequenceResult) -> str:
     """The text form of ``kitti-eval``: totals and the per-length breakdown."""
     seg = result.segments
