@@ -1,15 +1,15 @@
 """Uncertainty in and out of the training range: our configurations beside laplace-torch's.
 
-laplace-torch's 1-D regression showcase: y = sin(x) + 0.3·ε on x ∈ [0, 8] (150 samples), an MLP 1-50-50-1
+laplace-torch's 1-D regression showcase: y = sin(x) + 0.3·ε on x ∈ [0, 8] (150 samples), an MLP 1-50-1
 (tanh) trained by MSE, test NLL on x ∈ [0, 8] ("in") and x ∈ [8, 10] ("out"), several seeds.
 
 Every method gets the same MAP network, trained on a random 80 % of the 150 samples (120); the other 30 are
 the validation split of our NLL tuning (laplace-torch's marginal likelihood needs none).
 
-Ours: exact (GGN) Fisher, diagonal or KFAC, MC or GLM predictive, and N, τ tuned by validation NLL, by the
-evidence (τ; N = n), or by both (τ by evidence, then N by NLL); the likelihood precision is the inverse
-residual variance of the MAP fit. laplace-torch: diag / kron / full Hessian, prior precision and noise
-jointly by marginal likelihood (its README recipe), GLM and MC predictives.
+Ours: the defaults and the main alternatives (structure, Fisher, predictive), each tuned by ``tune(post)`` (τ
+and the noise by the evidence) and by ``tune(post, val)`` (the evidence plus the validation log likelihood),
+and the paper's recipe (N, τ by validation NLL). laplace-torch: diag / kron / full GGN, prior precision and
+noise jointly by marginal likelihood (its README recipe), GLM and MC predictives.
 
     python benchmarks/bench_ood.py --seeds 5
 """
@@ -40,8 +40,9 @@ def data(seed: int, n: int = 150, n_test: int = 500):
 
 
 def train(x, y, seed: int, epochs: int = 1000) -> nn.Module:
+    """The showcase's MAP network: 1-50-1 tanh, full-batch Adam (lr 1e-2), MSE."""
     torch.manual_seed(seed)
-    model = nn.Sequential(nn.Linear(1, 50), nn.Tanh(), nn.Linear(50, 50), nn.Tanh(), nn.Linear(50, 1))
+    model = nn.Sequential(nn.Linear(1, 50), nn.Tanh(), nn.Linear(50, 1))
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     for _ in range(epochs):
         opt.zero_grad()
@@ -54,26 +55,36 @@ def nll(mean, var, y) -> float:
     return float(lt.metrics.gaussian_nll(mean, var, y))
 
 
-def ours(model, x, y, val, tests, seed: int) -> dict[str, tuple[float, float]]:
-    """Every configuration of ours → (NLL in, NLL out)."""
-    with torch.no_grad():
-        noise = float(((model(x) - y) ** 2).mean())
-    lik = lt.GaussianLikelihood(1.0 / noise)  # the noise precision of the MAP fit's residuals
-    loader = [(x, y)]
+#: our configurations: (label, fit_laplace keywords, predict method); each is tuned both ways
+CONFIGS = [
+    ("defaults", {}, None),
+    ("full mc glm", {"structure": "full", "fisher": "mc"}, "glm"),
+    ("kfac exact glm", {"structure": "kfac", "fisher": "exact"}, "glm"),
+    ("kfac mc glm", {"structure": "kfac", "fisher": "mc"}, "glm"),
+    ("full exact glm", {"structure": "full", "fisher": "exact"}, "glm"),
+    ("diag mc mc (paper)", {"structure": "diag", "fisher": "mc"}, "mc"),
+    ("diag exact glm", {"structure": "diag", "fisher": "exact"}, "glm"),
+]
+
+
+def ours(model, x, y, val, tests, seed: int, configs=CONFIGS) -> dict[str, tuple[float, float]]:
+    """Each configuration, tuned by ``tune(post)`` (evidence) and ``tune(post, val)`` → (NLL in, NLL out)."""
     out = {}
-    for structure in ("diag", "kfac"):
-        base = lt.fit_laplace(model, loader, likelihood=lik, structure=structure, fisher="exact", progress=False)
-        configs = {"nll": ("nll", [val]), "evidence": ("evidence", None), "evidence+nll": ("evidence+nll", [val])}
-        for method in ("mc", "glm"):
-            for label, (objective, val_loader) in configs.items():
-                base.scale, base.prior_precision = base.num_train, 1.0
-                lt.tune(base, val_loader, n_trials=25, objective=objective, method=method, n_samples=100, seed=seed,
-                        progress=False)
-                res = []
-                for xt, yt in tests:
-                    p = base.predict(xt, n_samples=100, seed=seed, method=method)
-                    res.append(nll(p.mean, p.total_variance, yt))
-                out[f"ours {structure} {method} {label}"] = tuple(res)
+    for label, kw, method in configs:
+        for how, val_loader in (("tune(post)", None), ("tune(post, val)", [val])):
+            post = lt.fit_laplace(model, [(x, y)], progress=False, **kw)
+            lt.tune(post, val_loader, method=method, seed=seed, progress=False)
+            res = []
+            for xt, yt in tests:
+                p = post.predict(xt, n_samples=100, seed=seed, method=method)
+                res.append(nll(p.mean, p.total_variance, yt))
+            out[f"ours {label}, {how}"] = tuple(res)
+    # the paper's recipe: N and τ by validation NLL alone (Optuna), diag MC
+    post = lt.fit_laplace(model, [(x, y)], structure="diag", fisher="mc", progress=False)
+    lt.tune(post, [val], objective="nll", method="mc", n_trials=30, seed=seed, progress=False)
+    out["ours diag mc mc, N and tau by val NLL (paper)"] = tuple(
+        nll(p.mean, p.total_variance, yt) for xt, yt in tests
+        for p in [post.predict(xt, n_samples=100, seed=seed, method="mc")])
     return out
 
 

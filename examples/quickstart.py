@@ -2,12 +2,13 @@
 
     python examples/quickstart.py [--out quickstart.png] [--landscape quickstart_tuning.png]
 
-Trains ``1 → 50 → 50 → 1`` (tanh) on ``sin(x) + noise`` for x in [0, 3] ∪ [5, 8], fits a KFAC posterior
-over the last layer (with one output, its Kronecker factors are the exact last-layer Laplace),
-predicts with T = 30 samples and plots mean ± 2σ over [-3, 11]. With the default N and τ the
-uncertainty grows in the gap and outside the data. Then N and τ are tuned with Optuna on a validation
-split from the *same* regions: the validation NLL drops, and the posterior collapses onto the noise
-level — in-range NLL rewards sharpness and never sees the gap (the second panel shows it).
+Trains ``1 → 50 → 50 → 1`` (tanh) on ``sin(x) + noise`` for x in [0, 3] ∪ [5, 8] and fits the library's
+default posterior over every parameter (``structure="auto"``: dense for this 2,701-parameter model, the MC
+Fisher, the linearised predictive). ``lt.tune(post, val_loader)`` then learns the prior precision τ and the
+noise level σ² from the evidence of the training data plus the likelihood of a validation split from the
+*same* regions: the band stays tight on the data and grows in the gap and outside. The third panel is the
+paper's recipe for contrast (diagonal MC posterior, N and τ by validation NLL alone), which the in-range split
+collapses onto the noise level. The second figure is the evidence landscape over (τ, σ²).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import torch
 from torch import nn
 
 import laplace_toolkit as lt
-from laplace_toolkit.plots import plot_band, plot_tuning_landscape
+from laplace_toolkit.plots import plot_band, plot_evidence_landscape
 
 
 def make_data(n: int = 300, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -55,44 +56,68 @@ def loader(x: torch.Tensor, y: torch.Tensor, batch: int = 64) -> list:
     return [(x[i:i + batch], y[i:i + batch]) for i in range(0, len(x), batch)]
 
 
+def test_nll(post: lt.Posterior, x: torch.Tensor, y: torch.Tensor, method: str | None = None) -> float:
+    pred = post.predict(x, method=method)
+    return float(lt.metrics.gaussian_nll(pred.mean, pred.total_variance, y))
+
+
+def grid_best_nll(post: lt.Posterior, x: torch.Tensor, y: torch.Tensor, points: int = 15) -> float:
+    """The best in-range test NLL over a log grid of (N, τ), 1e-4 … 1e10 each (σ² as tuned)."""
+    from laplace_toolkit.tuning import ValidationEvaluator
+
+    ev = ValidationEvaluator(post, [(x, y)])
+    grid = torch.logspace(-4, 10, points).tolist()
+    return min(ev.evaluate(n, t) for n in grid for t in grid)
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("quickstart.png"), help="band figure (PNG)")
     ap.add_argument("--landscape", type=Path, default=Path("quickstart_tuning.png"),
-                    help="tuning landscape figure (PNG)")
-    ap.add_argument("--trials", type=int, default=40, help="Optuna trials for N and tau")
+                    help="evidence landscape figure (PNG)")
+    ap.add_argument("--trials", type=int, default=40, help="Optuna trials of the paper's recipe")
     args = ap.parse_args(argv)
     start = time.perf_counter()
     x, y, xv, yv = split_validation(*make_data(400))
+    x_test, y_test = make_data(400, seed=1)  # fresh points from the training regions
     model = train(x, y)
-    post = lt.fit_laplace(model, loader(x, y), structure="kfac", subset="head", progress=False)
+    post = lt.fit_laplace(model, loader(x, y), progress=False)
     grid = torch.linspace(-3, 11, 400)[:, None]
     g = grid[:, 0]
     regions = {"data": ((g > 0.2) & (g < 2.8)) | ((g > 5.2) & (g < 7.8)), "gap": (g > 3.5) & (g < 4.5),
                "outside": (g < -1.5) | (g > 9.5)}
-    default = post.predict(grid, n_samples=30, seed=0)
-    result = lt.tune(post, loader(xv, yv), n_trials=args.trials, objective="nll", progress=False)
-    tuned = post.predict(grid, n_samples=30, seed=0)
-    print(f"validation NLL at the defaults (N={len(x)}, tau=1): {result.initial_value:.3f}; "
-          f"tuned (N={result.scale:.3g}, tau={result.prior_precision:.3g}): {result.value:.3f}")
-    report = {"nll_default": result.initial_value, "nll_tuned": result.value}
-    for label, pred in (("default", default), ("tuned", tuned)):
+    untuned = post.predict(grid)
+    result = lt.tune(post, loader(xv, yv))
+    tuned = post.predict(grid)
+    paper = lt.fit_laplace(model, loader(x, y), structure="diag", fisher="mc", progress=False)
+    lt.tune(paper, loader(xv, yv), objective="nll", method="mc", n_trials=args.trials, progress=False)
+    paper_pred = paper.predict(grid, method="mc")
+    report = {"nll_test": test_nll(post, x_test, y_test), "nll_grid_best": grid_best_nll(post, x_test, y_test),
+              "nll_test_paper": test_nll(paper, x_test, y_test, "mc")}
+    print(f"{post.structure} posterior, {post.num_params} parameters; tune(post, val): "
+          f"tau={result.prior_precision:.3g}, noise variance={result.noise_scale:.3g} (truth 0.01)")
+    print(f"in-range test NLL: tuned {report['nll_test']:.3f}; best of a 15x15 (N, tau) grid "
+          f"{report['nll_grid_best']:.3f}; paper's recipe {report['nll_test_paper']:.3f}")
+    for label, pred in (("untuned", untuned), ("tuned", tuned), ("paper", paper_pred)):
         std = pred.std[:, 0]
         for r, mask in regions.items():
             report[f"std_{r}_{label}"] = std[mask].mean().item()
         print(f"{label:>8}: mean predictive std  data {report[f'std_data_{label}']:.3f}  "
               f"gap {report[f'std_gap_{label}']:.3f}  outside {report[f'std_outside_{label}']:.3f}")
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4), sharey=True)
-    for ax, pred, title in ((axes[0], default, f"defaults: N = {len(x)}, τ = 1"),
-                            (axes[1], tuned, f"tuned on validation NLL: N = {result.scale:.3g}, "
-                                             f"τ = {result.prior_precision:.3g}")):
+    fig, axes = plt.subplots(1, 3, figsize=(18, 4), sharey=True)
+    panels = ((untuned, "defaults, untuned: τ = 1, σ² from the residuals"),
+              (tuned, f"lt.tune(post, val): τ = {result.prior_precision:.3g}, σ² = {result.noise_scale:.3g}"),
+              (paper_pred, f"paper's recipe (diag, N and τ by val NLL): N = {paper.scale:.3g}, "
+                           f"τ = {paper.prior_precision:.3g}"))
+    for ax, (pred, title) in zip(axes, panels):
         plot_band(g, pred.mean[:, 0], pred.std[:, 0], x_train=x[:, 0], y_train=y[:, 0], truth=torch.sin(g),
                   title=title, ax=ax)
-    axes[1].set_ylim(-4, 4)
-    fig.suptitle("Last-layer KFAC Laplace posterior, predictive mean ± 2σ")
+    axes[0].set_ylim(-4, 4)
+    fig.suptitle(f"Laplace posterior ({post.structure}, all {post.num_params} parameters), "
+                 "predictive mean ± 2σ")
     fig.tight_layout()
     fig.savefig(args.out, dpi=120, bbox_inches="tight")
-    plot_tuning_landscape(result.study).savefig(args.landscape, dpi=120, bbox_inches="tight")
+    plot_evidence_landscape(post).savefig(args.landscape, dpi=120, bbox_inches="tight")
     print(f"wrote {args.out} and {args.landscape}  ({time.perf_counter() - start:.1f} s)")
     return report
 

@@ -3,7 +3,8 @@
 from .curvature.blocks import EigendecompositionError
 from .fit import fit_laplace
 from .likelihood import GaussianLikelihood
-from .posterior import Posterior, load_posterior
+from .persistence import load_posterior
+from .posterior import Posterior
 from .predictive import Prediction
 from .splits import region_split
 from .tuning import TuneResult, tune

@@ -7,10 +7,11 @@ tensor in ``inputs``.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterable
+from contextlib import contextmanager
+from typing import Any, Callable, Iterable, Iterator
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 Inputs = Any  # Tensor | tuple | list | dict
 
@@ -94,3 +95,15 @@ def check_finite(tensors: Iterable[Tensor], what: str, index: int) -> None:
     for t in tensors:
         if t.is_floating_point() and not torch.isfinite(t).all():
             raise ValueError(f"{what} of batch {index} contain NaN or inf")
+
+
+@contextmanager
+def eval_mode(model: nn.Module) -> Iterator[None]:
+    """Put every module in eval mode and restore each module's own flag on exit."""
+    flags = [(m, m.training) for m in model.modules()]
+    model.eval()
+    try:
+        yield
+    finally:
+        for m, flag in flags:
+            m.training = flag

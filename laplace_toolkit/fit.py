@@ -6,31 +6,42 @@ from typing import Iterable
 
 from torch import nn
 
+from .batches import eval_mode
 from .curvature.estimate import FISHER_TYPES, STRUCTURES, estimate
+
+#: ``structure="auto"`` takes the dense ``"full"`` posterior up to this many Bayesian parameters (its
+#: eigendecomposition takes a few seconds on 2 cores), ``"kfac"`` above (docs/tuning.md has the measurements)
+AUTO_FULL_MAX_PARAMS = 4096
 from .likelihood import GaussianLikelihood
 from .posterior import Posterior
-from .predictive import eval_mode
 from .subset import Subset, select_parameters
 
 
 def fit_laplace(model: nn.Module, train_loader: Iterable,
-                likelihood: GaussianLikelihood | None = None, structure: str = "diag",
-                fisher: str = "mc", subset: Subset = None, mc_samples: int = 1, seed: int = 0,
+                likelihood: GaussianLikelihood | None = None, structure: str = "auto",
+                fisher: str = "auto", subset: Subset = None, mc_samples: int = 1, seed: int = 0,
                 progress: bool = True, scale: float | None = None,
-                prior_precision: float = 1.0) -> Posterior:
+                prior_precision: float = 1.0, noise_scale: float | None = None) -> Posterior:
     """Laplace posterior ``N(θ_MAP, (N·F + τI)⁻¹)`` of a trained regressor, from one pass over the data.
 
     Args:
         model: the trained model (left exactly as it was; run in eval mode during the pass).
         train_loader: yields ``(inputs, targets)``; targets shaped like the output ``[B, ...]``.
         likelihood: ``GaussianLikelihood`` (default: unit precision).
-        structure: ``"diag"`` or ``"kfac"`` (Kronecker factors for Linear / Conv2d, diagonal elsewhere).
-        fisher: ``"mc"`` (sampled targets, the true Fisher), ``"empirical"`` or ``"exact"`` (GGN).
+        structure: ``"auto"`` (default: ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters,
+            ``"kfac"`` above), ``"full"`` (dense ``N·F + τI``), ``"kfac"`` (Kronecker factors for Linear /
+            Conv2d, diagonal elsewhere) or ``"diag"`` (the paper's).
+        fisher: ``"auto"`` (default: ``"exact"`` for a ``"full"`` posterior, ``"mc"`` otherwise), ``"mc"``
+            (sampled targets, the true Fisher, the paper's), ``"empirical"`` or ``"exact"`` (GGN ``JᵀΛJ``, one
+            backward vector per output element).
         subset: Bayesian parameters: None (all), names / prefixes or a predicate ``(name, p) -> bool``.
         mc_samples: target draws per sample for ``fisher="mc"``.
         seed: seeds the MC targets.
         progress: show a progress bar over batches.
         scale, prior_precision: N (default: number of training samples) and τ (default 1).
+        noise_scale: σ², the common noise level, ``noise_variance = σ² / likelihood.precision``; default the
+            maximum-likelihood value of the MAP residuals (``1.0`` takes the likelihood's precision as given).
+            :func:`laplace_toolkit.tune` learns it with τ.
 
     Under ``torch.distributed`` (a process group initialised, e.g. by ``torchrun``), each rank passes its
     own shard of the data (a ``DistributedSampler`` or any sharding); the sufficient statistics are
@@ -41,10 +52,10 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     likelihood = GaussianLikelihood() if likelihood is None else likelihood
     if not isinstance(likelihood, GaussianLikelihood):
         raise TypeError(f"likelihood must be a GaussianLikelihood, got {type(likelihood).__name__}")
-    if structure not in STRUCTURES:
-        raise ValueError(f"structure={structure!r} is not one of {STRUCTURES}")
-    if fisher not in FISHER_TYPES:
-        raise ValueError(f"fisher={fisher!r} is not one of {FISHER_TYPES}")
+    if structure not in STRUCTURES + ("auto",):
+        raise ValueError(f"structure={structure!r} is not one of {STRUCTURES + ('auto',)}")
+    if fisher not in FISHER_TYPES + ("auto",):
+        raise ValueError(f"fisher={fisher!r} is not one of {FISHER_TYPES + ('auto',)}")
     if not isinstance(mc_samples, int) or mc_samples < 1:
         raise ValueError(f"mc_samples must be a positive integer, got {mc_samples!r}")
     if not isinstance(model, nn.Module):
@@ -52,8 +63,14 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     if isinstance(model, nn.parallel.DistributedDataParallel):
         model = model.module
     names = select_parameters(model, subset)
+    if structure == "auto":
+        params = dict(model.named_parameters())
+        structure = "full" if sum(params[n].numel() for n in names) <= AUTO_FULL_MAX_PARAMS else "kfac"
+    if fisher == "auto":  # measured: the exact GGN helps a dense posterior, MC is as good for KFAC and cheaper
+        fisher = "exact" if structure == "full" else "mc"
     with eval_mode(model):
         est = estimate(model, train_loader, likelihood, names, structure, fisher, mc_samples, seed,
                        progress)
     return Posterior(model, est.blocks, likelihood, est.num_samples, est.noise_variance, structure,
-                     fisher, scale=scale, prior_precision=prior_precision, num_rows=est.num_rows)
+                     fisher, scale=scale, prior_precision=prior_precision, num_rows=est.num_rows,
+                     noise_scale=noise_scale)

@@ -109,3 +109,24 @@ def plot_tuning_landscape(study, title: str | None = None) -> Figure:
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def plot_evidence_landscape(posterior, decades: float = 2.0, points: int = 41, title: str | None = None) -> Figure:
+    """``log Z(τ, σ²)`` of ``posterior`` (its ``log_evidence`` at its N) on a log grid ``decades`` either side of
+    its current (τ, σ²), which is starred: where :func:`laplace_toolkit.tune` put it."""
+    t0, s0 = np.log10(posterior.prior_precision), np.log10(posterior.noise_scale)
+    ts = np.linspace(t0 - decades, t0 + decades, points)
+    ss = np.linspace(s0 - decades, s0 + decades, points)
+    Z = np.array([[posterior.log_evidence(None, 10.0 ** t, 10.0 ** s) for t in ts] for s in ss])
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    top = Z.max()
+    levels = top - np.array([200.0, 100, 50, 20, 10, 5, 2, 1, 0.5, 0])  # increasing
+    cs = ax.contourf(ts, ss, np.clip(Z, top - 200, None), levels=levels, cmap="viridis")
+    fig.colorbar(cs, ax=ax, label="log evidence")
+    ax.scatter([t0], [s0], marker="*", s=250, color="tab:red", edgecolors="k", label="tuned")
+    ax.set_xlabel("log10 τ (prior precision)")
+    ax.set_ylabel("log10 σ² (noise level)")
+    ax.set_title(title or "Laplace evidence")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return fig

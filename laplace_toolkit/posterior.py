@@ -1,4 +1,11 @@
-"""The Laplace posterior ``N(θ_MAP, (N·F + τ·I)⁻¹)`` over the Bayesian parameters of a model."""
+"""The Laplace posterior ``N(θ_MAP, (N·c·F + τ·I)⁻¹)`` over the Bayesian parameters of a model.
+
+``F`` is the Fisher at the likelihood precision the curvature was estimated with (``likelihood.precision``,
+λ_d per output); the noise is a hyperparameter like N and τ: ``noise_variance = σ² / λ_d``, so λ_d fix the
+ratios between outputs (the VIO loss's β) and the scalar ``noise_scale`` σ² their common level. The Fisher
+scales with the likelihood precision, ``c = 1/σ²`` (``1/σ⁴`` for the empirical Fisher), so every
+hyperparameter change is closed-form in the stored curvature.
+"""
 
 from __future__ import annotations
 
@@ -10,12 +17,15 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from .batches import Inputs, concat_outputs, split_batch, to_device
-from .curvature.blocks import Block, DiagonalBlock, KroneckerBlock
+from .batches import Inputs, concat_outputs, eval_mode, split_batch, to_device
+from .curvature.blocks import Block
 from .likelihood import GaussianLikelihood
-from .predictive import Prediction, StreamingMoments, eval_mode, moments, sampled_outputs
+from .linearized import predict_glm
+from .predictive import Prediction, StreamingMoments, moments, sampled_outputs
 
-FORMAT_VERSION = 1
+
+#: the predictive ``Posterior.predict`` uses unless told: chosen by measurement (docs/tuning.md)
+DEFAULT_METHOD = "glm"
 
 
 def _positive(name: str, value: float) -> float:
@@ -33,22 +43,25 @@ def _generator(seed: int | torch.Generator) -> torch.Generator:
 
 
 class Posterior:
-    """Gaussian posterior with precision ``N·F + τ·I`` around θ_MAP, ``F`` split into blocks.
+    """Gaussian posterior with precision ``N·c·F + τ·I`` around θ_MAP, ``F`` split into blocks.
 
-    Made by :func:`laplace_toolkit.fit_laplace`. ``scale`` (N) and ``prior_precision`` (τ) can be set at
-    any time; everything that depends on them is closed-form in the stored curvature.
+    Made by :func:`laplace_toolkit.fit_laplace`. ``scale`` (N), ``prior_precision`` (τ) and ``noise_scale``
+    (σ², ``c = 1/σ²``) can be set at any time; everything that depends on them is closed-form in the stored
+    curvature. ``noise_scale`` starts at the maximum-likelihood value of the MAP residuals,
+    ``σ̂² = mean_d λ_d · mean_rows r_d²``, and :func:`laplace_toolkit.tune` learns it with τ.
     """
 
     def __init__(self, model: nn.Module, blocks: list[Block], likelihood: GaussianLikelihood,
-                 num_train: int, noise_variance: Tensor, structure: str, fisher: str,
+                 num_train: int, residual_variance: Tensor, structure: str, fisher: str,
                  scale: float | None = None, prior_precision: float = 1.0,
-                 map_params: dict[str, Tensor] | None = None, num_rows: int | None = None):
+                 map_params: dict[str, Tensor] | None = None, num_rows: int | None = None,
+                 noise_scale: float | None = None):
         self.model = model
         self.blocks = blocks
         self.likelihood = likelihood
         self.num_train = int(num_train)
         self.num_rows = self.num_train if num_rows is None else int(num_rows)  # residual rows (samples × steps)
-        self.noise_variance = noise_variance
+        self.residual_variance = residual_variance  # [D]: mean squared MAP residual per output
         self.structure, self.fisher = structure, fisher
         order = [n for n, _ in model.named_parameters()]
         names = {n for b in blocks for n in b.names}
@@ -57,6 +70,7 @@ class Posterior:
         self.map_params = map_params or {n: params[n].detach().clone() for n in self.names}
         self.scale = self.num_train if scale is None else scale
         self.prior_precision = prior_precision
+        self.noise_scale = self.residual_noise_scale() if noise_scale is None else noise_scale
 
     # -- hyperparameters -------------------------------------------------------------------------
     @property
@@ -78,6 +92,36 @@ class Posterior:
         self._prior = _positive("prior_precision (tau)", value)
 
     @property
+    def noise_scale(self) -> float:
+        """σ², the common noise level: ``noise_variance = σ² / likelihood.precision``."""
+        return self._noise_scale
+
+    @noise_scale.setter
+    def noise_scale(self, value: float) -> None:
+        self._noise_scale = _positive("noise_scale (sigma^2)", value)
+
+    def _precision(self) -> Tensor:
+        """λ_d ``[D]`` (float64) of the likelihood the curvature was estimated with."""
+        rv = self.residual_variance.double()
+        return self.likelihood.precision_like(rv).expand_as(rv)
+
+    def residual_noise_scale(self) -> float:
+        """The maximum-likelihood σ² of the MAP residuals for fixed ratios λ_d: ``mean_d λ_d σ̂²_d``."""
+        v = float((self._precision() * self.residual_variance.double()).mean())
+        return v if v > 0 and math.isfinite(v) else 1.0
+
+    @property
+    def noise_variance(self) -> Tensor:
+        """The likelihood's variance per output ``[D]``: ``σ² / λ_d``."""
+        return (self.noise_scale / self._precision()).to(self.residual_variance.dtype)
+
+    def curvature_scale(self, scale: float | None = None, noise_scale: float | None = None) -> float:
+        """The multiplier of the stored Fisher in the precision: ``N·c``, ``c = 1/σ²`` (``1/σ⁴`` empirical)."""
+        N = self.scale if scale is None else scale
+        s2 = self.noise_scale if noise_scale is None else noise_scale
+        return N / (s2 ** 2 if self.fisher == "empirical" else s2)
+
+    @property
     def num_params(self) -> int:
         """Number of Bayesian parameters (every selected parameter gets curvature)."""
         return sum(self.map_params[n].numel() for n in self.names)
@@ -90,42 +134,44 @@ class Posterior:
         return {n: merged[n] for n in self.names}
 
     def fisher_diagonal(self) -> dict[str, Tensor]:
-        """{name: diagonal of F} (of ``G ⊗ A`` for Kronecker layers), shaped like the parameters."""
+        """{name: diagonal of F} (of ``G ⊗ A`` for Kronecker layers) at the fitting precision λ."""
         return self._merge(b.fisher_diagonal() for b in self.blocks)
 
     def variance(self) -> dict[str, Tensor]:
-        """{name: marginal variance}, the exact diagonal of ``(N·F + τI)⁻¹``."""
-        return self._merge(b.variance(self.scale, self.prior_precision) for b in self.blocks)
+        """{name: marginal variance}, the exact diagonal of ``(N·c·F + τI)⁻¹``."""
+        return self._merge(b.variance(self.curvature_scale(), self.prior_precision) for b in self.blocks)
 
-    def log_det_precision(self, scale: float | None = None, prior_precision: float | None = None) -> Tensor:
-        """``log det(N·F + τI)`` (for the posterior's N and τ unless given)."""
-        N = self.scale if scale is None else scale
+    def log_det_precision(self, scale: float | None = None, prior_precision: float | None = None,
+                          noise_scale: float | None = None) -> Tensor:
+        """``log det(N·c·F + τI)`` (for the posterior's N, τ and σ² unless given)."""
+        Nc = self.curvature_scale(scale, noise_scale)
         tau = self.prior_precision if prior_precision is None else prior_precision
-        return sum(b.log_det_precision(N, tau) for b in self.blocks)
+        return sum(b.log_det_precision(Nc, tau) for b in self.blocks)
 
-    def log_likelihood(self) -> float:
+    def log_likelihood(self, noise_scale: float | None = None) -> float:
         """``log p(D | θ*)`` of the training data at θ_MAP, from the residuals of the fitting pass:
-        ``R · Σ_d [½ log(λ_d / 2π) − ½ λ_d σ̂²_d]`` (R residual rows, λ the likelihood precision,
-        σ̂² the per-output residual variance)."""
-        lam = self.likelihood.precision_like(self.noise_variance.double()).expand_as(self.noise_variance)
-        nv = self.noise_variance.double()
-        return float(self.num_rows * (0.5 * torch.log(lam / (2 * math.pi)) - 0.5 * lam * nv).sum())
+        ``R · Σ_d [½ log(λ_d / (2πσ²)) − ½ (λ_d/σ²) σ̂²_d]`` (R residual rows, σ̂² the per-output residual
+        variance)."""
+        s2 = self.noise_scale if noise_scale is None else noise_scale
+        lam = self._precision() / s2
+        rv = self.residual_variance.double()
+        return float(self.num_rows * (0.5 * torch.log(lam / (2 * math.pi)) - 0.5 * lam * rv).sum())
 
-    def log_evidence(self, scale: float | None = None, prior_precision: float | None = None) -> float:
-        """Laplace log marginal likelihood for (N, τ) (default: the posterior's), in O(P):
+    def log_evidence(self, scale: float | None = None, prior_precision: float | None = None,
+                     noise_scale: float | None = None) -> float:
+        """Laplace log marginal likelihood for (N, τ, σ²) (default: the posterior's), in O(P):
 
-        ``(N/n)·log p(D|θ*) + (P/2)·log τ − (τ/2)·‖θ*‖² − ½·log det(N·F + τI)``,
+        ``(N/n)·log p(D|θ*; σ²) + (P/2)·log τ − (τ/2)·‖θ*‖² − ½·log det(N·c·F + τI)``,
 
         the prior ``N(0, τ⁻¹I)`` over the Bayesian parameters and the likelihood tempered by ``N/n`` (n the
-        training samples; with N = n it is the standard evidence). Only the last three terms depend on τ.
+        training samples; with N = n it is the standard evidence).
         """
-        N = float(self.scale if scale is None else scale)
-        tau = float(self.prior_precision if prior_precision is None else prior_precision)
-        _positive("scale", N)
-        _positive("prior_precision", tau)
+        N = _positive("scale", self.scale if scale is None else scale)
+        tau = _positive("prior_precision", self.prior_precision if prior_precision is None else prior_precision)
+        s2 = _positive("noise_scale", self.noise_scale if noise_scale is None else noise_scale)
         sq = sum(float((self.map_params[n].double() ** 2).sum()) for n in self.names)
-        logdet = float(self.log_det_precision(N, tau))
-        return (N / self.num_train) * self.log_likelihood() + 0.5 * self.num_params * math.log(tau) \
+        logdet = float(self.log_det_precision(N, tau, s2))
+        return (N / self.num_train) * self.log_likelihood(s2) + 0.5 * self.num_params * math.log(tau) \
             - 0.5 * tau * sq - 0.5 * logdet
 
     # -- sampling --------------------------------------------------------------------------------
@@ -137,11 +183,11 @@ class Posterior:
         return [b.noise(int(n), g) for b in self.blocks]
 
     def deviations(self, noise: list[dict[str, Tensor]], scale: float | None = None,
-                   prior_precision: float | None = None) -> dict[str, Tensor]:
-        """``{name: [n, *shape]}`` deviations from θ_MAP for given noise and (N, τ)."""
-        N = self.scale if scale is None else scale
+                   prior_precision: float | None = None, noise_scale: float | None = None) -> dict[str, Tensor]:
+        """``{name: [n, *shape]}`` deviations from θ_MAP for given noise and (N, τ, σ²)."""
+        Nc = self.curvature_scale(scale, noise_scale)
         tau = self.prior_precision if prior_precision is None else prior_precision
-        return self._merge(b.scale_noise(z, N, tau) for b, z in zip(self.blocks, noise))
+        return self._merge(b.scale_noise(z, Nc, tau) for b, z in zip(self.blocks, noise))
 
     def sample_stacked(self, n: int, seed: int | torch.Generator = 0) -> dict[str, Tensor]:
         """``n`` parameter sets as ``{name: [n, *shape]}`` drawn from the posterior."""
@@ -156,7 +202,7 @@ class Posterior:
 
     # -- prediction ------------------------------------------------------------------------------
     def predict(self, inputs: Inputs, n_samples: int = 30, seed: int | torch.Generator = 0,
-                chunk_size: int | None = None, method: str = "mc") -> Prediction:
+                chunk_size: int | None = None, method: str | None = None) -> Prediction:
         """Predictive mean and variance at ``inputs`` (as in a loader's item), shaped like the output.
 
         ``method="mc"``: Monte-Carlo Bayesian model average over ``n_samples`` parameter sets (the paper's
@@ -166,9 +212,8 @@ class Posterior:
         ``method="glm"``: the linearised predictive, mean ``f(x; θ*)`` and variance ``diag(J Σ Jᵀ)``
         (no sampling; ``chunk_size`` bounds the samples whose Jacobians are held at once).
         """
+        method = DEFAULT_METHOD if method is None else method
         if method == "glm":
-            from .linearized import predict_glm
-
             device = self.map_params[self.names[0]].device
             with eval_mode(self.model):
                 return predict_glm(self, to_device(inputs, device), chunk_size)
@@ -205,25 +250,25 @@ class Posterior:
         return moments(outputs, self.noise_variance)
 
     def predict_loader(self, loader: Iterable, n_samples: int = 30, seed: int = 0,
-                       progress: bool = False, method: str = "mc", chunk_size: int | None = None
+                       progress: bool = False, method: str | None = None, chunk_size: int | None = None
                        ) -> tuple[Prediction, Tensor]:
-        """Predict over a whole loader (one set of parameter samples for ``"mc"``); returns (prediction, targets).
+        """Predict over a whole loader; returns (prediction, targets), pooled like :func:`concat_outputs`.
 
-        With ``chunk_size`` the samples are streamed per batch (re-drawn from ``seed``, so every batch sees
-        the same parameter sets) and memory holds ``chunk_size`` of them at a time.
+        ``"mc"``: one set of parameter samples for every batch; with ``chunk_size`` the samples are streamed
+        per batch (re-drawn from ``seed``, so every batch sees the same parameter sets) and memory holds
+        ``chunk_size`` of them at a time. ``"glm"``: ``chunk_size`` bounds the samples linearised at once.
         """
-        if chunk_size is not None:
-            method = "stream"
-        params = self.sample_stacked(n_samples, seed) if method == "mc" else None
+        method = DEFAULT_METHOD if method is None else method
+        if method not in ("mc", "glm"):
+            raise ValueError(f"method must be 'mc' or 'glm', got {method!r}")
+        params = self.sample_stacked(n_samples, seed) if method == "mc" and chunk_size is None else None
         preds, targets = [], []
         for i, item in enumerate(tqdm(loader, desc="predict", disable=not progress, leave=False)):
             x, y = split_batch(item, i)
             if params is not None:
                 preds.append(self.predict_with(x, params))
-            elif method == "stream":
-                preds.append(self.predict(x, n_samples, seed, chunk_size))
             else:
-                preds.append(self.predict(x, method=method))
+                preds.append(self.predict(x, n_samples, seed, chunk_size, method))
             targets.append(y)
         if not preds:
             raise ValueError("the loader yielded no batch")
@@ -234,62 +279,15 @@ class Posterior:
     # -- persistence -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything needed to rebuild the posterior beside the same model (plain tensors and lists)."""
-        return {
-            "format_version": FORMAT_VERSION,
-            "names": list(self.names),
-            "shapes": [list(self.map_params[n].shape) for n in self.names],
-            "map_params": {n: self.map_params[n] for n in self.names},
-            "blocks": [b.state_dict() for b in self.blocks],
-            "likelihood": self.likelihood.state_dict(),
-            "num_train": self.num_train,
-            "num_rows": self.num_rows,
-            "noise_variance": self.noise_variance,
-            "structure": self.structure,
-            "fisher": self.fisher,
-            "scale": self.scale,
-            "prior_precision": self.prior_precision,
-        }
+        from .persistence import posterior_state
+
+        return posterior_state(self)
 
     def save(self, path: str | Path) -> None:
-        """Write :meth:`state_dict` with ``torch.save``."""
+        """Write :meth:`state_dict` with ``torch.save`` (see :mod:`laplace_toolkit.persistence`)."""
         torch.save(self.state_dict(), path)
 
     def __repr__(self) -> str:
         return (f"Posterior(structure={self.structure!r}, fisher={self.fisher!r}, "
                 f"num_params={self.num_params}, scale={self.scale:.4g}, "
-                f"prior_precision={self.prior_precision:.4g})")
-
-
-def load_posterior(path: str | Path, model: nn.Module) -> Posterior:
-    """Load a posterior saved by :meth:`Posterior.save` for ``model``.
-
-    Uses ``torch.load(weights_only=True)``; refuses a file whose parameter names or shapes differ from
-    the model's, naming the first mismatch.
-    """
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(state, dict) or state.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path} is not a laplace_toolkit posterior (format {FORMAT_VERSION})")
-    params = dict(model.named_parameters())
-    for name, shape in zip(state["names"], state["shapes"]):
-        if name not in params:
-            raise ValueError(f"the posterior in {path} has parameter '{name}', which the model lacks")
-        if list(params[name].shape) != list(shape):
-            raise ValueError(
-                f"parameter '{name}' has shape {tuple(params[name].shape)} in the model but "
-                f"{tuple(shape)} in the posterior saved in {path}"
-            )
-    device = params[state["names"][0]].device
-    mv = lambda t: t.to(device)  # noqa: E731
-    blocks: list[Block] = []
-    for b in state["blocks"]:
-        if b["kind"] == "diag":
-            blocks.append(DiagonalBlock({n: mv(f) for n, f in b["fisher"].items()}))
-        else:
-            blocks.append(KroneckerBlock.from_state(
-                {k: mv(v) if isinstance(v, Tensor) else v for k, v in b.items()}))
-    return Posterior(
-        model, blocks, GaussianLikelihood(state["likelihood"]["precision"]), state["num_train"],
-        mv(state["noise_variance"]), state["structure"], state["fisher"], scale=state["scale"],
-        prior_precision=state["prior_precision"],
-        map_params={n: mv(t) for n, t in state["map_params"].items()}, num_rows=state.get("num_rows"),
-    )
+                f"prior_precision={self.prior_precision:.4g}, noise_scale={self.noise_scale:.4g})")

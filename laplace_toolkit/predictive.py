@@ -7,15 +7,12 @@
 
 from __future__ import annotations
 
-from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Iterator
-
 import torch
 from torch import Tensor, nn
 from torch.func import functional_call, vmap
 
-from .batches import Inputs, batch_size, call
+from .batches import Inputs, batch_size, call, eval_mode  # noqa: F401 (eval_mode re-exported)
 
 
 @dataclass
@@ -30,18 +27,6 @@ class Prediction:
     def std(self) -> Tensor:
         """``sqrt(total_variance)``."""
         return self.total_variance.sqrt()
-
-
-@contextmanager
-def eval_mode(model: nn.Module) -> Iterator[None]:
-    """Put every module in eval mode and restore each module's own flag on exit."""
-    flags = [(m, m.training) for m in model.modules()]
-    model.eval()
-    try:
-        yield
-    finally:
-        for m, flag in flags:
-            m.training = flag
 
 
 #: batches up to this size run all parameter sets at once with ``vmap``; larger ones loop (on a CPU

@@ -1,8 +1,17 @@
-"""Optuna tuning of N (``scale``) and τ (``prior_precision``) on a validation split.
+"""Tuning the hyperparameters of a posterior: τ (``prior_precision``), the noise level σ² (``noise_scale``)
+and N (``scale``).
+
+- ``tune(post)``: τ and σ² maximise the Laplace evidence of the training data (:mod:`.evidence`).
+- ``tune(post, val_loader)``: τ and σ² maximise the evidence of the training data plus the log predictive
+  likelihood of the validation data, ``log p(D_train) + log p(D_val | D_train) ≈ log p(D_train ∪ D_val)``:
+  the validation data informs the choice without being able to shrink the variance where it has no points.
+- ``objective="nll"`` (or ``"crps"``, ``"calibration"``, a callable): the paper's recipe, an Optuna study
+  over (N, τ) by the validation objective alone, σ² fixed.
 
 A trial never touches the training data, never refits and never re-decomposes: the validation batches
 and the posterior's standard-normal draws are fixed once (common random numbers), so the objective is
-a deterministic, smooth function of (N, τ), and a trial costs one prediction over the validation set.
+a deterministic, smooth function of the hyperparameters, and a trial costs one prediction over the
+validation set (one re-contraction of fixed Jacobians for the GLM predictive).
 """
 
 from __future__ import annotations
@@ -15,14 +24,17 @@ from dataclasses import dataclass
 from typing import Callable, Iterable
 
 import optuna
+import torch
 from torch import Tensor
 
 from . import metrics
-from .batches import concat_outputs, split_batch, to_device
-from .evidence import maximise_evidence
-from .linearized import jacobian_variance, jacobians
-from .posterior import Posterior
-from .predictive import Prediction, eval_mode
+from .batches import concat_outputs, eval_mode, split_batch, to_device
+from scipy import optimize
+
+from .evidence import maximise_evidence, noise_range
+from .linearized import glm_variance, linearise_chunks
+from .posterior import DEFAULT_METHOD, Posterior
+from .predictive import Prediction
 
 Objective = Callable[[Prediction, Tensor], float]
 
@@ -48,13 +60,14 @@ OBJECTIVES: dict[str, Objective] = {"nll": _nll, "crps": _crps, "calibration": _
 
 @dataclass
 class TuneResult:
-    """Best (N, τ) found, its objective value, the value at the posterior's starting (N, τ), the study."""
+    """Best (N, τ, σ²) found, its objective value (minimised), the value at the starting point, the study."""
 
     scale: float
     prior_precision: float
     value: float
     initial_value: float
-    study: optuna.Study | None  # None for objective="evidence" (no trials)
+    study: optuna.Study | None  # None for the evidence objectives (no Optuna trials)
+    noise_scale: float = float("nan")
 
 
 def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
@@ -81,7 +94,7 @@ class ValidationEvaluator:
     """Evaluates (N, τ) on fixed validation batches with fixed noise draws (common random numbers)."""
 
     def __init__(self, posterior: Posterior, val_loader: Iterable, n_samples: int = 30, seed: int = 0,
-                 method: str = "mc"):
+                 method: str = DEFAULT_METHOD):
         device = posterior.map_params[posterior.names[0]].device
         self.posterior = posterior
         self.batches = []
@@ -96,30 +109,40 @@ class ValidationEvaluator:
         self.method = method
         if method == "glm":  # Jacobians do not depend on (N, τ): computed once, re-contracted per trial
             with eval_mode(posterior.model):
-                self.jacobians = [jacobians(posterior, x) for x, _ in self.batches]
+                self.linearised = [linearise_chunks(posterior, x) for x, _ in self.batches]
         else:
             self.noise = posterior.noise(n_samples, seed)
 
-    def predictions(self, scale: float, prior_precision: float) -> Iterable[Prediction]:
-        """One :class:`Prediction` per validation batch, for the given (N, τ)."""
+    def predictions(self, scale: float, prior_precision: float,
+                    noise_scale: float | None = None) -> Iterable[Prediction]:
+        """One :class:`Prediction` per validation batch, for the given (N, τ, σ²) (σ² default: the posterior's)."""
+        post = self.posterior
+        s2 = post.noise_scale if noise_scale is None else noise_scale
+        noise = post.noise_variance * (s2 / post.noise_scale)
         if self.method == "glm":
-            noise = self.posterior.noise_variance
-            for mean, chunks in self.jacobians:
-                var = jacobian_variance(self.posterior, chunks, mean.shape[1:], scale, prior_precision)
+            for chunks in self.linearised:
+                mean = torch.cat([c.mean for c in chunks])
+                var = glm_variance(post, chunks, scale, prior_precision, s2)
                 yield Prediction(mean, var, var + noise.to(mean))
             return
-        dev = self.posterior.deviations(self.noise, scale, prior_precision)
-        mp = self.posterior.map_params
+        dev = post.deviations(self.noise, scale, prior_precision, s2)
+        mp = post.map_params
         params = {k: mp[k] + d.to(mp[k]) for k, d in dev.items()}
         for x, _ in self.batches:
-            yield self.posterior.predict_with(x, params)
+            pred = post.predict_with(x, params)
+            yield Prediction(pred.mean, pred.variance, pred.variance + noise.to(pred.variance))
+
+    def log_likelihood(self, scale: float, prior_precision: float, noise_scale: float | None = None) -> float:
+        """``Σ log N(y; mean, total_variance)`` over every validation element (the predictive log likelihood)."""
+        pred = _cat(list(self.predictions(scale, prior_precision, noise_scale)))
+        return -_nll(pred, self.targets) * self.targets.numel()
 
     def evaluate(self, scale: float, prior_precision: float, objective: str | Objective = "nll",
-                 report: Callable[[float, int], None] | None = None) -> float:
+                 report: Callable[[float, int], None] | None = None, noise_scale: float | None = None) -> float:
         """The objective over the whole validation set; ``report(value_so_far, step)`` after each batch."""
         fn = _objective_fn(objective)
         preds: list[Prediction] = []
-        for step, pred in enumerate(self.predictions(scale, prior_precision)):
+        for step, pred in enumerate(self.predictions(scale, prior_precision, noise_scale)):
             preds.append(pred)
             if report is not None and step < len(self.batches) - 1:
                 report(fn(_cat(preds), concat_outputs([y for _, y in self.batches[:step + 1]])), step)
@@ -148,72 +171,101 @@ def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int 
     raise AssertionError("unreachable")
 
 
+def _joint_evidence(posterior: Posterior, evaluator: ValidationEvaluator, prior_range: tuple[float, float],
+                    learn_noise: bool, start: tuple[float, float], tol: float = 1e-4) -> tuple[float, float, float]:
+    """``(τ, σ², value)`` minimising ``−log Z(τ, σ²) − log p(D_val | τ, σ²)`` by Nelder–Mead from ``start``."""
+    p_lo, p_hi = (math.log10(b) for b in prior_range)
+    n_lo, n_hi = (math.log10(b) for b in noise_range(posterior))
+
+    fixed_noise = math.log10(posterior.noise_scale)
+
+    def f(z) -> float:
+        tau, s2 = 10.0 ** z[0], 10.0 ** (z[1] if learn_noise else fixed_noise)
+        value = -posterior.log_evidence(None, tau, s2) - evaluator.log_likelihood(posterior.scale, tau, s2)
+        return value if math.isfinite(value) else 1e300
+
+    z0 = [math.log10(start[0]), min(max(math.log10(start[1]), n_lo), n_hi)][:2 if learn_noise else 1]
+    bounds = [(p_lo, p_hi), (n_lo, n_hi)][:len(z0)]
+    res = optimize.minimize(f, z0, method="Nelder-Mead", bounds=bounds,
+                            options={"xatol": tol, "fatol": 1e-9, "maxiter": 400})
+    best = list(res.x) if res.fun <= f(z0) else z0
+    s2 = 10.0 ** best[1] if learn_noise else posterior.noise_scale
+    return 10.0 ** best[0], s2, float(f(best))
+
+
 def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int = 50,
-         objective: str | Objective = "nll",
+         objective: str | Objective | None = None,
          n_samples: int = 30, seed: int = 0, storage: str | optuna.storages.BaseStorage | None = None,
          study_name: str | None = None, scale_range: tuple[float, float] = DEFAULT_SCALE_RANGE,
          prior_range: tuple[float, float] = DEFAULT_PRIOR_RANGE, sampler: optuna.samplers.BaseSampler | None = None,
          pruner: optuna.pruners.BasePruner | None = None, timeout: float | None = None,
-         progress: bool = True, method: str = "mc") -> TuneResult:
-    """Tune N and τ by minimising ``objective`` on ``val_loader``; sets them on ``posterior``.
+         progress: bool = True, method: str | None = None, learn_noise: bool = True) -> TuneResult:
+    """Tune the posterior's hyperparameters and set them on it; the obvious call needs no keyword.
+
+    ``tune(post)``: τ and the noise level σ² maximise the Laplace evidence (no validation data; N stays).
+    ``tune(post, val_loader)``: τ and σ² maximise the evidence plus the validation log likelihood
+    (``objective="evidence+nll"``), which uses the validation data without letting an in-range split
+    shrink the variance away from the data.
 
     Args:
-        objective: ``"nll"`` (Gaussian NLL of ``total_variance``), ``"crps"``, ``"calibration"``
-            (miscalibration area), or a callable ``(Prediction, targets) -> float``; always minimised.
-            ``"evidence"``: τ maximising ``posterior.log_evidence()`` at the current N (no validation data,
-            no trials; ``value`` is −log evidence). ``"evidence+nll"``: τ by the evidence, then N alone by
-            validation NLL (see docs/tuning.md for when to prefer which).
-        method: the predictive the validation objective is computed with, ``"mc"`` or ``"glm"``.
-        n_trials: trials run by this call (a resumed or shared study keeps its earlier trials).
-        n_samples, seed: posterior samples per prediction (the paper's T = 30) and their seed.
+        objective: default ``"evidence"`` without and ``"evidence+nll"`` with ``val_loader``. The paper's
+            recipe, an Optuna study over (N, τ) by a validation objective alone (σ² fixed): ``"nll"``
+            (Gaussian NLL of ``total_variance``), ``"crps"``, ``"calibration"`` (miscalibration area), or a
+            callable ``(Prediction, targets) -> float``; always minimised.
+        method: the predictive the validation objective is computed with, ``"glm"`` or ``"mc"`` (default: the
+            posterior's default predictive, :data:`laplace_toolkit.posterior.DEFAULT_METHOD`).
+        learn_noise: learn σ² with τ (the evidence objectives); false keeps ``posterior.noise_scale``.
+        n_trials: Optuna trials run by this call (a resumed or shared study keeps its earlier trials).
+        n_samples, seed: posterior samples per MC prediction (the paper's T = 30) and their seed.
         storage: None (in memory) or an Optuna storage URL, e.g. ``"sqlite:///tune.db"``: resumable,
             and several processes may tune one study together.
         study_name: the study's name in ``storage`` (default ``"laplace_toolkit"``).
         scale_range, prior_range: log-uniform ranges for N and τ (default 1e-4 … 1e10 each).
-        sampler: default ``GPSampler(seed=seed)`` (Gaussian-process Bayesian optimisation: the
-            objective is smooth and deterministic); pruner: default none (``optuna.pruners`` prune
-            over validation batches).
-        timeout: seconds for this call. progress: Optuna's progress bar.
+        sampler: default ``GPSampler(seed=seed)``; pruner: default none (``optuna.pruners`` prune over
+            validation batches). timeout: seconds for this call. progress: Optuna's progress bar.
 
-    The first trial of a new study is the posterior's current (N, τ), so the result is never worse
-    than the starting point. NaN or inf objective values mark a trial as failed; the study goes on.
+    The first Optuna trial of a new study is the posterior's current (N, τ). NaN or inf objective values
+    mark a trial as failed; the study goes on. ``TuneResult.value`` is the minimised objective (for the
+    evidence objectives: −log Z, and −log Z − log p(D_val) for ``"evidence+nll"``).
     """
     s_lo, s_hi = _check_range("scale_range", scale_range)
     p_lo, p_hi = _check_range("prior_range", prior_range)
     if not isinstance(n_trials, int) or n_trials < 1:
         raise ValueError(f"n_trials must be a positive integer, got {n_trials!r}")
-    fixed_prior = None
+    if objective is None:
+        objective = "evidence" if val_loader is None else "evidence+nll"
+    method = DEFAULT_METHOD if method is None else method
     if objective in ("evidence", "evidence+nll"):
-        initial_evidence = posterior.log_evidence()
-        fixed_prior, log_z = maximise_evidence(posterior, (p_lo, p_hi))
+        initial_evidence = -posterior.log_evidence()
+        best = maximise_evidence(posterior, (p_lo, p_hi), learn_noise=learn_noise)
         if objective == "evidence":
-            posterior.prior_precision = fixed_prior
-            return TuneResult(posterior.scale, fixed_prior, -log_z, -initial_evidence, None)
-        objective = "nll"
+            posterior.prior_precision, posterior.noise_scale = best.prior_precision, best.noise_scale
+            return TuneResult(posterior.scale, best.prior_precision, -best.log_evidence, initial_evidence, None,
+                              best.noise_scale)
+        if val_loader is None:
+            raise ValueError("objective='evidence+nll' needs a val_loader")
+        evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed, method)
+        initial = initial_evidence - evaluator.log_likelihood(posterior.scale, posterior.prior_precision)
+        tau, s2, value = _joint_evidence(posterior, evaluator, (p_lo, p_hi), learn_noise,
+                                         (best.prior_precision, best.noise_scale))
+        posterior.prior_precision, posterior.noise_scale = tau, s2
+        return TuneResult(posterior.scale, tau, value, initial, None, s2)
     if val_loader is None:
         raise ValueError(f"objective={objective!r} needs a val_loader")
     fn = _objective_fn(objective)
     evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed, method)
     start = (posterior.scale, posterior.prior_precision)
     initial = evaluator.evaluate(*start, fn)
-    if fixed_prior is not None:
-        posterior.prior_precision = fixed_prior
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = _open_study(storage, study_name, sampler or optuna.samplers.GPSampler(seed=seed),
                         pruner or optuna.pruners.NopPruner())
     if not study.trials and s_lo <= start[0] <= s_hi and p_lo <= start[1] <= p_hi:
-        first = {"log10_scale": math.log10(start[0])}
-        if fixed_prior is None:
-            first["log10_prior"] = math.log10(start[1])
-        study.enqueue_trial(first)
+        study.enqueue_trial({"log10_scale": math.log10(start[0]), "log10_prior": math.log10(start[1])})
 
     def run(trial: optuna.Trial) -> float:
         log_n = trial.suggest_float("log10_scale", math.log10(s_lo), math.log10(s_hi))
-        if fixed_prior is None:
-            log_t = trial.suggest_float("log10_prior", math.log10(p_lo), math.log10(p_hi))
-        else:
-            log_t = math.log10(fixed_prior)
+        log_t = trial.suggest_float("log10_prior", math.log10(p_lo), math.log10(p_hi))
 
         def report(value: float, step: int) -> None:
             if math.isfinite(value):
@@ -230,7 +282,8 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     completed = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not completed:
         raise RuntimeError("no tuning trial completed; the posterior keeps its (N, tau)")
-    best = study.best_trial
-    posterior.scale = 10.0 ** best.params["log10_scale"]
-    posterior.prior_precision = fixed_prior if fixed_prior is not None else 10.0 ** best.params["log10_prior"]
-    return TuneResult(posterior.scale, posterior.prior_precision, float(best.value), initial, study)
+    best_trial = study.best_trial
+    posterior.scale = 10.0 ** best_trial.params["log10_scale"]
+    posterior.prior_precision = 10.0 ** best_trial.params["log10_prior"]
+    return TuneResult(posterior.scale, posterior.prior_precision, float(best_trial.value), initial, study,
+                      posterior.noise_scale)

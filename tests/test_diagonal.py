@@ -1,11 +1,14 @@
 """The diagonal Fisher of every type equals a brute-force dense computation."""
 
+import functools
 import pytest
 import torch
 from dense import dense_fisher, flat
 from models import ConvBN, Custom, DictTupleModel, GRUHead, RecurrentAttention, mlp
 
 import laplace_toolkit as lt
+
+fit_diag = functools.partial(lt.fit_laplace, structure="diag")
 
 
 def _data(kind, B=6, seed=0):
@@ -35,7 +38,7 @@ def test_diagonal_matches_dense(kind, fisher):
     model, x, y = _data(kind)
     prec = torch.tensor([2.0, 0.5], dtype=torch.float64)
     loader = _loader(x, y)
-    post = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(prec), fisher=fisher,
+    post = fit_diag(model, loader, likelihood=lt.GaussianLikelihood(prec), fisher=fisher,
                           mc_samples=2, seed=3, progress=False)
     names = post.names
     assert names == [n for n, _ in model.named_parameters()]
@@ -55,7 +58,7 @@ def test_dict_and_tuple_inputs(as_dict):
     for i in (0, 3):
         inp = {"x": x[i:i + 3], "idx": idx[i:i + 3]} if as_dict else (x[i:i + 3], idx[i:i + 3])
         batches.append((inp, y[i:i + 3]))
-    post = lt.fit_laplace(model, batches, fisher="exact", progress=False)
+    post = fit_diag(model, batches, fisher="exact", progress=False)
     ref = torch.diagonal(dense_fisher(model, post.names, batches, 1.0, "exact"))
     torch.testing.assert_close(flat(post.fisher_diagonal(), post.names), ref)
     # the padding row of the embedding never gets a gradient
@@ -65,9 +68,9 @@ def test_dict_and_tuple_inputs(as_dict):
 def test_mc_fisher_converges_to_exact():
     model, x, y = _data("mlp", B=8)
     loader = _loader(x, y, 4)
-    exact = flat(lt.fit_laplace(model, loader, fisher="exact", progress=False).fisher_diagonal(),
+    exact = flat(fit_diag(model, loader, fisher="exact", progress=False).fisher_diagonal(),
                  [n for n, _ in model.named_parameters()])
-    mc = lt.fit_laplace(model, loader, fisher="mc", mc_samples=4000, seed=0, progress=False)
+    mc = fit_diag(model, loader, fisher="mc", mc_samples=4000, seed=0, progress=False)
     got = flat(mc.fisher_diagonal(), mc.names)
     # relative error of an average of 4000 squared Gaussians: a few percent at most
     assert ((got - exact).abs() / exact.clamp_min(1e-3)).max() < 0.1
@@ -75,20 +78,26 @@ def test_mc_fisher_converges_to_exact():
 
 def test_subset_last_layer_only():
     model, x, y = _data("mlp")
-    post = lt.fit_laplace(model, _loader(x, y), fisher="exact", subset="2", progress=False)
+    post = fit_diag(model, _loader(x, y), fisher="exact", subset="2", progress=False)
     assert post.names == ["2.weight", "2.bias"]
     assert post.num_params == 6 * 2 + 2
     ref = torch.diagonal(dense_fisher(model, post.names, _loader(x, y), 1.0, "exact"))
     torch.testing.assert_close(flat(post.fisher_diagonal(), post.names), ref)
-    post2 = lt.fit_laplace(model, _loader(x, y), subset=lambda n, p: n.endswith("bias"),
+    post2 = fit_diag(model, _loader(x, y), subset=lambda n, p: n.endswith("bias"),
                            progress=False)
     assert post2.names == ["0.bias", "2.bias"]
 
 
-def test_noise_variance_is_training_mse():
+def test_residual_variance_is_training_mse_and_the_noise_its_fixed_ratio_mle():
     model, x, y = _data("lstm_mha")
-    post = lt.fit_laplace(model, _loader(x, y), progress=False)
+    post = fit_diag(model, _loader(x, y), progress=False)
     with torch.no_grad():
         model.eval()
         ref = ((model(x) - y) ** 2).reshape(-1, 2).mean(0)
-    torch.testing.assert_close(post.noise_variance, ref)
+    torch.testing.assert_close(post.residual_variance, ref)
+    # unit ratios: the maximum-likelihood common variance is the mean of the per-output MSEs
+    torch.testing.assert_close(post.noise_variance, ref.mean().expand(2))
+    weighted = fit_diag(model, _loader(x, y), likelihood=lt.GaussianLikelihood([1.0, 4.0]), progress=False)
+    s2 = float((torch.tensor([1.0, 4.0], dtype=ref.dtype) * ref).mean())
+    assert weighted.noise_scale == pytest.approx(s2, rel=1e-12)
+    torch.testing.assert_close(weighted.noise_variance, s2 / torch.tensor([1.0, 4.0], dtype=ref.dtype))

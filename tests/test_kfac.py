@@ -21,7 +21,7 @@ def _linear_problem(n=40, seed=0):
 def test_single_linear_exact_kfac_is_exact():
     model, loader = _linear_problem()
     prec = torch.tensor([2.0, 0.5], dtype=torch.float64)
-    post = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(prec), structure="kfac",
+    post = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(prec), structure="kfac", noise_scale=1.0,
                           fisher="exact", progress=False)
     assert isinstance(post.blocks[0], KroneckerBlock) and len(post.blocks) == 1
     post.scale, post.prior_precision = 7.0, 0.3
@@ -55,7 +55,7 @@ def test_two_layer_factors_match_hand_computed():
     x = torch.randn(8, 3, dtype=torch.float64)
     y = torch.randn(8, 2, dtype=torch.float64)
     prec = torch.tensor([1.5, 3.0], dtype=torch.float64)
-    post = lt.fit_laplace(model, [(x, y)], likelihood=lt.GaussianLikelihood(prec), structure="kfac",
+    post = lt.fit_laplace(model, [(x, y)], likelihood=lt.GaussianLikelihood(prec), structure="kfac", noise_scale=1.0,
                           fisher="exact", progress=False)
     blocks = {b.weight: b for b in post.blocks}
     # by hand: activations and, per output k, gradients of sqrt(λ_k) f_k w.r.t. each pre-activation
@@ -84,7 +84,7 @@ def test_lstm_attention_model_under_kfac_keeps_every_parameter():
     model = RecurrentAttention().double()
     x, y = torch.randn(6, 5, 3, dtype=torch.float64), torch.randn(6, 5, 2, dtype=torch.float64)
     loader = [(x[:3], y[:3]), (x[3:], y[3:])]
-    kfac = lt.fit_laplace(model, loader, structure="kfac", fisher="exact", progress=False)
+    kfac = lt.fit_laplace(model, loader, structure="kfac", noise_scale=1.0, fisher="exact", progress=False)
     diag = lt.fit_laplace(model, loader, structure="diag", fisher="exact", progress=False)
     assert kfac.num_params == sum(p.numel() for p in model.parameters())
     kron = [b for b in kfac.blocks if isinstance(b, KroneckerBlock)]
@@ -98,7 +98,7 @@ def test_lstm_attention_model_under_kfac_keeps_every_parameter():
 
 def test_changing_n_and_tau_is_closed_form_without_eigendecomposition(monkeypatch):
     model, loader = _linear_problem()
-    post = lt.fit_laplace(model, loader, structure="kfac", fisher="mc", progress=False)
+    post = lt.fit_laplace(model, loader, structure="kfac", noise_scale=1.0, fisher="mc", progress=False)
     blk = post.blocks[0]
     calls = []
     real = torch.linalg.eigh
@@ -121,7 +121,7 @@ def test_conv_kfac_factors_use_unfolded_patches():
     model = nn.Sequential(conv, nn.Flatten())
     x = torch.randn(4, 2, 4, 4, dtype=torch.float64)
     y = torch.randn(4, 48, dtype=torch.float64)
-    post = lt.fit_laplace(model, [(x, y)], structure="kfac", fisher="exact", progress=False)
+    post = lt.fit_laplace(model, [(x, y)], structure="kfac", noise_scale=1.0, fisher="exact", progress=False)
     (blk,) = post.blocks
     patches = torch.nn.functional.unfold(x, 3, padding=1).transpose(1, 2)  # [B, 16, 18]
     a = torch.cat([patches, torch.ones(4, 16, 1, dtype=torch.float64)], -1).reshape(-1, 19)

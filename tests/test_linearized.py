@@ -8,7 +8,6 @@ import torch
 from torch import nn
 
 import laplace_toolkit as lt
-from laplace_toolkit.linearized import jacobians
 from tests.dense import per_sample_jacobians
 
 
@@ -22,7 +21,7 @@ def linear_problem(d_in=3, d_out=2, n=64, seed=0):
 
 def test_glm_of_a_linear_model_is_the_closed_form_and_the_mc_limit():
     model, loader, x = linear_problem()
-    post = lt.fit_laplace(model, loader, fisher="exact", progress=False)
+    post = lt.fit_laplace(model, loader, structure="diag", fisher="exact", progress=False)
     post.scale, post.prior_precision = 7.0, 2.0
     pred = post.predict(x[:5], method="glm")
     var = post.variance()
@@ -31,13 +30,13 @@ def test_glm_of_a_linear_model_is_the_closed_form_and_the_mc_limit():
     torch.testing.assert_close(pred.variance, closed)
     torch.testing.assert_close(pred.mean, model(x[:5]).detach())
     torch.testing.assert_close(pred.total_variance, closed + post.noise_variance)
-    mc = post.predict(x[:5], n_samples=40000, seed=1)
+    mc = post.predict(x[:5], n_samples=40000, seed=1, method="mc")
     torch.testing.assert_close(mc.variance, closed, rtol=0.04, atol=0)
 
 
 def test_glm_of_kfac_single_linear_equals_dense():
     model, loader, x = linear_problem(d_in=4, d_out=3)
-    post = lt.fit_laplace(model, loader, structure="kfac", fisher="exact", progress=False)
+    post = lt.fit_laplace(model, loader, structure="kfac", fisher="exact", noise_scale=1.0, progress=False)
     post.scale, post.prior_precision = 5.0, 0.7
     blk = post.blocks[0]
     # dense precision N·(G⊗A) + τI over the row-major flattening of [W, b]
@@ -57,15 +56,14 @@ def test_glm_sequence_outputs_match_dense_jacobians():
     model = nn.Sequential(nn.Linear(3, 5), nn.Tanh(), nn.Linear(5, 2)).double()
     g = torch.Generator().manual_seed(2)
     x = torch.randn(6, 4, 3, generator=g, dtype=torch.float64)  # [B, T, D]
-    post = lt.fit_laplace(model, [(x, torch.zeros(6, 4, 2, dtype=torch.float64))], progress=False)
+    post = lt.fit_laplace(model, [(x, torch.zeros(6, 4, 2, dtype=torch.float64))], structure="diag", progress=False)
     post.prior_precision = 3.0
     names = post.names
     J = per_sample_jacobians(model, names, x)  # [B, T·2, P]
     v = torch.cat([post.variance()[n].reshape(-1) for n in names])
     dense = torch.einsum("bkp,p->bk", J ** 2, v).reshape(6, 4, 2)
     torch.testing.assert_close(post.predict(x, method="glm", chunk_size=4).variance, dense)
-    mean, chunks = jacobians(post, x, chunk_size=4)
-    assert len(chunks) == 2 and chunks[0]["0.weight"].shape == (4, 4, 2, 5, 3)
+    torch.testing.assert_close(post.predict(x, method="glm").variance, dense)
 
 
 def test_log_evidence_of_bayesian_linear_regression_is_the_closed_form():
@@ -82,7 +80,7 @@ def test_log_evidence_of_bayesian_linear_regression_is_the_closed_form():
         model.weight.copy_(w_map[:d].T)
         model.bias.copy_(w_map[d])
     post = lt.fit_laplace(model, [(x, y)], likelihood=lt.GaussianLikelihood(lam), structure="kfac", fisher="exact",
-                          prior_precision=tau, progress=False)
+                          prior_precision=tau, noise_scale=1.0, progress=False)
     cov_y = X @ X.T / tau + torch.eye(n, dtype=torch.float64) / lam
     closed = torch.distributions.MultivariateNormal(torch.zeros(n, dtype=torch.float64), cov_y).log_prob(y[:, 0])
     assert post.log_evidence() == pytest.approx(float(closed), rel=1e-9)
@@ -91,15 +89,6 @@ def test_log_evidence_of_bayesian_linear_regression_is_the_closed_form():
     for t in (best.prior_precision * 0.8, best.prior_precision * 1.25):
         assert post.log_evidence(prior_precision=t) < -best.value
     assert post.prior_precision == best.prior_precision and best.study is None
-
-
-def test_evidence_then_nll_tunes_n_at_the_evidence_tau():
-    model, loader, x = linear_problem()
-    post = lt.fit_laplace(model, loader, progress=False)
-    tau, _ = __import__("laplace_toolkit.evidence", fromlist=["x"]).maximise_evidence(post, (1e-4, 1e10))
-    result = lt.tune(post, loader, n_trials=6, objective="evidence+nll", method="glm", progress=False)
-    assert result.prior_precision == pytest.approx(tau) and post.prior_precision == pytest.approx(tau)
-    assert all(set(t.params) == {"log10_scale"} for t in result.study.trials)
 
 
 def test_glm_tuning_matches_glm_prediction():
@@ -138,3 +127,47 @@ def test_predict_rejects_unknown_method():
     with pytest.raises(ValueError, match="method must be"):
         post.predict(x, method="laplace")
     assert math.isfinite(post.log_evidence())
+
+
+def _dense_glm_variance(post, x):
+    """Independent path: dense per-sample Jacobians (plain autograd) contracted by each block's own
+    ``jacobian_variance`` (rows of J Σ Jᵀ from full Jacobian rows)."""
+    J = per_sample_jacobians(post.model, post.names, x)  # [B, K, P]
+    B, K, _ = J.shape
+    rows = J.reshape(B * K, -1)
+    shapes = [post.map_params[n].shape for n in post.names]
+    jac = dict(zip(post.names, [r.reshape(B * K, *s) for r, s in
+                                zip(rows.split([s.numel() for s in shapes], dim=1), shapes)]))
+    Nc = post.curvature_scale()
+    var = sum(b.jacobian_variance({n: jac[n] for n in b.names}, Nc, post.prior_precision) for b in post.blocks)
+    return var.reshape(B, K)
+
+
+@pytest.mark.parametrize("structure", ["diag", "kfac", "full"])
+@pytest.mark.parametrize("kind", ["mlp", "conv", "lstm_mha", "gru", "dict", "custom"])
+def test_fast_glm_variance_equals_dense_jacobians(kind, structure):
+    from tests.models import ConvBN, Custom, DictTupleModel, GRUHead, RecurrentAttention, mlp
+
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(1)
+    r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    if kind == "mlp":
+        model, x, y = mlp(), r(5, 3), r(5, 2)
+    elif kind == "conv":
+        model, x, y = ConvBN().double(), r(5, 2, 8, 8), r(5, 2)
+    elif kind == "lstm_mha":
+        model, x, y = RecurrentAttention().double(), r(5, 4, 3), r(5, 4, 2)
+    elif kind == "gru":
+        model, x, y = GRUHead().double(), r(5, 4, 3), r(5, 2)
+    elif kind == "dict":
+        model = DictTupleModel().double()
+        x = (r(5, 4), torch.randint(0, 5, (5, 3), generator=g))
+        y = r(5, 2)
+    else:
+        model, x, y = Custom().double(), r(5, 3), r(5, 2)
+    post = lt.fit_laplace(model, [(x, y)], structure=structure, fisher="exact", progress=False)
+    post.prior_precision, post.noise_scale = 0.7, 0.4
+    got = post.predict(x, method="glm", chunk_size=3).variance
+    flat_x = x if not isinstance(x, tuple) else x
+    dense = _dense_glm_variance(post, flat_x).reshape(got.shape)
+    torch.testing.assert_close(got, dense)

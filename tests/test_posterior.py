@@ -19,12 +19,16 @@ def _fit(model=None, n=12, **kw):
 
 
 def test_diag_variance_formula_and_defaults():
-    post, _ = _fit(fisher="exact")
+    post, _ = _fit(fisher="exact", structure="diag")
     assert post.scale == 12 and post.prior_precision == 1.0
     f = post.fisher_diagonal()
     post.scale, post.prior_precision = 3.5, 0.25
+    c = 1.0 / post.noise_scale  # the stored Fisher is at unit precision; the learned noise rescales it
     for n, v in post.variance().items():
-        torch.testing.assert_close(v, 1.0 / (3.5 * f[n] + 0.25))
+        torch.testing.assert_close(v, 1.0 / (3.5 * c * f[n] + 0.25))
+    post.noise_scale = 0.2
+    for n, v in post.variance().items():
+        torch.testing.assert_close(v, 1.0 / (3.5 * 5.0 * f[n] + 0.25))
 
 
 def test_diag_samples_have_the_posterior_moments():
@@ -75,8 +79,8 @@ def test_load_refuses_other_model(tmp_path):
 def test_bad_arguments_fail_clearly():
     model = mlp()
     x, y = torch.randn(4, 3, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64)
-    with pytest.raises(ValueError, match="structure='full'"):
-        lt.fit_laplace(model, [(x, y)], structure="full")
+    with pytest.raises(ValueError, match="structure='banded'"):
+        lt.fit_laplace(model, [(x, y)], structure="banded")
     with pytest.raises(ValueError, match="fisher='ggn'"):
         lt.fit_laplace(model, [(x, y)], fisher="ggn")
     with pytest.raises(ValueError, match="no batch"):

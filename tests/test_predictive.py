@@ -13,13 +13,13 @@ def test_linear_model_mc_variance_matches_closed_form():
     model = nn.Linear(3, 2).double()
     x = torch.randn(32, 3, dtype=torch.float64)
     y = model(x).detach() + 0.1 * torch.randn(32, 2, dtype=torch.float64)
-    post = lt.fit_laplace(model, [(x, y)], fisher="exact", progress=False)
+    post = lt.fit_laplace(model, [(x, y)], structure="diag", fisher="exact", progress=False)
     post.scale = 3.0
     var = post.variance()
     xt = torch.randn(5, 3, dtype=torch.float64)
     # f_j(x) = Σ_i W_ji x_i + b_j with independent Gaussian weights: Var f_j = Σ_i x_i² σ²_ji + σ²_bj
     closed = (xt ** 2) @ var["weight"].T + var["bias"]
-    pred = post.predict(xt, n_samples=40000, seed=0)
+    pred = post.predict(xt, n_samples=40000, seed=0, method="mc")
     torch.testing.assert_close(pred.variance, closed, rtol=0.04, atol=0)
     torch.testing.assert_close(pred.mean, model(xt).detach(), atol=4 * closed.max().sqrt().item() / 150, rtol=0)
     torch.testing.assert_close(pred.total_variance, pred.variance + post.noise_variance)
@@ -30,12 +30,14 @@ def test_predictions_reproducible_and_model_untouched():
     x, y = torch.randn(6, 5, 3, dtype=torch.float64), torch.randn(6, 5, 2, dtype=torch.float64)
     post = lt.fit_laplace(model, [(x, y)], progress=False)
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    a = post.predict(x, n_samples=5, seed=1)
-    b = post.predict(x, n_samples=5, seed=1)
-    c = post.predict(x, n_samples=5, seed=2)
+    a = post.predict(x, n_samples=5, seed=1, method="mc")
+    b = post.predict(x, n_samples=5, seed=1, method="mc")
+    c = post.predict(x, n_samples=5, seed=2, method="mc")
     assert torch.equal(a.mean, b.mean) and torch.equal(a.variance, b.variance)
     assert not torch.equal(a.mean, c.mean)
     assert a.mean.shape == (6, 5, 2)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    post.predict(x)  # the default (linearised) predictive leaves the model untouched too
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
 
 
@@ -58,7 +60,7 @@ def test_model_bit_identical_after_exception_in_forward():
     before = {k: v.clone() for k, v in model.state_dict().items()}
     model.train()
     with pytest.raises(RuntimeError, match="boom"):
-        post.predict(1000 * x, n_samples=4)
+        post.predict(1000 * x, n_samples=4, method="mc")
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
     assert model.training
 
@@ -80,8 +82,8 @@ def test_predict_loader_concatenates():
     x, y = torch.randn(10, 3, dtype=torch.float64), torch.randn(10, 2, dtype=torch.float64)
     loader = [(x[:4], y[:4]), (x[4:], y[4:])]
     post = lt.fit_laplace(model, loader, progress=False)
-    pred, targets = post.predict_loader(loader, n_samples=8, seed=0)
-    whole = post.predict(x, n_samples=8, seed=0)
+    pred, targets = post.predict_loader(loader, n_samples=8, seed=0, method="mc")
+    whole = post.predict(x, n_samples=8, seed=0, method="mc")
     torch.testing.assert_close(pred.mean, whole.mean)
     assert torch.equal(targets, y)
 
@@ -95,7 +97,7 @@ def test_streamed_prediction_equals_the_stacked_one():
     x, y = torch.randn(20, 3, generator=g), torch.randn(20, 2, generator=g)
     post = lt.fit_laplace(model, [(x, y)], progress=False)
     post.prior_precision = 0.5
-    stream = post.predict(x, n_samples=11, seed=3, chunk_size=4)
+    stream = post.predict(x, n_samples=11, seed=3, chunk_size=4, method="mc")
     chunks = list(post.sample_chunks(11, 4, seed=3))
     assert [next(iter(c.values())).shape[0] for c in chunks] == [4, 4, 3]
     stacked = {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
@@ -103,5 +105,5 @@ def test_streamed_prediction_equals_the_stacked_one():
     torch.testing.assert_close(stream.mean, full.mean)
     torch.testing.assert_close(stream.variance, full.variance)
     loader = [(x[:10], y[:10]), (x[10:], y[10:])]
-    pred, _ = post.predict_loader(loader, n_samples=11, seed=3, chunk_size=4)
+    pred, _ = post.predict_loader(loader, n_samples=11, seed=3, chunk_size=4, method="mc")
     torch.testing.assert_close(pred.variance, full.variance)

@@ -36,15 +36,16 @@ def problem(seed=0):
 
 def test_tuning_is_reproducible_and_sets_the_posterior():
     post, val = problem()
-    a = lt.tune(post, val, n_trials=12, progress=False)
+    a = lt.tune(post, val, n_trials=12, objective="nll", progress=False)
     assert (post.scale, post.prior_precision) == (a.scale, a.prior_precision)
-    assert a.value <= a.initial_value
     post2, val2 = problem()
-    b = lt.tune(post2, val2, n_trials=12, progress=False)
+    b = lt.tune(post2, val2, n_trials=12, objective="nll", progress=False)
     assert (a.scale, a.prior_precision, a.value) == (b.scale, b.prior_precision, b.value)
     # the reported value is the objective recomputed at the chosen point
     ev = ValidationEvaluator(post, val, 30, 0)
     assert math.isclose(ev.evaluate(a.scale, a.prior_precision), a.value, rel_tol=1e-6)
+    # and it is the best of the trials the study ran (not merely its starting point)
+    assert a.value == min(t.value for t in a.study.trials if t.value is not None)
 
 
 def test_common_random_numbers_make_the_objective_deterministic():
@@ -56,8 +57,8 @@ def test_common_random_numbers_make_the_objective_deterministic():
 def test_sqlite_study_resumes(tmp_path):
     url = f"sqlite:///{tmp_path / 'tune.db'}"
     post, val = problem()
-    lt.tune(post, val, n_trials=4, storage=url, study_name="s", progress=False)
-    r = lt.tune(post, val, n_trials=3, storage=url, study_name="s", progress=False)
+    lt.tune(post, val, n_trials=4, objective="nll", storage=url, study_name="s", progress=False)
+    r = lt.tune(post, val, n_trials=3, objective="nll", storage=url, study_name="s", progress=False)
     nums = [t.number for t in r.study.trials]
     assert nums == list(range(7))
 
@@ -68,7 +69,8 @@ WORKER = textwrap.dedent("""
     from test_tuning import problem
     import laplace_toolkit as lt
     post, val = problem()
-    lt.tune(post, val, n_trials=4, storage=sys.argv[1], study_name="shared", progress=False, seed=int(sys.argv[2]))
+    lt.tune(post, val, n_trials=4, objective="nll", storage=sys.argv[1], study_name="shared", progress=False,
+            seed=int(sys.argv[2]))
 """)
 
 
@@ -142,7 +144,7 @@ def test_other_objectives_improve_on_the_start(objective):
 
 def test_pruner_prunes_over_validation_batches():
     post, val = problem()
-    r = lt.tune(post, val, n_trials=12, progress=False,
+    r = lt.tune(post, val, n_trials=12, objective="nll", method="mc", progress=False,
                 pruner=optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=0))
     states = {t.state for t in r.study.trials}
     assert optuna.trial.TrialState.PRUNED in states

@@ -127,7 +127,7 @@ def run_uncertainty(data: Data, model, out: Path, config: UncertaintyConfig | No
     default = (post.scale, post.prior_precision)
     t0 = time.perf_counter()
     lt.tune(post, val, n_trials=config.trials, objective=config.objective, n_samples=config.tune_samples,
-                     seed=config.seed, progress=progress)
+            seed=config.seed, progress=progress, method="mc")
     tune_s = time.perf_counter() - t0
     per_deg = {}
     for deg in ("nominal", config.degraded):

@@ -151,4 +151,69 @@ class KroneckerBlock:
         return block
 
 
-Block = DiagonalBlock | KroneckerBlock
+class FullBlock:
+    """Every Bayesian parameter in one dense Fisher ``F`` ``[P, P]`` (the concatenated flattened parameters).
+
+    ``F = Q diag(λ) Qᵀ`` is eigendecomposed once; then ``(N·F + τI)⁻¹ = Q diag(1 / (N·λ + τ)) Qᵀ`` is exact
+    for any N and τ: sampling, marginal variances, ``J Σ Jᵀ`` and ``log det`` are O(P²) or less.
+    """
+
+    def __init__(self, names: list[str], shapes: list[torch.Size], F: Tensor,
+                 eig: tuple[Tensor, Tensor] | None = None):
+        self._names = list(names)
+        self.shapes = [torch.Size(s) for s in shapes]
+        self.F = F
+        self.lam, self.Q = eig if eig is not None else _eigh(F, "full")
+
+    @property
+    def names(self) -> list[str]:
+        return list(self._names)
+
+    def _split(self, flat: Tensor) -> dict[str, Tensor]:
+        """``[..., P]`` → {name: [..., *shape]}."""
+        out, start = {}, 0
+        lead = flat.shape[:-1]
+        for n, s in zip(self._names, self.shapes):
+            k = s.numel()
+            out[n] = flat[..., start:start + k].reshape(*lead, *s)
+            start += k
+        return out
+
+    def _flat(self, d: dict[str, Tensor]) -> Tensor:
+        """{name: [C, *shape]} → ``[C, P]``."""
+        return torch.cat([d[n].reshape(d[n].shape[0], -1) for n in self._names], dim=1)
+
+    def fisher_diagonal(self) -> dict[str, Tensor]:
+        return self._split(torch.diagonal(self.F).clone())
+
+    def variance(self, scale: float, prior: float) -> dict[str, Tensor]:
+        """``diag((N·F + τI)⁻¹) = (Q∘Q) (1 / (N·λ + τ))``."""
+        return self._split((self.Q ** 2) @ (1.0 / (scale * self.lam + prior)))
+
+    def noise(self, n: int, generator: torch.Generator) -> dict[str, Tensor]:
+        return {"__full__": torch.randn((n, self.F.shape[0]), generator=generator, dtype=self.F.dtype
+                                        ).to(self.F.device)}
+
+    def scale_noise(self, z: dict[str, Tensor], scale: float, prior: float) -> dict[str, Tensor]:
+        """``Δθ = Q (z ⊘ sqrt(N·λ + τ))``: a draw from ``N(0, (N·F + τI)⁻¹)``."""
+        return self._split((z["__full__"] * torch.rsqrt(scale * self.lam + prior)) @ self.Q.T)
+
+    def jacobian_variance(self, jac: dict[str, Tensor], scale: float, prior: float) -> Tensor:
+        """``J Σ Jᵀ`` for rows ``jac`` → [C]: ``Σ_i (J Q)²_i / (N·λ_i + τ)``."""
+        JQ = self._flat(jac).to(self.Q) @ self.Q
+        return (JQ ** 2 / (scale * self.lam + prior)).sum(1).to(next(iter(jac.values())))
+
+    def log_det_precision(self, scale: float, prior: float) -> Tensor:
+        return torch.log(scale * self.lam + prior).sum()
+
+    def state_dict(self) -> dict:
+        return {"kind": "full", "names": list(self._names), "shapes": [list(s) for s in self.shapes],
+                "F": self.F, "lam": self.lam, "Q": self.Q}
+
+    @classmethod
+    def from_state(cls, s: dict) -> "FullBlock":
+        """Rebuild from :meth:`state_dict` without a new eigendecomposition."""
+        return cls(s["names"], s["shapes"], s["F"], (s["lam"], s["Q"]))
+
+
+Block = DiagonalBlock | KroneckerBlock | FullBlock

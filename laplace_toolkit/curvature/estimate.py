@@ -22,11 +22,13 @@ from tqdm.auto import tqdm
 from ..batches import batch_size, call, check_finite, input_tensors, split_batch, to_device
 from ..likelihood import GaussianLikelihood
 from . import fallback, kernels
-from .blocks import Block, DiagonalBlock, KroneckerBlock
+from .blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
 from .taps import attach
 
 FISHER_TYPES = ("mc", "empirical", "exact")
-STRUCTURES = ("diag", "kfac")
+STRUCTURES = ("diag", "kfac", "full")
+#: the largest Bayesian parameter count ``structure="full"`` accepts (a dense float32 P×P Fisher of 256 MB)
+FULL_MAX_PARAMS = 8192
 
 
 @dataclass
@@ -96,6 +98,14 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
     device = params[names[0]].device
     shapes = {n: params[n].shape for n in names}
     rank, world = _rank_world()
+    if structure == "full":
+        total = sum(shapes[n].numel() for n in names)
+        if total > FULL_MAX_PARAMS:
+            raise ValueError(
+                f"structure='full' holds a dense {total}×{total} Fisher; it accepts at most {FULL_MAX_PARAMS} "
+                f"Bayesian parameters. Use structure='kfac' (or 'diag'), or choose fewer parameters with "
+                f"subset= (for example the last layer)")
+        full_F = torch.zeros(total, total, dtype=params[names[0]].dtype, device=device)
     # MC draws seeded per rank (rank 0 keeps the single-process stream): shards see independent draws
     generator = torch.Generator().manual_seed(seed + 1_000_003 * rank)
     diag = {n: torch.zeros_like(params[n], dtype=params[n].dtype).detach() for n in names}
@@ -137,8 +147,15 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
 
             vectors, ws = backward_vectors(output.detach(), targets, likelihood, fisher, mc_samples,
                                            generator)
-            taps.backward(output, vectors)
             wt = torch.tensor(ws, dtype=vectors.dtype, device=device)
+            if structure == "full":
+                del output
+                g = fallback.per_sample_gradients(model, names, inputs, vectors)  # [K, B, P]
+                g = (g * wt.sqrt().view(-1, 1, 1)).reshape(-1, g.shape[-1])
+                full_F.addmm_(g.T, g)
+                count += B
+                continue
+            taps.backward(output, vectors)
             for tap in taps.taps:
                 if not tap.inputs:
                     continue  # the op was not used in this forward: no curvature
@@ -156,9 +173,16 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
                     diag[n] += s
             count += B
         if world > 1:
+            if structure == "full":
+                torch.distributed.all_reduce(full_F)
             count, n_elem, sq_sum = _all_reduce_statistics(diag, factors, kfac_taps, count, n_elem, sq_sum)
         if count == 0:
             raise ValueError("the training loader yielded no batch")
+        if structure == "full":
+            F = full_F / count
+            if not torch.isfinite(F).all():
+                raise FloatingPointError("the dense Fisher contains NaN or inf")
+            return Estimate([FullBlock(names, [shapes[n] for n in names], F)], count, sq_sum / n_elem, n_elem)
         blocks: list[Block] = []
         in_kfac: set[str] = set()
         for tap in kfac_taps:

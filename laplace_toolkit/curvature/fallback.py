@@ -75,5 +75,43 @@ def squared_gradients(model: nn.Module, names: list[str], inputs: Inputs, vector
         except (RuntimeError, NotImplementedError, ValueError):
             part = _looped(model, params, x, v, ws)
         for n in total:
-            total[n] += part[n]
+            total[n] += part[n].detach()
     return total
+
+
+def _flat_grads(grads: dict[str, Tensor], names: list[str], lead: int) -> Tensor:
+    return torch.cat([grads[n].reshape(*grads[n].shape[:lead], -1) for n in names], dim=-1)
+
+
+def per_sample_gradients(model: nn.Module, names: list[str], inputs: Inputs, vectors: Tensor) -> Tensor:
+    """``[K, B, P]``: ``∂(v_knᵀ f(x_n)) / ∂θ`` per vector k and sample n, flattened over ``names`` in order."""
+    named = dict(model.named_parameters())
+    params = {n: named[n].detach() for n in names}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+
+            def one(x: Inputs, v: Tensor) -> Tensor:
+                x1 = map_inputs(lambda t: t.unsqueeze(0), x)
+
+                def f(q: dict[str, Tensor]) -> Tensor:
+                    return call(lambda *a, **k: functional_call(model, q, a, k), x1)[0]
+
+                _, pullback = vjp(f, params)
+                return _flat_grads(vmap(pullback)(v)[0], names, 1)  # [K, P]
+
+            return vmap(one, in_dims=(0, 1), out_dims=1)(inputs, vectors).detach()
+    except (RuntimeError, NotImplementedError, ValueError):
+        pass
+    plist = [named[n] for n in names]
+    K, B = vectors.shape[:2]
+    rows = []
+    for i in range(B):
+        y = call(model, _slice(inputs, slice(i, i + 1)))
+        per_k = []
+        for k in range(K):
+            gs = torch.autograd.grad(y, plist, vectors[k, i:i + 1], retain_graph=True, allow_unused=True)
+            per_k.append(torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
+                                    for g, p in zip(gs, plist)]))
+        rows.append(torch.stack(per_k))
+    return torch.stack(rows, dim=1).detach()

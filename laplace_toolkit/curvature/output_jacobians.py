@@ -1,0 +1,174 @@
+"""``diag(J Σ Jᵀ)`` of the linearised predictive from taps, without forming a per-sample Jacobian.
+
+For every output element k of a sample n, the row ``J_nk`` of the Jacobian is the per-sample gradient of
+``e_kᵀ f(x_n)``: one forward pass and one batched backward pass over the unit vectors ``e_k`` give every tap
+its input ``a`` ``[B, S, in]`` and output gradients ``g`` ``[K, B, S, out]``, exactly as for the exact Fisher.
+Each block's share of ``J Σ Jᵀ`` is then a small contraction (notation of :mod:`.kernels`):
+
+- Kronecker block (``Σ = (Q_G⊗Q_A)(N·λ_G λ_Aᵀ + τ)⁻¹(Q_G⊗Q_A)ᵀ``): ``Σ_ij (Q_Gᵀ M Q_A)²_ij / (N·λ_Gi λ_Aj + τ)``,
+  ``M = Σ_s g_s ãᵀ_s``; with one position, ``M`` is an outer product and this is ``g̃² (1/D) ã²ᵀ``;
+- diagonal block: ``Σ_p σ²_p (∂_p e_kᵀ f)²`` from the closed-form per-sample gradients of each tap, and from
+  ``torch.func`` for the parameters no tap covers;
+- full block: ``Σ_i (J Q)²_i / (N·λ_i + τ)`` with per-sample gradients from ``torch.func``.
+
+Everything that does not depend on (N, τ, σ²) — the rotated, squared Jacobian pieces — is computed once
+(:func:`linearise`), so a hyperparameter change costs one contraction (:meth:`Linearisation.variance`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from torch import Tensor, nn
+
+from ..batches import Inputs, batch_size, call
+from . import fallback
+from .blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
+from .taps import Tap, attach
+
+#: per-sample weight gradients ``[K, b, out, in]`` materialised at once for weights shared over positions
+CHUNK_ELEMENTS = 1 << 24
+
+Piece = Callable[[float, float], Tensor]  # (N·c, τ) -> [K, B] share of J Σ Jᵀ
+
+
+@dataclass
+class Linearisation:
+    """The MAP outputs ``[B, *out]`` and the (N, τ)-free pieces of ``diag(J Σ Jᵀ)`` of one batch."""
+
+    mean: Tensor
+    pieces: list[Piece] = field(default_factory=list)
+
+    def variance(self, curvature_scale: float, prior: float) -> Tensor:
+        """``diag(J Σ Jᵀ)`` ``[B, *out]`` for the precision ``curvature_scale·F + prior·I``."""
+        K = self.mean[0].numel()
+        total = self.mean.new_zeros(K, self.mean.shape[0])
+        for piece in self.pieces:
+            total = total + piece(curvature_scale, prior).to(total)
+        return total.T.reshape(self.mean.shape)
+
+
+def _with_bias(a: Tensor, has_bias: bool) -> Tensor:
+    return torch.cat([a, a.new_ones(*a.shape[:-1], 1)], -1) if has_bias else a
+
+
+def _per_sample_weight_grads(a: Tensor, g: Tensor) -> Tensor:
+    """``M = Σ_s g_s a_sᵀ``: ``[K, B, out, in]`` from ``a`` ``[B, S, in]`` and ``g`` ``[K, B, S, out]``."""
+    if a.shape[1] == 1:
+        return g[:, :, 0, :, None] * a[None, :, 0, None, :]
+    parts = []
+    step = max(1, CHUNK_ELEMENTS // max(g.shape[0] * g.shape[-1] * a.shape[-1], 1))
+    for s in range(0, a.shape[0], step):
+        parts.append(torch.einsum("kbso,bsi->kboi", g[:, s:s + step], a[s:s + step]))
+    return torch.cat(parts, 1)
+
+
+def _kronecker_piece(block: KroneckerBlock, tap: Tap) -> Piece:
+    a = _with_bias(tap.input(), block.bias is not None).to(block.Q_A)
+    g = tap.output_grads().to(block.Q_A)
+    if a.shape[1] == 1:  # M is an outer product: rotate each side once
+        ga2 = (g[:, :, 0] @ block.Q_G) ** 2          # [K, B, out]
+        aa2 = (a[:, 0] @ block.Q_A) ** 2             # [B, in]
+        return lambda Nc, tau: torch.einsum("kbo,oi,bi->kb", ga2, 1.0 / block._eig_precision(Nc, tau), aa2)
+    R2 = (block.Q_G.T @ _per_sample_weight_grads(a, g) @ block.Q_A) ** 2  # [K, B, out, in]
+    return lambda Nc, tau: (R2 / block._eig_precision(Nc, tau)).sum((-2, -1))
+
+
+def _diagonal_tap_piece(block: DiagonalBlock, tap: Tap) -> Piece:
+    """Squared closed-form per-sample gradients of one tap's parameters, weighted by the block's variances."""
+    a, g = tap.input(), tap.output_grads()
+    names = tap.names
+    if tap.kind == "linear":
+        w, b = names.get("weight"), names.get("bias")
+        if a.shape[1] == 1:
+            g2, a2 = g[:, :, 0] ** 2, a[:, 0] ** 2
+
+            def linear_piece(Nc: float, tau: float) -> Tensor:
+                out = 0
+                if w is not None:
+                    var_w = 1.0 / (Nc * block.fisher[w].reshape(g.shape[-1], a.shape[-1]) + tau)
+                    out = out + torch.einsum("kbo,oi,bi->kb", g2, var_w, a2)
+                if b is not None:
+                    out = out + g2 @ (1.0 / (Nc * block.fisher[b] + tau))
+                return out
+            return linear_piece
+        M2 = _per_sample_weight_grads(a, g) ** 2 if w is not None else None
+        gb2 = g.sum(2) ** 2 if b is not None else None
+
+        def shared_piece(Nc: float, tau: float) -> Tensor:
+            out = 0
+            if M2 is not None:
+                var_w = 1.0 / (Nc * block.fisher[w].reshape(M2.shape[-2:]) + tau)
+                out = out + (M2 * var_w).sum((-2, -1))
+            if gb2 is not None:
+                out = out + gb2 @ (1.0 / (Nc * block.fisher[b] + tau))
+            return out
+        return shared_piece
+    if tap.kind == "norm":
+        sq = {"weight": (g * a).sum(2) ** 2, "bias": g.sum(2) ** 2}  # [K, B, C]
+        return lambda Nc, tau: sum(sq[r] @ (1.0 / (Nc * block.fisher[n].reshape(-1) + tau))
+                                   for r, n in names.items())
+    raise NotImplementedError(tap.kind)
+
+
+def _gradient_piece(block: DiagonalBlock | FullBlock, names: list[str], grads: Tensor) -> Piece:
+    """From per-sample gradients ``[K, B, P]`` over ``names`` (flattened in that order)."""
+    if isinstance(block, FullBlock):
+        JQ2 = (grads.to(block.Q) @ block.Q) ** 2
+        return lambda Nc, tau: JQ2 @ (1.0 / (Nc * block.lam + tau))
+    g2 = grads ** 2
+    return lambda Nc, tau: g2 @ torch.cat([(1.0 / (Nc * block.fisher[n] + tau)).reshape(-1) for n in names])
+
+
+def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: Inputs) -> Linearisation:
+    """MAP outputs and the pieces of ``diag(J Σ Jᵀ)`` at ``inputs`` (model in eval mode, never written to)."""
+    owner: dict[str, Block] = {n: b for b in blocks for n in b.names}
+    full = [b for b in blocks if isinstance(b, FullBlock)]
+    tapped = set() if full else set(names)
+    with attach(model, tapped) as taps:
+        taps.clear()
+        taps.recording = True
+        try:
+            output = call(model, inputs)
+        finally:
+            taps.recording = False
+        if not isinstance(output, Tensor):
+            raise TypeError(f"the model must return one tensor, got {type(output).__name__}")
+        B = batch_size(inputs)
+        K = output[0].numel()
+        eye = torch.eye(K, dtype=output.dtype, device=output.device).reshape(K, 1, *output.shape[1:])
+        vectors = eye.expand(K, *output.shape)
+        lin = Linearisation(output.detach())
+        covered: set[str] = set()
+        if not full:
+            taps.backward(output, vectors)
+            for tap in taps.taps:
+                if not tap.inputs:  # the op was not used: its parameters do not move the output
+                    covered.update(tap.names.values())
+                    continue
+                if tap.kind == "embedding":
+                    continue
+                block = owner[next(iter(tap.names.values()))]
+                if isinstance(block, KroneckerBlock) and block.weight == tap.names.get("weight"):
+                    lin.pieces.append(_kronecker_piece(block, tap))
+                elif isinstance(block, DiagonalBlock):
+                    lin.pieces.append(_diagonal_tap_piece(block, tap))
+                else:
+                    continue
+                covered.update(tap.names.values())
+        del output
+        rest = [n for n in names if n not in covered]
+        if rest:
+            grads = fallback.per_sample_gradients(model, rest, inputs, vectors)  # [K, B, P_rest]
+            sizes = [dict(model.named_parameters())[n].numel() for n in rest]
+            columns = dict(zip(rest, torch.arange(grads.shape[-1], device=grads.device).split(sizes)))
+            for block in blocks:
+                mine = [n for n in rest if owner[n] is block]
+                if mine:
+                    cols = torch.cat([columns[n] for n in mine])
+                    lin.pieces.append(_gradient_piece(block, mine, grads[..., cols]))
+    if lin.mean.shape[0] != B:
+        raise ValueError(f"the model output has {lin.mean.shape[0]} samples for {B} inputs")
+    return lin

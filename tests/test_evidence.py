@@ -1,0 +1,167 @@
+"""The Laplace evidence, the learned noise and the tuners against independent oracles: a dense float64 brute
+force, the closed-form type-II maximum of Bayesian linear regression, brute-force grids of the same objective."""
+
+import math
+
+import pytest
+import torch
+from scipy import optimize
+from torch import nn
+
+import laplace_toolkit as lt
+from laplace_toolkit.batches import call
+from laplace_toolkit.tuning import ValidationEvaluator
+from tests.dense import dense_fisher
+
+PREC = torch.tensor([2.0, 0.5], dtype=torch.float64)
+
+
+def _sequence_problem(model_kind: str, seed: int = 0):
+    """Sequence outputs ``[B, T, 2]`` with per-output precision ratios."""
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(12, 3, 3, generator=g, dtype=torch.float64)
+    if model_kind == "linear":
+        model = nn.Linear(3, 2).double()
+    else:
+        model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 2)).double()
+    with torch.no_grad():
+        y = model(x) + 0.3 * torch.randn(12, 3, 2, generator=g, dtype=torch.float64)
+    return model, [(x[:6], y[:6]), (x[6:], y[6:])]
+
+
+def _dense_log_evidence(model, loader, names, N, tau, s2, structure):
+    """``(N/n)·Σ log N(y; f, σ²/λ) + (P/2) log τ − (τ/2)‖θ‖² − ½ log det(N·F/σ² + τI)`` by brute force."""
+    F = dense_fisher(model, names, loader, PREC, "exact")
+    if structure == "diag":
+        F = torch.diag(torch.diagonal(F))
+    n, ll = 0, 0.0
+    with torch.no_grad():
+        for x, y in loader:
+            f = call(model, x)
+            var = s2 / PREC
+            ll += float((-0.5 * torch.log(2 * math.pi * var) - 0.5 * (y - f) ** 2 / var).sum())
+            n += x.shape[0]
+    theta = torch.cat([dict(model.named_parameters())[k].detach().reshape(-1) for k in names])
+    P = theta.numel()
+    logdet = torch.logdet(N * F / s2 + tau * torch.eye(P, dtype=torch.float64))
+    return (N / n) * ll + 0.5 * P * math.log(tau) - 0.5 * tau * float(theta @ theta) - 0.5 * float(logdet)
+
+
+@pytest.mark.parametrize("structure,model_kind", [("diag", "mlp"), ("kfac", "linear"), ("full", "mlp")])
+def test_log_evidence_equals_the_dense_brute_force(structure, model_kind):
+    model, loader = _sequence_problem(model_kind)
+    post = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(PREC), structure=structure,
+                          fisher="exact", progress=False)
+    for N, tau, s2 in ((12.0, 1.0, 1.0), (7.0, 0.8, 0.3), (40.0, 3.0, 2.5)):
+        dense = _dense_log_evidence(model, loader, post.names, N, tau, s2, structure)
+        assert post.log_evidence(N, tau, s2) == pytest.approx(dense, rel=1e-9, abs=1e-8)
+
+
+def _blr_problem(n=80, d=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, d, generator=g, dtype=torch.float64)
+    y = (x @ torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64) + 0.3
+         + 0.7 * torch.randn(n, generator=g, dtype=torch.float64))[:, None]
+    return x, y
+
+
+def _type2_maximum(x, y):
+    """Closed-form marginal likelihood ``log N(y; 0, XXᵀ/τ + σ²I)`` maximised by scipy over (log τ, log σ²)."""
+    X = torch.cat([x, torch.ones(len(x), 1, dtype=torch.float64)], 1)
+    n = len(x)
+
+    def neg(z):
+        tau, s2 = math.exp(z[0]), math.exp(z[1])
+        cov = X @ X.T / tau + s2 * torch.eye(n, dtype=torch.float64)
+        return -float(torch.distributions.MultivariateNormal(torch.zeros(n, dtype=torch.float64), cov)
+                      .log_prob(y[:, 0]))
+
+    res = optimize.minimize(neg, [0.0, 0.0], method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-12,
+                                                                           "maxiter": 4000})
+    return math.exp(res.x[0]), math.exp(res.x[1]), -res.fun, X
+
+
+@pytest.mark.parametrize("structure", ["kfac", "full"])
+def test_learned_noise_and_prior_are_the_closed_form_type2_maximum(structure):
+    x, y = _blr_problem()
+    tau, s2, log_ml, X = _type2_maximum(x, y)
+    # θ* is the MAP at the type-II maximum: there the Laplace evidence is exact and stationary in (τ, σ²)
+    w = torch.linalg.solve(X.T @ X / s2 + tau * torch.eye(4, dtype=torch.float64), X.T @ y / s2)
+    model = nn.Linear(3, 1).double()
+    with torch.no_grad():
+        model.weight.copy_(w[:3].T)
+        model.bias.copy_(w[3])
+    post = lt.fit_laplace(model, [(x[:40], y[:40]), (x[40:], y[40:])], structure=structure, fisher="exact",
+                          progress=False)
+    assert post.log_evidence(None, tau, s2) == pytest.approx(log_ml, rel=1e-10)
+    result = lt.tune(post)
+    assert result.prior_precision == pytest.approx(tau, rel=1e-3)
+    assert result.noise_scale == pytest.approx(s2, rel=1e-3)
+    assert (post.prior_precision, post.noise_scale) == (result.prior_precision, result.noise_scale)
+    torch.testing.assert_close(post.noise_variance, torch.tensor([s2], dtype=torch.float64), rtol=1e-3, atol=0)
+    assert -result.value == pytest.approx(log_ml, rel=1e-8)
+    assert result.study is None
+
+
+def _mlp_problem(seed=0):
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(90, 1, generator=g, dtype=torch.float64) * 6
+    y = torch.sin(x) + 0.2 * torch.randn(x.shape, generator=g, dtype=torch.float64)
+    model = nn.Sequential(nn.Linear(1, 12), nn.Tanh(), nn.Linear(12, 1)).double()
+    opt = torch.optim.Adam(model.parameters(), lr=0.02)
+    for _ in range(400):
+        opt.zero_grad()
+        ((model(x[:70]) - y[:70]) ** 2).mean().backward()
+        opt.step()
+    return model, [(x[:35], y[:35]), (x[35:70], y[35:70])], [(x[70:], y[70:])]
+
+
+@pytest.mark.parametrize("method", ["glm", "mc"])
+def test_evidence_plus_validation_tuning_is_the_grid_optimum(method):
+    model, train, val = _mlp_problem()
+    post = lt.fit_laplace(model, train, structure="kfac", fisher="exact", progress=False)
+    result = lt.tune(post, val, method=method)
+    ev = ValidationEvaluator(post, val, 30, 0, method)
+    objective = lambda t, s: -post.log_evidence(None, t, s) - ev.log_likelihood(post.scale, t, s)  # noqa: E731
+    assert result.value == pytest.approx(objective(result.prior_precision, result.noise_scale), rel=1e-9)
+    lt0, ls0 = math.log10(result.prior_precision), math.log10(result.noise_scale)
+    grid = [(lt0 + a / 10, ls0 + b / 20) for a in range(-15, 16) for b in range(-15, 16)]
+    values = [objective(10 ** a, 10 ** b) for a, b in grid]
+    assert result.value <= min(values) + 1e-6
+    # the brute-force grid's best point sits next to the tuned one
+    ga, gb = grid[min(range(len(grid)), key=values.__getitem__)]
+    assert abs(ga - lt0) <= 0.1 + 1e-9 and abs(gb - ls0) <= 0.05 + 1e-9
+
+
+def test_evidence_tuning_is_the_grid_optimum_for_a_diagonal_posterior():
+    model, train, _ = _mlp_problem()
+    post = lt.fit_laplace(model, train, structure="diag", fisher="mc", progress=False)
+    result = lt.tune(post)
+    lt0, ls0 = math.log10(result.prior_precision), math.log10(result.noise_scale)
+    grid = [(lt0 + a / 10, ls0 + b / 20) for a in range(-20, 21) for b in range(-20, 21)]
+    values = [post.log_evidence(None, 10 ** a, 10 ** b) for a, b in grid]
+    assert -result.value >= max(values) - 1e-7
+
+
+def test_mc_validation_objective_equals_predict_at_the_same_hyperparameters():
+    model, train, val = _mlp_problem()
+    post = lt.fit_laplace(model, train, structure="kfac", fisher="exact", progress=False)
+    ev = ValidationEvaluator(post, val, n_samples=30, seed=3, method="mc")
+    post.scale, post.prior_precision, post.noise_scale = 55.0, 2.5, 0.07
+    got = ev.evaluate(55.0, 2.5, "nll", noise_scale=0.07)
+    pred, y = post.predict_loader(val, n_samples=30, seed=3, method="mc")
+    assert got == pytest.approx(float(lt.metrics.gaussian_nll(pred.mean, pred.total_variance, y)), rel=1e-12)
+    glm = ValidationEvaluator(post, val, method="glm").evaluate(55.0, 2.5, "nll", noise_scale=0.07)
+    pred, y = post.predict_loader(val, method="glm")
+    assert glm == pytest.approx(float(lt.metrics.gaussian_nll(pred.mean, pred.total_variance, y)), rel=1e-12)
+
+
+def test_learn_noise_false_keeps_the_noise():
+    model, train, val = _mlp_problem()
+    post = lt.fit_laplace(model, train, structure="kfac", fisher="exact", noise_scale=0.5, progress=False)
+    r = lt.tune(post, learn_noise=False)
+    assert post.noise_scale == 0.5 and r.noise_scale == 0.5
+    r = lt.tune(post, val, learn_noise=False)
+    assert post.noise_scale == 0.5
