@@ -88,12 +88,14 @@ def test_lstm_attention_model_under_kfac_keeps_every_parameter():
     diag = lt.fit_laplace(model, loader, structure="diag", fisher="exact", progress=False)
     assert kfac.num_params == sum(p.numel() for p in model.parameters())
     kron = [b for b in kfac.blocks if isinstance(b, KroneckerBlock)]
-    assert [b.weight for b in kron] == ["head.weight"]
+    lstm = [f"lstm.weight_{k}_l{layer}{sfx}" for layer in (0, 1) for sfx in ("", "_reverse") for k in ("ih", "hh")]
+    assert sorted(b.weight for b in kron) == sorted(lstm + ["attn.in_proj_weight", "attn.out_proj.weight",
+                                                            "head.weight"])
     (d,) = [b for b in kfac.blocks if isinstance(b, DiagonalBlock)]
-    assert set(d.names) == set(kfac.names) - {"head.weight", "head.bias"}
+    assert set(d.names) == {"norm.weight", "norm.bias"}
     for n in d.names:  # the non-Linear parameters carry exactly the diagonal Fisher
         torch.testing.assert_close(d.fisher[n], diag.fisher_diagonal()[n])
-    assert kfac.predict(x, n_samples=4).mean.shape == (6, 5, 2)
+    assert kfac.predict(x, n_samples=4, method="mc").mean.shape == (6, 5, 2)
 
 
 def test_changing_n_and_tau_is_closed_form_without_eigendecomposition(monkeypatch):

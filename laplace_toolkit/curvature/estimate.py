@@ -113,6 +113,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
     count = 0
     sq_sum: Tensor | None = None
     n_elem = 0
+    bypassed_ever: set[str] = set()
     with attach(model, set(names)) as taps:
         kfac_taps = [t for t in taps.taps if structure == "kfac" and t.kfac and "weight" in t.names]
         leftover = [n for n in names if n not in taps.covered]
@@ -167,8 +168,11 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
                 else:
                     kernels.add_squared_gradients(tap, wt, diag)
             del output
-            if leftover:
-                sq = fallback.squared_gradients(model, leftover, inputs, vectors, wt)
+            bypassed = [n for n in taps.bypassed_names() if n not in leftover]
+            bypassed_ever.update(bypassed)
+            rest = leftover + bypassed
+            if rest:
+                sq = fallback.squared_gradients(model, rest, inputs, vectors, wt)
                 for n, s in sq.items():
                     diag[n] += s
             count += B
@@ -190,6 +194,9 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
                 continue
             A, G = factors[id(tap)]
             w = tap.names["weight"]
+            if bypassed_ever & set(tap.names.values()):
+                raise ValueError(f"layer '{tap.label}' ran both through its tapped forward and PyTorch's (e.g. "
+                                 "self- and cross-attention in one model); use structure='diag' or 'full' for it")
             blocks.append(KroneckerBlock(tap.label, w, tap.names.get("bias"), shapes[w],
                                          A / count, G / count))
             in_kfac.update(tap.names.values())

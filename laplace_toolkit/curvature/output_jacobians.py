@@ -11,8 +11,10 @@ Each block's share of ``J Σ Jᵀ`` is then a small contraction (notation of :mo
   ``torch.func`` for the parameters no tap covers;
 - full block: ``Σ_i (J Q)²_i / (N·λ_i + τ)`` with per-sample gradients from ``torch.func``.
 
-Everything that does not depend on (N, τ, σ²) — the rotated, squared Jacobian pieces — is computed once
-(:func:`linearise`), so a hyperparameter change costs one contraction (:meth:`Linearisation.variance`).
+Everything that does not depend on (N, τ, σ²) — the layers' inputs and output gradients, rotated into the
+Kronecker eigenbases — is computed once (:func:`linearise`), so a hyperparameter change costs one
+contraction (:meth:`Linearisation.variance`); for weights shared over positions that contraction re-forms the
+per-sample weight gradients in chunks rather than holding them.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from .blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
 from .taps import Tap, attach
 
 #: per-sample weight gradients ``[K, b, out, in]`` materialised at once for weights shared over positions
-CHUNK_ELEMENTS = 1 << 24
+CHUNK_ELEMENTS = 1 << 23
 
 Piece = Callable[[float, float], Tensor]  # (N·c, τ) -> [K, B] share of J Σ Jᵀ
 
@@ -55,25 +57,28 @@ def _with_bias(a: Tensor, has_bias: bool) -> Tensor:
 
 
 def _per_sample_weight_grads(a: Tensor, g: Tensor) -> Tensor:
-    """``M = Σ_s g_s a_sᵀ``: ``[K, B, out, in]`` from ``a`` ``[B, S, in]`` and ``g`` ``[K, B, S, out]``."""
-    if a.shape[1] == 1:
-        return g[:, :, 0, :, None] * a[None, :, 0, None, :]
-    parts = []
-    step = max(1, CHUNK_ELEMENTS // max(g.shape[0] * g.shape[-1] * a.shape[-1], 1))
-    for s in range(0, a.shape[0], step):
-        parts.append(torch.einsum("kbso,bsi->kboi", g[:, s:s + step], a[s:s + step]))
+    """``M = Σ_s g_s a_sᵀ``: ``[K, B, out, in]`` from ``a`` ``[B, S, in]`` and ``g`` ``[K, B, S, out]`` (one
+    batched matrix product per sample and vector)."""
+    return (g.permute(1, 0, 3, 2) @ a[:, None]).transpose(0, 1)
+
+
+def _squared_weighted_sum(a: Tensor, g: Tensor, W: Tensor) -> Tensor:
+    """``Σ_ij (Σ_s g_s a_sᵀ)²_ij W_ij`` → ``[K, B]``, in chunks of samples that bound the memory."""
+    K, B, S, out = g.shape
+    step = max(1, CHUNK_ELEMENTS // max(K * out * a.shape[-1], 1))
+    w = W.reshape(-1)
+    parts = [(_per_sample_weight_grads(a[c], g[:, c]) ** 2).flatten(2) @ w
+             for c in (slice(i, i + step) for i in range(0, B, step))]
     return torch.cat(parts, 1)
 
 
 def _kronecker_piece(block: KroneckerBlock, tap: Tap) -> Piece:
-    a = _with_bias(tap.input(), block.bias is not None).to(block.Q_A)
-    g = tap.output_grads().to(block.Q_A)
-    if a.shape[1] == 1:  # M is an outer product: rotate each side once
-        ga2 = (g[:, :, 0] @ block.Q_G) ** 2          # [K, B, out]
-        aa2 = (a[:, 0] @ block.Q_A) ** 2             # [B, in]
+    a = _with_bias(tap.input(), block.bias is not None).to(block.Q_A) @ block.Q_A  # rotated once: [B, S, in]
+    g = tap.output_grads().to(block.Q_A) @ block.Q_G                                # [K, B, S, out]
+    if a.shape[1] == 1:  # M is an outer product: Σ_ij g̃²_i ã²_j / D_ij
+        ga2, aa2 = g[:, :, 0] ** 2, a[:, 0] ** 2
         return lambda Nc, tau: torch.einsum("kbo,oi,bi->kb", ga2, 1.0 / block._eig_precision(Nc, tau), aa2)
-    R2 = (block.Q_G.T @ _per_sample_weight_grads(a, g) @ block.Q_A) ** 2  # [K, B, out, in]
-    return lambda Nc, tau: (R2 / block._eig_precision(Nc, tau)).sum((-2, -1))
+    return lambda Nc, tau: _squared_weighted_sum(a, g, 1.0 / block._eig_precision(Nc, tau))
 
 
 def _diagonal_tap_piece(block: DiagonalBlock, tap: Tap) -> Piece:
@@ -94,14 +99,13 @@ def _diagonal_tap_piece(block: DiagonalBlock, tap: Tap) -> Piece:
                     out = out + g2 @ (1.0 / (Nc * block.fisher[b] + tau))
                 return out
             return linear_piece
-        M2 = _per_sample_weight_grads(a, g) ** 2 if w is not None else None
         gb2 = g.sum(2) ** 2 if b is not None else None
 
         def shared_piece(Nc: float, tau: float) -> Tensor:
             out = 0
-            if M2 is not None:
-                var_w = 1.0 / (Nc * block.fisher[w].reshape(M2.shape[-2:]) + tau)
-                out = out + (M2 * var_w).sum((-2, -1))
+            if w is not None:
+                var_w = 1.0 / (Nc * block.fisher[w].reshape(g.shape[-1], a.shape[-1]) + tau)
+                out = out + _squared_weighted_sum(a, g, var_w)
             if gb2 is not None:
                 out = out + gb2 @ (1.0 / (Nc * block.fisher[b] + tau))
             return out
@@ -145,6 +149,8 @@ def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: I
         if not full:
             taps.backward(output, vectors)
             for tap in taps.taps:
+                if tap.bypassed:
+                    continue
                 if not tap.inputs:  # the op was not used: its parameters do not move the output
                     covered.update(tap.names.values())
                     continue

@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .attention import attention_forward, unrollable_attention
 from .recurrent import RECURRENT_TYPES, recurrent_forward
 
 NORM_TYPES = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.LayerNorm)
@@ -27,7 +28,8 @@ class Tap:
     """One parameterised op. ``kind``: "linear" (also unfolded Conv2d), "norm" or "embedding".
 
     ``names`` maps the op's roles ("weight", "bias") to full parameter names; ``kfac`` tells whether the
-    op may take Kronecker factors (``nn.Linear`` and ``nn.Conv2d`` only).
+    op may take Kronecker factors (linear maps: ``nn.Linear``, ``nn.Conv2d``, the weights of unrolled
+    ``nn.LSTM`` / ``nn.GRU`` and the projections of ``nn.MultiheadAttention``).
     """
 
     def __init__(self, kind: str, names: dict[str, str], label: str, kfac: bool = False,
@@ -42,11 +44,13 @@ class Tap:
         self.batched: dict[int, Tensor] | None = None  # call index -> [K, B, S, out]
         self.grads: list[dict[int, Tensor]] = []  # per backward vector: call index -> [B, S_call, out]
         self.anchor: Tensor | None = None    # a parameter upstream of the output (in-place fallback)
+        self.bypassed = False  # the op ran through a forward no tap sees (its parameters need the fallback)
 
     def clear(self) -> None:
         self.inputs, self.outputs, self.versions, self.grads = [], [], [], []
         self.transforms = []
         self.batched = None
+        self.bypassed = False
 
     def record(self, a: Tensor, out: Tensor, to_bso: Callable[[Tensor], Tensor]) -> None:
         """Store the input ``a`` ([B, S, in]) and hook ``out``; ``to_bso`` maps its gradient to [B, S, out]."""
@@ -96,6 +100,10 @@ class TapSet:
     def clear(self) -> None:
         for t in self.taps:
             t.clear()
+
+    def bypassed_names(self) -> list[str]:
+        """Parameters of taps whose op ran through a forward no tap sees, in this forward pass."""
+        return [n for t in self.taps if t.bypassed for n in t.names.values()]
 
     def new_vector(self) -> None:
         for t in self.taps:
@@ -221,6 +229,20 @@ def _make_module_tap(name: str, m: nn.Module, selected: set[str]) -> tuple[Tap, 
     return tap, hook
 
 
+def _projection_tap(label: str, mod: nn.Module, stem: str, prefix: str, selected: set[str],
+                    taps: TapSet) -> Tap | None:
+    """A Kronecker-capable linear tap for ``mod``'s ``{stem}weight`` / ``{stem}bias`` if any is selected."""
+    names = {role: prefix + stem + role for role in ("weight", "bias")
+             if getattr(mod, stem + role, None) is not None and prefix + stem + role in selected}
+    if not names:
+        return None
+    tap = Tap("linear", names, label, kfac="weight" in names)
+    tap.anchor = getattr(mod, stem + ("weight" if "weight" in names else "bias"))
+    taps.taps.append(tap)
+    taps.covered.update(names.values())
+    return tap
+
+
 @contextmanager
 def attach(model: nn.Module, selected: set[str]) -> Iterator[TapSet]:
     """Install taps on every module of ``model`` that has a fast kernel; remove them on exit.
@@ -253,13 +275,20 @@ def attach(model: nn.Module, selected: set[str]) -> Iterator[TapSet]:
                         bfull = f"{name}.{role_b}" if name else role_b
                         if bfull in selected:
                             names["bias"] = bfull
-                        tap = Tap("linear", names, f"{name}.{pn}")
+                        tap = Tap("linear", names, f"{name}.{pn}", kfac=True)
                         tap.anchor = p
                         inner[pn] = tap
                         taps.taps.append(tap)
                         taps.covered.update(names.values())
                 m.forward = recurrent_forward(m, taps, inner)  # instance attribute, removed below
                 overridden.append(m)
+            elif unrollable_attention(m):
+                prefix = f"{name}." if name else ""
+                tap_in = _projection_tap(f"{prefix}in_proj", m, "in_proj_", prefix, selected, taps)
+                tap_out = _projection_tap(f"{prefix}out_proj", m.out_proj, "", f"{prefix}out_proj.", selected, taps)
+                if tap_in is not None or tap_out is not None:
+                    m.forward = attention_forward(m, taps, tap_in, tap_out, nn.MultiheadAttention.forward.__get__(m))
+                    overridden.append(m)
         yield taps
     finally:
         for h in handles:
