@@ -79,6 +79,11 @@ def ours(model, x, y, val, tests, seed: int, configs=CONFIGS) -> dict[str, tuple
                 p = post.predict(xt, n_samples=100, seed=seed, method=method)
                 res.append(nll(p.mean, p.total_variance, yt))
             out[f"ours {label}, {how}"] = tuple(res)
+    # a bound for every method that predicts with this MAP network's mean: the variance that minimises the
+    # expected NLL at each test point, (mean − sin x)² + the true noise 0.09
+    with torch.no_grad():
+        out["oracle: MAP mean, variance (mean − truth)² + 0.09"] = tuple(
+            nll(m, (m - torch.sin(xt)) ** 2 + 0.09, yt) for xt, yt in tests for m in [model(xt)])
     # the paper's recipe: N and τ by validation NLL alone (Optuna), diag MC
     post = lt.fit_laplace(model, [(x, y)], structure="diag", fisher="mc", progress=False)
     lt.tune(post, [val], objective="nll", method="mc", n_trials=30, seed=seed, progress=False)

@@ -2,7 +2,7 @@
 
 from .curvature.blocks import EigendecompositionError
 from .fit import fit_laplace
-from .likelihood import GaussianLikelihood
+from .likelihood import GaussianLikelihood, HeteroscedasticGaussianLikelihood
 from .persistence import load_posterior
 from .posterior import Posterior
 from .predictive import Prediction
@@ -14,6 +14,7 @@ __version__ = "0.1.0"
 __all__ = [
     "EigendecompositionError",
     "GaussianLikelihood",
+    "HeteroscedasticGaussianLikelihood",
     "Posterior",
     "Prediction",
     "TuneResult",

@@ -12,13 +12,13 @@ from .curvature.estimate import FISHER_TYPES, STRUCTURES, estimate
 #: ``structure="auto"`` takes the dense ``"full"`` posterior up to this many Bayesian parameters (its
 #: eigendecomposition takes a few seconds on 2 cores), ``"kfac"`` above (docs/tuning.md has the measurements)
 AUTO_FULL_MAX_PARAMS = 4096
-from .likelihood import GaussianLikelihood
+from .likelihood import GaussianLikelihood, HeteroscedasticGaussianLikelihood, Likelihood
 from .posterior import Posterior
 from .subset import Subset, select_parameters
 
 
 def fit_laplace(model: nn.Module, train_loader: Iterable,
-                likelihood: GaussianLikelihood | None = None, structure: str = "auto",
+                likelihood: Likelihood | None = None, structure: str = "auto",
                 fisher: str = "auto", subset: Subset = None, mc_samples: int = 1, seed: int = 0,
                 progress: bool = True, scale: float | None = None,
                 prior_precision: float = 1.0, noise_scale: float | None = None) -> Posterior:
@@ -27,7 +27,8 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     Args:
         model: the trained model (left exactly as it was; run in eval mode during the pass).
         train_loader: yields ``(inputs, targets)``; targets shaped like the output ``[B, ...]``.
-        likelihood: ``GaussianLikelihood`` (default: unit precision).
+        likelihood: ``GaussianLikelihood`` (default: unit precision ratios, the noise level learned) or
+            ``HeteroscedasticGaussianLikelihood`` (the model outputs D means and D log-variances).
         structure: ``"auto"`` (default: ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters,
             ``"kfac"`` above), ``"full"`` (dense ``N·F + τI``), ``"kfac"`` (Kronecker factors for Linear /
             Conv2d, diagonal elsewhere) or ``"diag"`` (the paper's).
@@ -50,8 +51,9 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     posterior's names are those of ``model.module``).
     """
     likelihood = GaussianLikelihood() if likelihood is None else likelihood
-    if not isinstance(likelihood, GaussianLikelihood):
-        raise TypeError(f"likelihood must be a GaussianLikelihood, got {type(likelihood).__name__}")
+    if not isinstance(likelihood, (GaussianLikelihood, HeteroscedasticGaussianLikelihood)):
+        raise TypeError("likelihood must be a GaussianLikelihood or HeteroscedasticGaussianLikelihood, got "
+                        f"{type(likelihood).__name__}")
     if structure not in STRUCTURES + ("auto",):
         raise ValueError(f"structure={structure!r} is not one of {STRUCTURES + ('auto',)}")
     if fisher not in FISHER_TYPES + ("auto",):
@@ -71,6 +73,6 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     with eval_mode(model):
         est = estimate(model, train_loader, likelihood, names, structure, fisher, mc_samples, seed,
                        progress)
-    return Posterior(model, est.blocks, likelihood, est.num_samples, est.noise_variance, structure,
+    return Posterior(model, est.blocks, likelihood, est.num_samples, est.residual_variance, structure,
                      fisher, scale=scale, prior_precision=prior_precision, num_rows=est.num_rows,
-                     noise_scale=noise_scale)
+                     noise_scale=noise_scale, data_log_likelihood=est.data_log_likelihood)

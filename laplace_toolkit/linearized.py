@@ -16,7 +16,7 @@ from torch import Tensor
 
 from .batches import Inputs, batch_size, call, map_inputs
 from .curvature.output_jacobians import Linearisation, linearise
-from .predictive import Prediction
+from .predictive import Prediction  # noqa: F401 (the return type)
 
 if TYPE_CHECKING:
     from .posterior import Posterior
@@ -59,4 +59,4 @@ def predict_glm(posterior: "Posterior", inputs: Inputs, chunk_size: int | None =
     chunks = linearise_chunks(posterior, inputs, chunk_size)
     mean = torch.cat([c.mean for c in chunks])
     var = glm_variance(posterior, chunks)
-    return Prediction(mean, var, var + posterior.noise_variance.to(mean))
+    return posterior.likelihood.glm_prediction(mean, var, posterior.noise_variance)

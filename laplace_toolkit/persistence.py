@@ -14,7 +14,7 @@ from torch import Tensor, nn
 import torch
 
 from .curvature.blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
-from .likelihood import GaussianLikelihood
+from .likelihood import likelihood_from_state
 from .posterior import Posterior
 
 FORMAT_VERSION = 2
@@ -34,6 +34,7 @@ def posterior_state(post: Posterior) -> dict:
         "num_rows": post.num_rows,
         "residual_variance": post.residual_variance,
         "noise_scale": post.noise_scale,
+        "data_log_likelihood": post.data_log_likelihood,
         "structure": post.structure,
         "fisher": post.fisher,
         "scale": post.scale,
@@ -72,9 +73,9 @@ def load_posterior(path: str | Path, model: nn.Module) -> Posterior:
     mv = lambda t: t.to(device)  # noqa: E731
     residual = state["residual_variance"] if "residual_variance" in state else state["noise_variance"]
     return Posterior(
-        model, [_block(b, mv) for b in state["blocks"]], GaussianLikelihood(state["likelihood"]["precision"]),
+        model, [_block(b, mv) for b in state["blocks"]], likelihood_from_state(state["likelihood"]),
         state["num_train"], mv(residual), state["structure"], state["fisher"], scale=state["scale"],
         prior_precision=state["prior_precision"],
         map_params={n: mv(t) for n, t in state["map_params"].items()}, num_rows=state.get("num_rows"),
-        noise_scale=state.get("noise_scale"),
+        noise_scale=state.get("noise_scale"), data_log_likelihood=state.get("data_log_likelihood"),
     )

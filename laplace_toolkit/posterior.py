@@ -19,7 +19,7 @@ from tqdm.auto import tqdm
 
 from .batches import Inputs, concat_outputs, eval_mode, split_batch, to_device
 from .curvature.blocks import Block
-from .likelihood import GaussianLikelihood
+from .likelihood import Likelihood
 from .linearized import predict_glm
 from .predictive import Prediction, StreamingMoments, moments, sampled_outputs
 
@@ -51,17 +51,18 @@ class Posterior:
     ``σ̂² = mean_d λ_d · mean_rows r_d²``, and :func:`laplace_toolkit.tune` learns it with τ.
     """
 
-    def __init__(self, model: nn.Module, blocks: list[Block], likelihood: GaussianLikelihood,
+    def __init__(self, model: nn.Module, blocks: list[Block], likelihood: Likelihood,
                  num_train: int, residual_variance: Tensor, structure: str, fisher: str,
                  scale: float | None = None, prior_precision: float = 1.0,
                  map_params: dict[str, Tensor] | None = None, num_rows: int | None = None,
-                 noise_scale: float | None = None):
+                 noise_scale: float | None = None, data_log_likelihood: float | None = None):
         self.model = model
         self.blocks = blocks
         self.likelihood = likelihood
         self.num_train = int(num_train)
         self.num_rows = self.num_train if num_rows is None else int(num_rows)  # residual rows (samples × steps)
         self.residual_variance = residual_variance  # [D]: mean squared MAP residual per output
+        self.data_log_likelihood = data_log_likelihood  # log p(D | θ*) when the model predicts its own noise
         self.structure, self.fisher = structure, fisher
         order = [n for n, _ in model.named_parameters()]
         names = {n for b in blocks for n in b.names}
@@ -70,6 +71,8 @@ class Posterior:
         self.map_params = map_params or {n: params[n].detach().clone() for n in self.names}
         self.scale = self.num_train if scale is None else scale
         self.prior_precision = prior_precision
+        if not likelihood.learns_noise:
+            noise_scale = 1.0  # the model predicts its noise: no shared level
         self.noise_scale = self.residual_noise_scale() if noise_scale is None else noise_scale
 
     # -- hyperparameters -------------------------------------------------------------------------
@@ -112,14 +115,21 @@ class Posterior:
 
     @property
     def noise_variance(self) -> Tensor:
-        """The likelihood's variance per output ``[D]``: ``σ² / λ_d``."""
-        return (self.noise_scale / self._precision()).to(self.residual_variance.dtype)
+        """The likelihood's variance per output ``[D]``: ``σ² / λ_d`` (zero for a heteroscedastic likelihood,
+        whose noise the model predicts per input: see ``Prediction.total_variance``)."""
+        return self.noise_variance_at(self.noise_scale)
+
+    def noise_variance_at(self, noise_scale: float) -> Tensor:
+        """``σ² / λ_d`` ``[D]`` for a given noise level σ²."""
+        if not self.likelihood.learns_noise:
+            return torch.zeros_like(self.residual_variance)
+        return (noise_scale / self._precision()).to(self.residual_variance.dtype)
 
     def curvature_scale(self, scale: float | None = None, noise_scale: float | None = None) -> float:
         """The multiplier of the stored Fisher in the precision: ``N·c``, ``c = 1/σ²`` (``1/σ⁴`` empirical)."""
         N = self.scale if scale is None else scale
         s2 = self.noise_scale if noise_scale is None else noise_scale
-        return N / (s2 ** 2 if self.fisher == "empirical" else s2)
+        return N * self.likelihood.fisher_scale(s2, self.fisher)
 
     @property
     def num_params(self) -> int:
@@ -151,7 +161,9 @@ class Posterior:
     def log_likelihood(self, noise_scale: float | None = None) -> float:
         """``log p(D | θ*)`` of the training data at θ_MAP, from the residuals of the fitting pass:
         ``R · Σ_d [½ log(λ_d / (2πσ²)) − ½ (λ_d/σ²) σ̂²_d]`` (R residual rows, σ̂² the per-output residual
-        variance)."""
+        variance); for a heteroscedastic likelihood, ``Σ log N(y; μ(x), e^{s(x)})`` summed in the fitting pass."""
+        if self.data_log_likelihood is not None:
+            return float(self.data_log_likelihood)
         s2 = self.noise_scale if noise_scale is None else noise_scale
         lam = self._precision() / s2
         rv = self.residual_variance.double()
@@ -226,8 +238,8 @@ class Posterior:
         with eval_mode(self.model):
             x = to_device(inputs, device)
             for params in self.sample_chunks(n_samples, chunk_size, seed):
-                acc.add(sampled_outputs(self.model, x, params))
-        return acc.prediction(self.noise_variance)
+                acc.add(self.likelihood.mc_view(sampled_outputs(self.model, x, params)))
+        return self.likelihood.mc_prediction(*acc.moments(), self.noise_variance)
 
     def sample_chunks(self, n: int, chunk_size: int, seed: int | torch.Generator = 0) -> Iterator[dict[str, Tensor]]:
         """``n`` parameter sets drawn ``chunk_size`` at a time from one generator: ``{name: [k, *shape]}``."""
@@ -241,13 +253,15 @@ class Posterior:
             yield {name: self.map_params[name] + d.to(self.map_params[name]) for name, d in dev.items()}
             done += k
 
-    def predict_with(self, inputs: Inputs, params: dict[str, Tensor],
-                     chunk_size: int | None = None) -> Prediction:
-        """The Bayesian model average for given stacked parameter sets ``{name: [T, *shape]}``."""
+    def predict_with(self, inputs: Inputs, params: dict[str, Tensor], chunk_size: int | None = None,
+                     noise_scale: float | None = None) -> Prediction:
+        """The Bayesian model average for given stacked parameter sets ``{name: [T, *shape]}`` (the noise at
+        ``noise_scale``, default the posterior's)."""
         device = self.map_params[self.names[0]].device
         with eval_mode(self.model):
             outputs = sampled_outputs(self.model, to_device(inputs, device), params, chunk_size)
-        return moments(outputs, self.noise_variance)
+        noise = self.noise_variance_at(self.noise_scale if noise_scale is None else noise_scale)
+        return self.likelihood.mc_prediction(*moments(self.likelihood.mc_view(outputs)), noise)
 
     def predict_loader(self, loader: Iterable, n_samples: int = 30, seed: int = 0,
                        progress: bool = False, method: str | None = None, chunk_size: int | None = None

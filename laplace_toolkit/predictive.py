@@ -60,11 +60,11 @@ def sampled_outputs(model: nn.Module, inputs: Inputs, params: dict[str, Tensor],
         return torch.stack([run({n: v[t] for n, v in params.items()}) for t in range(T)])
 
 
-def moments(outputs: Tensor, noise_variance: Tensor) -> Prediction:
-    """Mean, epistemic and total variance over dimension 0 of ``outputs`` ``[T, B, ...]``."""
+def moments(outputs: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean and unbiased variance over dimension 0 of ``outputs`` ``[T, B, ...]`` (zero variance for T = 1)."""
     mean = outputs.mean(0)
     var = outputs.var(0) if outputs.shape[0] > 1 else torch.zeros_like(mean)
-    return Prediction(mean, var, var + noise_variance.to(var))
+    return mean, var
 
 
 class StreamingMoments:
@@ -87,6 +87,7 @@ class StreamingMoments:
         self.m2 = self.m2 + m2_b + delta ** 2 * (self.n * k / n)
         self.n = n
 
-    def prediction(self, noise_variance: Tensor) -> Prediction:
+    def moments(self) -> tuple[Tensor, Tensor]:
+        """Mean and unbiased variance of everything added so far."""
         var = self.m2 / (self.n - 1) if self.n > 1 else torch.zeros_like(self.mean)
-        return Prediction(self.mean, var, var + noise_variance.to(var))
+        return self.mean, var

@@ -118,19 +118,18 @@ class ValidationEvaluator:
         """One :class:`Prediction` per validation batch, for the given (N, τ, σ²) (σ² default: the posterior's)."""
         post = self.posterior
         s2 = post.noise_scale if noise_scale is None else noise_scale
-        noise = post.noise_variance * (s2 / post.noise_scale)
         if self.method == "glm":
+            noise = post.noise_variance_at(s2)
             for chunks in self.linearised:
                 mean = torch.cat([c.mean for c in chunks])
                 var = glm_variance(post, chunks, scale, prior_precision, s2)
-                yield Prediction(mean, var, var + noise.to(mean))
+                yield post.likelihood.glm_prediction(mean, var, noise)
             return
         dev = post.deviations(self.noise, scale, prior_precision, s2)
         mp = post.map_params
         params = {k: mp[k] + d.to(mp[k]) for k, d in dev.items()}
         for x, _ in self.batches:
-            pred = post.predict_with(x, params)
-            yield Prediction(pred.mean, pred.variance, pred.variance + noise.to(pred.variance))
+            yield post.predict_with(x, params, noise_scale=s2)
 
     def log_likelihood(self, scale: float, prior_precision: float, noise_scale: float | None = None) -> float:
         """``Σ log N(y; mean, total_variance)`` over every validation element (the predictive log likelihood)."""
@@ -235,6 +234,7 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     if objective is None:
         objective = "evidence" if val_loader is None else "evidence+nll"
     method = DEFAULT_METHOD if method is None else method
+    learn_noise = learn_noise and posterior.likelihood.learns_noise  # a heteroscedastic model has no σ² to learn
     if objective in ("evidence", "evidence+nll"):
         initial_evidence = -posterior.log_evidence()
         best = maximise_evidence(posterior, (p_lo, p_hi), learn_noise=learn_noise)

@@ -3,7 +3,8 @@
 For every batch the model runs once with taps attached; then one backward pass per *backward vector*
 ``v`` (shape of the output) gives each tap its output gradients, and the per-sample gradient of
 ``vᵀ f(x_n)`` squared (diagonal) or its Kronecker factors (KFAC) are accumulated. The three Fisher
-types differ only in their vectors, ``F = mean_n Σ_k w_k J_nᵀ v_nk v_nkᵀ J_n``:
+types differ only in their vectors, ``F = mean_n Σ_k w_k J_nᵀ v_nk v_nkᵀ J_n``, which the likelihood makes
+(``likelihood.backward_vectors``; for the Gaussian with precision Λ):
 
 - ``"empirical"``: ``v = Λ (f − y)`` with the data's targets, ``w = 1``;
 - ``"mc"``: ``v = Λ^{1/2} ε``, ``ε ~ N(0, I)`` (targets from the model's predictive), ``w = 1/S``;
@@ -20,7 +21,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from ..batches import batch_size, call, check_finite, input_tensors, split_batch, to_device
-from ..likelihood import GaussianLikelihood
+from ..likelihood import Likelihood
 from . import fallback, kernels
 from .blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
 from .taps import attach
@@ -37,8 +38,9 @@ class Estimate:
 
     blocks: list[Block]
     num_samples: int
-    noise_variance: Tensor  # [D]
-    num_rows: int = 0       # residual rows behind noise_variance (samples × positions)
+    residual_variance: Tensor  # [D]: mean squared residual of the predicted mean per output
+    num_rows: int = 0          # residual rows behind residual_variance (samples × positions)
+    data_log_likelihood: float | None = None  # Σ log p(y | f(x; θ*)) for a likelihood with its own noise
 
 
 def _rank_world() -> tuple[int, int]:
@@ -73,24 +75,7 @@ def _all_reduce_statistics(diag: dict[str, Tensor], factors: dict[int, list[Tens
     return int(counts[0]), int(counts[1]), sq_sum
 
 
-def backward_vectors(output: Tensor, target: Tensor, likelihood: GaussianLikelihood, fisher: str,
-                     mc_samples: int, generator: torch.Generator) -> tuple[Tensor, list[float]]:
-    """The vectors ``[K, *output.shape]`` and weights of one batch (see the module docstring)."""
-    prec = likelihood.precision_like(output)
-    if fisher == "empirical":
-        return (prec * (output - target)).detach()[None], [1.0]
-    sqrt_prec = prec.sqrt().expand(output.shape[1:]) if prec.dim() else prec.sqrt()
-    if fisher == "mc":
-        eps = torch.randn((mc_samples, *output.shape), generator=generator, dtype=output.dtype)
-        return eps.to(output.device) * sqrt_prec, [1.0 / mc_samples] * mc_samples
-    # exact: one unit vector per output element of a sample, scaled by the sqrt-precision
-    per_sample = int(torch.Size(output.shape[1:]).numel())
-    eye = torch.eye(per_sample, dtype=output.dtype, device=output.device)
-    eye = eye.reshape(per_sample, 1, *output.shape[1:]) * torch.as_tensor(sqrt_prec).expand(output.shape[1:])
-    return eye.expand(per_sample, *output.shape), [1.0] * per_sample
-
-
-def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood, names: list[str],
+def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: list[str],
              structure: str = "diag", fisher: str = "mc", mc_samples: int = 1, seed: int = 0,
              progress: bool = True) -> Estimate:
     """Run the passes and return the curvature of the parameters ``names`` (model in eval mode)."""
@@ -133,21 +118,25 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
                 taps.recording = False
             if not isinstance(output, Tensor):
                 raise TypeError(f"the model must return one tensor, got {type(output).__name__}")
-            if output.shape != targets.shape:
+            expected = likelihood.target_shape(output)
+            if targets.shape != expected:
                 raise ValueError(
                     f"targets of batch {index} have shape {tuple(targets.shape)} but the model output "
-                    f"has shape {tuple(output.shape)}; they must match"
+                    f"has shape {tuple(output.shape)}; {type(likelihood).__name__} expects targets of shape "
+                    f"{tuple(expected)}"
                 )
             if not torch.isfinite(output).all():
                 raise ValueError(f"the model output of batch {index} contains NaN or inf")
             targets = targets.to(output.dtype)
-            resid = (output.detach() - targets) ** 2
+            resid = (likelihood.mean(output.detach()) - targets) ** 2
             resid = resid.reshape(-1, resid.shape[-1]) if resid.dim() > 1 else resid[:, None]
-            sq_sum = resid.sum(0) if sq_sum is None else sq_sum + resid.sum(0)
+            # per-output residual sums, then Σ log p(y | f) for a likelihood that predicts its own noise
+            logp = likelihood.log_prob(output.detach(), targets).sum() if not likelihood.learns_noise else 0.0
+            stats = torch.cat([resid.sum(0), torch.as_tensor(logp, dtype=resid.dtype, device=resid.device)[None]])
+            sq_sum = stats if sq_sum is None else sq_sum + stats
             n_elem += resid.shape[0]
 
-            vectors, ws = backward_vectors(output.detach(), targets, likelihood, fisher, mc_samples,
-                                           generator)
+            vectors, ws = likelihood.backward_vectors(output.detach(), targets, fisher, mc_samples, generator)
             wt = torch.tensor(ws, dtype=vectors.dtype, device=device)
             if structure == "full":
                 del output
@@ -186,7 +175,8 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
             F = full_F / count
             if not torch.isfinite(F).all():
                 raise FloatingPointError("the dense Fisher contains NaN or inf")
-            return Estimate([FullBlock(names, [shapes[n] for n in names], F)], count, sq_sum / n_elem, n_elem)
+            return Estimate([FullBlock(names, [shapes[n] for n in names], F)], count, *_residuals(
+                sq_sum, n_elem, likelihood))
         blocks: list[Block] = []
         in_kfac: set[str] = set()
         for tap in kfac_taps:
@@ -206,4 +196,9 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: GaussianLikelihood,
             raise FloatingPointError(f"the Fisher of parameter '{n}' contains NaN or inf")
     if rest:
         blocks.insert(0, DiagonalBlock(rest))
-    return Estimate(blocks, count, sq_sum / n_elem, n_elem)
+    return Estimate(blocks, count, *_residuals(sq_sum, n_elem, likelihood))
+
+
+def _residuals(sums: Tensor, rows: int, likelihood: Likelihood) -> tuple[Tensor, int, float | None]:
+    """(residual variance [D], rows, the data's log likelihood or None) from the accumulated sums."""
+    return sums[:-1] / rows, rows, None if likelihood.learns_noise else float(sums[-1])
