@@ -64,6 +64,14 @@ def fwd_bwd(model, loader):
         (0.5 * ((model(x) - y) ** 2).sum(-1).mean()).backward()
 
 
+def output_jacobian(model, x):
+    """The GLM predictive's floor: one forward and one batched backward over the output's unit vectors."""
+    out = model(x)
+    K = out[0].numel()
+    eye = torch.eye(K).reshape(K, 1, *out.shape[1:]).expand(K, *out.shape)
+    torch.autograd.grad(out, list(model.parameters()), eye, is_grads_batched=True)
+
+
 def forwards(model, x, n):
     with torch.no_grad():
         for _ in range(n):
@@ -118,12 +126,20 @@ def main(argv=None):
     for (s, stoch), t in peer_t.items():
         print(row(f"laplace-torch {s:4} BackPACK {'mc' if stoch else 'exact'}", t, t_fb, "fwd+bwd"))
 
+    t_default = median_time(lambda: fit(), R)
+    post = fit()
+    t_jac = median_time(lambda: output_jacobian(model, Xt), R)
+    t_glm = median_time(lambda: post.predict(Xt), R)
+    print()
+    print(row(f"ours defaults fit (auto: {post.structure}, fisher={post.fisher})", t_default, t_fb, "fwd+bwd",
+              "(target ≤ 1.5×)"))
+    print(row("ours defaults predict (GLM)", t_glm, t_jac, "output Jacobian", f"({t_glm / t_fwd30:.2f}× 30 fwd)"))
     post_d = fit(structure="diag")
     post_k = fit(structure="kfac")
-    t_pred = median_time(lambda: post_d.predict(Xt, n_samples=30), R)
+    t_pred = median_time(lambda: post_d.predict(Xt, n_samples=30, method="mc"), R)
     print()
     print(row("ours predict(n_samples=30), diag", t_pred, t_fwd30, "30 forwards", "(target ≤ 1.2×)"))
-    print(row("ours predict(n_samples=30), kfac", median_time(lambda: post_k.predict(Xt, n_samples=30), R),
+    print(row("ours predict(n_samples=30), kfac", median_time(lambda: post_k.predict(Xt, n_samples=30, method="mc"), R),
               t_fwd30, "30 forwards"))
     if peer is not None:
         la = la_fit("diag", False)
@@ -140,10 +156,19 @@ def main(argv=None):
     print(f"LSTM + MultiheadAttention sequence regressor ({sum(p.numel() for p in smodel.parameters())} "
           f"parameters, 512 windows of 10 steps, batch 32): fwd+bwd = {t_sfb * 1e3:.1f} ms")
     for f in ("mc", "exact"):
-        t = median_time(lambda: lt.fit_laplace(smodel, sloader, fisher=f, progress=False), R)
-        print(row(f"ours diag fisher={f}", t, t_sfb, "fwd+bwd", "(target mc ≤ 6×)" if f == "mc" else ""))
-    t = median_time(lambda: lt.fit_laplace(smodel, sloader, structure="kfac", progress=False), R)
-    print(row("ours kfac fisher=mc", t, t_sfb, "fwd+bwd"))
+        t = median_time(lambda: lt.fit_laplace(smodel, sloader, structure="diag", fisher=f, progress=False), R)
+        print(row(f"ours diag fisher={f}", t, t_sfb, "fwd+bwd", "(target mc ≤ 3×)" if f == "mc" else ""))
+    t = median_time(lambda: lt.fit_laplace(smodel, sloader, structure="kfac", fisher="mc", progress=False), R)
+    print(row("ours kfac fisher=mc (the default here)", t, t_sfb, "fwd+bwd", "(target ≤ 3.5×)"))
+    spost = lt.fit_laplace(smodel, sloader, progress=False)
+    sx = torch.cat([x for x, _ in sloader])[:256]
+    t_sj = median_time(lambda: output_jacobian(smodel, sx), R)
+    t_sg = median_time(lambda: spost.predict(sx), R)
+    t_s30 = median_time(lambda: forwards(smodel, sx, 30), R)
+    print(row("ours defaults predict (GLM), 256 windows", t_sg, t_sj, "output Jacobian",
+              f"({t_sg / t_s30:.2f}× 30 fwd)"))
+    print(row("ours predict(n_samples=30, method='mc')", median_time(lambda: spost.predict(sx, method="mc"), R),
+              t_s30, "30 fwd"))
     if peer is not None:
         for structure in ("diag", "kron"):
             def la_seq():

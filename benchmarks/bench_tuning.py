@@ -35,11 +35,12 @@ def main(argv=None):
     val = [(Xt[i:i + 256], Yt[i:i + 256]) for i in range(0, 2048, 256)]
     for structure in ("diag", "kfac"):
         post = lt.fit_laplace(model, loader, structure=structure, progress=False)
-        ev = ValidationEvaluator(post, val, n_samples=30, seed=0)
-        t_pred = median_time(lambda: post.predict_loader(val, n_samples=30), args.repeats)
-        t_trial = median_time(lambda: ev.evaluate(123.0, 4.5), args.repeats)
-        print(f"{structure}: one trial {t_trial * 1e3:.1f} ms, one predict over the validation set "
-              f"{t_pred * 1e3:.1f} ms: {t_trial / t_pred:.2f}× (target ≤ 1.2×)")
+        for method in ("mc", "glm"):
+            ev = ValidationEvaluator(post, val, n_samples=30, seed=0, method=method)
+            t_pred = median_time(lambda: post.predict_loader(val, n_samples=30, method=method), args.repeats)
+            t_trial = median_time(lambda: ev.evaluate(123.0, 4.5), args.repeats)
+            print(f"{structure}, {method}: one trial {t_trial * 1e3:.1f} ms, one predict over the validation set "
+                  f"{t_pred * 1e3:.1f} ms: {t_trial / t_pred:.2f}× (target ≤ 1.2×)")
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ PUBLISHED = {"housing": (2.46, 2.41), "concrete": (3.04, 3.06)}
 CONFIGS = [
     ("defaults", {}, None),
     ("full exact glm", {"structure": "full", "fisher": "exact"}, "glm"),
+    ("full mc glm", {"structure": "full", "fisher": "mc"}, "glm"),
     ("kfac mc glm", {"structure": "kfac", "fisher": "mc"}, "glm"),
     ("kfac exact glm", {"structure": "kfac", "fisher": "exact"}, "glm"),
     ("diag mc mc (paper)", {"structure": "diag", "fisher": "mc"}, "mc"),

@@ -49,7 +49,7 @@ def main() -> None:
     print(f"paper MHA: {p:,} parameters = {p * 4 / 2 ** 30:.2f} GiB in float32; peak RSS after building "
           f"model and data {base:.2f} GiB")
     t = time.perf_counter()
-    post = lt.fit_laplace(model, loader, likelihood=pose_likelihood(), progress=False)
+    post = lt.fit_laplace(model, loader, likelihood=pose_likelihood(), structure="diag", fisher="mc", progress=False)
     fit_s = time.perf_counter() - t
     after_fit = peak_gib()
     print(f"diag MC fit over {args.windows} windows × {args.frames} frames: {fit_s:.0f} s, peak RSS "
@@ -57,7 +57,7 @@ def main() -> None:
           f"parameters)")
     post.prior_precision = 1e4
     t = time.perf_counter()
-    pred, _ = post.predict_loader(loader, n_samples=args.samples, chunk_size=args.chunk)
+    pred, _ = post.predict_loader(loader, n_samples=args.samples, chunk_size=args.chunk, method="mc")
     pred_s = time.perf_counter() - t
     after_pred = peak_gib()
     print(f"streamed predict_loader, {args.samples} samples in chunks of {args.chunk}: {pred_s:.0f} s, peak RSS "

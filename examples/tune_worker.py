@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> None:
     x, y, xv, yv = q.split_validation(*q.make_data(400))
     model = q.train(x, y)
     post = lt.fit_laplace(model, q.loader(x, y), structure="kfac", subset="head", progress=False)
-    r = lt.tune(post, q.loader(xv, yv), n_trials=args.trials, storage=args.storage,
+    r = lt.tune(post, q.loader(xv, yv), objective="nll", n_trials=args.trials, storage=args.storage,
                 study_name=args.study, seed=args.seed, progress=False)
     print(f"worker seed {args.seed}: study has {len(r.study.trials)} trials; best NLL {r.value:.4f} at "
           f"N={r.scale:.3g}, tau={r.prior_precision:.3g}")

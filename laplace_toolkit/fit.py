@@ -8,13 +8,13 @@ from torch import nn
 
 from .batches import eval_mode
 from .curvature.estimate import FISHER_TYPES, STRUCTURES, estimate
+from .likelihood import GaussianLikelihood, HeteroscedasticGaussianLikelihood, Likelihood
+from .posterior import Posterior
+from .subset import Subset, select_parameters
 
 #: ``structure="auto"`` takes the dense ``"full"`` posterior up to this many Bayesian parameters (its
 #: eigendecomposition takes a few seconds on 2 cores), ``"kfac"`` above (docs/tuning.md has the measurements)
 AUTO_FULL_MAX_PARAMS = 4096
-from .likelihood import GaussianLikelihood, HeteroscedasticGaussianLikelihood, Likelihood
-from .posterior import Posterior
-from .subset import Subset, select_parameters
 
 
 def fit_laplace(model: nn.Module, train_loader: Iterable,

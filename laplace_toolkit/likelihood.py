@@ -83,6 +83,10 @@ class GaussianLikelihood:
         var = torch.as_tensor(var, dtype=mean.dtype, device=mean.device)
         return 0.5 * (torch.log(2 * math.pi * var) + (target - mean) ** 2 / var)
 
+    def log_prob(self, output: Tensor, target: Tensor) -> Tensor:
+        """Per-element ``log N(y; f, 1/precision)`` (the precision as given, σ² = 1)."""
+        return -self.nll(output, target)
+
     def sample(self, output: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Targets drawn from ``N(output, 1/precision)``; shape of ``output``."""
         eps = torch.randn(output.shape, generator=generator, dtype=output.dtype, device=output.device)
@@ -143,7 +147,8 @@ class HeteroscedasticGaussianLikelihood:
         if output.shape[-1] % 2:
             raise ValueError("a heteroscedastic model's output needs an even last dimension (D means, D "
                              f"log-variances), got {output.shape[-1]}")
-        return output.chunk(2, -1)
+        D = output.shape[-1] // 2
+        return output[..., :D], output[..., D:]
 
     def precision_like(self, output: Tensor) -> Tensor:
         """Unit ratios between the outputs (the noise is per input, not a shared level)."""

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from torch import Tensor, nn
-
 import torch
+from torch import Tensor, nn
 
 from .curvature.blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
 from .likelihood import likelihood_from_state

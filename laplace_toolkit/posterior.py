@@ -23,7 +23,6 @@ from .likelihood import Likelihood
 from .linearized import predict_glm
 from .predictive import Prediction, StreamingMoments, moments, sampled_outputs
 
-
 #: the predictive ``Posterior.predict`` uses unless told: chosen by measurement (docs/tuning.md)
 DEFAULT_METHOD = "glm"
 

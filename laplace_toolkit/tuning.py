@@ -25,12 +25,11 @@ from typing import Callable, Iterable
 
 import optuna
 import torch
+from scipy import optimize
 from torch import Tensor
 
 from . import metrics
 from .batches import concat_outputs, eval_mode, split_batch, to_device
-from scipy import optimize
-
 from .evidence import maximise_evidence, noise_range
 from .linearized import glm_variance, linearise_chunks
 from .posterior import DEFAULT_METHOD, Posterior
@@ -236,6 +235,11 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     method = DEFAULT_METHOD if method is None else method
     learn_noise = learn_noise and posterior.likelihood.learns_noise  # a heteroscedastic model has no σ² to learn
     if objective in ("evidence", "evidence+nll"):
+        optuna_only = {"storage": storage, "study_name": study_name, "sampler": sampler, "pruner": pruner}
+        given = [k for k, v in optuna_only.items() if v is not None]
+        if given:
+            raise ValueError(f"{', '.join(given)} apply to an Optuna study (objective='nll', 'crps', 'calibration' "
+                             f"or a callable), not to objective={objective!r}")
         initial_evidence = -posterior.log_evidence()
         best = maximise_evidence(posterior, (p_lo, p_hi), learn_noise=learn_noise)
         if objective == "evidence":

@@ -1,6 +1,7 @@
 """The diagonal Fisher of every type equals a brute-force dense computation."""
 
 import functools
+
 import pytest
 import torch
 from dense import dense_fisher, flat

@@ -151,19 +151,17 @@ def test_pruner_prunes_over_validation_batches():
 
 
 @pytest.mark.slow
-def test_quickstart_tuning_beats_defaults_and_matches_a_grid():
+def test_quickstart_band_grows_away_from_the_data_and_matches_a_grid(tmp_path):
+    """The defaults + tune(post, val) on the quickstart: std in the gap ≥ 2× and outside ≥ 4× the std on the
+    data, in-range test NLL within 0.05 of the best point of a 15×15 (N, τ) grid of the same predictive."""
     sys.path.insert(0, str(ROOT / "examples"))
     import quickstart as q
 
-    x, y, xv, yv = q.split_validation(*q.make_data(400))
-    model = q.train(x, y)
-    post = lt.fit_laplace(model, q.loader(x, y), structure="kfac", subset="head", progress=False)
-    ev = ValidationEvaluator(post, q.loader(xv, yv), 30, 0)
-    grid = torch.logspace(-4, 10, 15)
-    best_grid = min(ev.evaluate(float(n), float(t)) for n in grid for t in grid)
-    r = lt.tune(post, q.loader(xv, yv), n_trials=40, progress=False)
-    assert r.value < r.initial_value
-    assert r.value <= best_grid + 0.02 * abs(best_grid)
+    r = q.main(["--out", str(tmp_path / "q.png"), "--landscape", str(tmp_path / "l.png"), "--trials", "10"])
+    assert r["std_gap_tuned"] >= 2 * r["std_data_tuned"]
+    assert r["std_outside_tuned"] >= 4 * r["std_data_tuned"]
+    assert r["nll_test"] <= r["nll_grid_best"] + 0.05
+    assert (tmp_path / "q.png").stat().st_size > 0 and (tmp_path / "l.png").stat().st_size > 0
 
 
 def test_sequence_batches_of_different_lengths():
@@ -182,3 +180,11 @@ def test_sequence_batches_of_different_lengths():
     assert value == pytest.approx(total / count, rel=1e-6)
     result = lt.tune(post, batches, n_trials=3, progress=False)
     assert math.isfinite(result.value)
+
+
+def test_optuna_arguments_with_an_evidence_objective_fail_clearly(tmp_path):
+    post, val = problem()
+    with pytest.raises(ValueError, match=r"storage, study_name apply to an Optuna study"):
+        lt.tune(post, val, storage=f"sqlite:///{tmp_path / 't.db'}", study_name="s")
+    with pytest.raises(ValueError, match="needs a val_loader"):
+        lt.tune(post, objective="evidence+nll")

@@ -159,9 +159,9 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
             del output
             bypassed = [n for n in taps.bypassed_names() if n not in leftover]
             bypassed_ever.update(bypassed)
-            rest = leftover + bypassed
-            if rest:
-                sq = fallback.squared_gradients(model, rest, inputs, vectors, wt)
+            fallback_names = leftover + bypassed
+            if fallback_names:
+                sq = fallback.squared_gradients(model, fallback_names, inputs, vectors, wt)
                 for n, s in sq.items():
                     diag[n] += s
             count += B

@@ -91,7 +91,7 @@ def _diagonal_tap_piece(block: DiagonalBlock, tap: Tap) -> Piece:
             g2, a2 = g[:, :, 0] ** 2, a[:, 0] ** 2
 
             def linear_piece(Nc: float, tau: float) -> Tensor:
-                out = 0
+                out = g2.new_zeros(g2.shape[:2])
                 if w is not None:
                     var_w = 1.0 / (Nc * block.fisher[w].reshape(g.shape[-1], a.shape[-1]) + tau)
                     out = out + torch.einsum("kbo,oi,bi->kb", g2, var_w, a2)
@@ -102,18 +102,23 @@ def _diagonal_tap_piece(block: DiagonalBlock, tap: Tap) -> Piece:
         gb2 = g.sum(2) ** 2 if b is not None else None
 
         def shared_piece(Nc: float, tau: float) -> Tensor:
-            out = 0
+            out = g.new_zeros(g.shape[:2])
             if w is not None:
                 var_w = 1.0 / (Nc * block.fisher[w].reshape(g.shape[-1], a.shape[-1]) + tau)
                 out = out + _squared_weighted_sum(a, g, var_w)
-            if gb2 is not None:
+            if gb2 is not None and b is not None:
                 out = out + gb2 @ (1.0 / (Nc * block.fisher[b] + tau))
             return out
         return shared_piece
     if tap.kind == "norm":
         sq = {"weight": (g * a).sum(2) ** 2, "bias": g.sum(2) ** 2}  # [K, B, C]
-        return lambda Nc, tau: sum(sq[r] @ (1.0 / (Nc * block.fisher[n].reshape(-1) + tau))
-                                   for r, n in names.items())
+
+        def norm_piece(Nc: float, tau: float) -> Tensor:
+            out = g.new_zeros(g.shape[:2])
+            for role, name in names.items():
+                out = out + sq[role] @ (1.0 / (Nc * block.fisher[name].reshape(-1) + tau))
+            return out
+        return norm_piece
     raise NotImplementedError(tap.kind)
 
 
@@ -173,6 +178,7 @@ def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: I
             for block in blocks:
                 mine = [n for n in rest if owner[n] is block]
                 if mine:
+                    assert not isinstance(block, KroneckerBlock)  # every Kronecker layer is tapped
                     cols = torch.cat([columns[n] for n in mine])
                     lin.pieces.append(_gradient_piece(block, mine, grads[..., cols]))
     if lin.mean.shape[0] != B:
