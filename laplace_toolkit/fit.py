@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Iterable
 
 from torch import nn
 
 from .batches import eval_mode
-from .curvature.estimate import FISHER_TYPES, STRUCTURES, estimate
+from .curvature.estimate import FISHER_TYPES, STRUCTURES, estimate, residual_variance
 from .likelihood import GaussianLikelihood, HeteroscedasticGaussianLikelihood, Likelihood
 from .posterior import Posterior
 from .subset import Subset, select_parameters
@@ -27,8 +28,11 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     Args:
         model: the trained model (left exactly as it was; run in eval mode during the pass).
         train_loader: yields ``(inputs, targets)``; targets shaped like the output ``[B, ...]``.
-        likelihood: ``GaussianLikelihood`` (default: unit precision ratios, the noise level learned) or
-            ``HeteroscedasticGaussianLikelihood`` (the model outputs D means and D log-variances).
+        likelihood: ``GaussianLikelihood`` (its precisions are the fixed ratios between the outputs' noise, the
+            common level learned) or ``HeteroscedasticGaussianLikelihood`` (the model outputs D means and D
+            log-variances). Default: for one output, unit precision; for several, one noise per output, the
+            ratios from the MAP residuals (``GaussianLikelihood(1 / mean squared residual)``, one forward pass
+            over the data before the curvature pass; a one-shot iterator gets unit ratios).
         structure: ``"auto"`` (default: ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters,
             ``"kfac"`` above), ``"full"`` (dense ``N·F + τI``), ``"kfac"`` (Kronecker factors for Linear /
             Conv2d, diagonal elsewhere) or ``"diag"`` (the paper's).
@@ -50,7 +54,12 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     ranks' samples. MC draws are seeded per rank. A ``DistributedDataParallel`` model is unwrapped (the
     posterior's names are those of ``model.module``).
     """
-    likelihood = GaussianLikelihood() if likelihood is None else likelihood
+    if not isinstance(model, nn.Module):
+        raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+    if isinstance(model, nn.parallel.DistributedDataParallel):
+        model = model.module
+    if likelihood is None:
+        likelihood = _residual_likelihood(model, train_loader, progress)
     if not isinstance(likelihood, (GaussianLikelihood, HeteroscedasticGaussianLikelihood)):
         raise TypeError("likelihood must be a GaussianLikelihood or HeteroscedasticGaussianLikelihood, got "
                         f"{type(likelihood).__name__}")
@@ -60,10 +69,6 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         raise ValueError(f"fisher={fisher!r} is not one of {FISHER_TYPES + ('auto',)}")
     if not isinstance(mc_samples, int) or mc_samples < 1:
         raise ValueError(f"mc_samples must be a positive integer, got {mc_samples!r}")
-    if not isinstance(model, nn.Module):
-        raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
-    if isinstance(model, nn.parallel.DistributedDataParallel):
-        model = model.module
     names = select_parameters(model, subset)
     if structure == "auto":
         params = dict(model.named_parameters())
@@ -76,3 +81,17 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     return Posterior(model, est.blocks, likelihood, est.num_samples, est.residual_variance, structure,
                      fisher, scale=scale, prior_precision=prior_precision, num_rows=est.num_rows,
                      noise_scale=noise_scale, data_log_likelihood=est.data_log_likelihood)
+
+
+def _residual_likelihood(model: nn.Module, loader: Iterable, progress: bool) -> GaussianLikelihood:
+    """The default likelihood: one noise per output, the ratios from the MAP residuals (unit for one output)."""
+    if iter(loader) is loader:  # a one-shot iterator cannot be read twice
+        warnings.warn("the training loader is a one-shot iterator: the default likelihood takes unit noise "
+                      "ratios between outputs; pass a GaussianLikelihood to choose them", stacklevel=3)
+        return GaussianLikelihood()
+    with eval_mode(model):
+        r = residual_variance(model, loader, progress)
+    if r.numel() == 1:
+        return GaussianLikelihood()
+    r = r.double().clamp_min(float(r.max()) * 1e-12 + 1e-30)
+    return GaussianLikelihood(1.0 / r)

@@ -65,7 +65,8 @@ def test_attention_diagonal_fisher_equals_dense(fisher):
     model = SelfAttention().double()
     x, y = torch.randn(6, 3, 4, dtype=torch.float64), torch.randn(6, 3, 2, dtype=torch.float64)
     loader = [(x[:3], y[:3]), (x[3:], y[3:])]
-    post = lt.fit_laplace(model, loader, structure="diag", fisher=fisher, seed=2, noise_scale=1.0, progress=False)
+    post = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(), structure="diag", fisher=fisher, seed=2,
+                          noise_scale=1.0, progress=False)
     ref = torch.diagonal(dense_fisher(model, post.names, loader, 1.0, fisher, seed=2))
     torch.testing.assert_close(flat(post.fisher_diagonal(), post.names), ref)
 
@@ -82,6 +83,7 @@ def test_cross_attention_keeps_pytorch_forward_and_is_still_covered():
     torch.manual_seed(0)
     model = Cross().double()
     x, y = torch.randn(4, 3, 4, dtype=torch.float64), torch.randn(4, 3, 4, dtype=torch.float64)
-    post = lt.fit_laplace(model, [(x, y)], structure="diag", fisher="exact", noise_scale=1.0, progress=False)
+    post = lt.fit_laplace(model, [(x, y)], likelihood=lt.GaussianLikelihood(), structure="diag", fisher="exact",
+                          noise_scale=1.0, progress=False)
     ref = torch.diagonal(dense_fisher(model, post.names, [(x, y)], 1.0, "exact"))
     torch.testing.assert_close(flat(post.fisher_diagonal(), post.names), ref)

@@ -9,7 +9,8 @@ from models import ConvBN, Custom, DictTupleModel, GRUHead, RecurrentAttention, 
 
 import laplace_toolkit as lt
 
-fit_diag = functools.partial(lt.fit_laplace, structure="diag")
+# unit noise ratios, as the dense references assume (the default takes them from the residuals)
+fit_diag = functools.partial(lt.fit_laplace, structure="diag", likelihood=lt.GaussianLikelihood())
 
 
 def _data(kind, B=6, seed=0):
@@ -91,13 +92,18 @@ def test_subset_last_layer_only():
 
 def test_residual_variance_is_training_mse_and_the_noise_its_fixed_ratio_mle():
     model, x, y = _data("lstm_mha")
-    post = fit_diag(model, _loader(x, y), progress=False)
+    post = lt.fit_laplace(model, _loader(x, y), structure="diag", progress=False)
     with torch.no_grad():
         model.eval()
         ref = ((model(x) - y) ** 2).reshape(-1, 2).mean(0)
     torch.testing.assert_close(post.residual_variance, ref)
+    # the default likelihood: one noise per output, the ratios from the residuals, so the noise is the MSE
+    torch.testing.assert_close(post.likelihood.precision_like(ref), 1.0 / ref)
+    assert post.noise_scale == pytest.approx(1.0, rel=1e-12)
+    torch.testing.assert_close(post.noise_variance, ref)
     # unit ratios: the maximum-likelihood common variance is the mean of the per-output MSEs
-    torch.testing.assert_close(post.noise_variance, ref.mean().expand(2))
+    unit = fit_diag(model, _loader(x, y), progress=False)
+    torch.testing.assert_close(unit.noise_variance, ref.mean().expand(2))
     weighted = fit_diag(model, _loader(x, y), likelihood=lt.GaussianLikelihood([1.0, 4.0]), progress=False)
     s2 = float((torch.tensor([1.0, 4.0], dtype=ref.dtype) * ref).mean())
     assert weighted.noise_scale == pytest.approx(s2, rel=1e-12)

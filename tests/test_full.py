@@ -31,7 +31,8 @@ def test_full_fisher_is_the_dense_fisher(fisher):
 
 def test_full_variance_samples_logdet_and_glm_match_dense():
     model, loader, x = _problem()
-    post = lt.fit_laplace(model, loader, structure="full", fisher="exact", progress=False)
+    post = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(), structure="full", fisher="exact",
+                          progress=False)
     post.scale, post.prior_precision, post.noise_scale = 9.0, 0.4, 0.25
     F = dense_fisher(model, post.names, loader, 1.0, "exact")
     prec = 9.0 / 0.25 * F + 0.4 * torch.eye(F.shape[0], dtype=torch.float64)
@@ -52,7 +53,8 @@ def test_full_on_a_recurrent_attention_model_with_sequence_outputs():
     g = torch.Generator().manual_seed(1)
     x = torch.randn(6, 4, 3, generator=g, dtype=torch.float64)
     y = torch.randn(6, 4, 2, generator=g, dtype=torch.float64)
-    post = lt.fit_laplace(model, [(x, y)], structure="full", fisher="exact", noise_scale=1.0, progress=False)
+    post = lt.fit_laplace(model, [(x, y)], likelihood=lt.GaussianLikelihood(), structure="full", fisher="exact",
+                          noise_scale=1.0, progress=False)
     assert post.num_params == sum(p.numel() for p in model.parameters())
     F = dense_fisher(model, post.names, [(x, y)], 1.0, "exact")
     torch.testing.assert_close(post.blocks[0].F, F)
@@ -69,7 +71,8 @@ def test_full_refuses_a_large_parameter_set_naming_the_alternatives():
 
 def test_full_posterior_saves_and_loads(tmp_path):
     model, loader, x = _problem()
-    post = lt.fit_laplace(model, loader, structure="full", fisher="exact", progress=False)
+    post = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(), structure="full", fisher="exact",
+                          progress=False)
     post.prior_precision, post.noise_scale = 0.7, 0.3
     post.save(tmp_path / "p.pt")
     back = lt.load_posterior(tmp_path / "p.pt", model)

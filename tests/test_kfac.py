@@ -84,8 +84,10 @@ def test_lstm_attention_model_under_kfac_keeps_every_parameter():
     model = RecurrentAttention().double()
     x, y = torch.randn(6, 5, 3, dtype=torch.float64), torch.randn(6, 5, 2, dtype=torch.float64)
     loader = [(x[:3], y[:3]), (x[3:], y[3:])]
-    kfac = lt.fit_laplace(model, loader, structure="kfac", noise_scale=1.0, fisher="exact", progress=False)
-    diag = lt.fit_laplace(model, loader, structure="diag", fisher="exact", progress=False)
+    kfac = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(), structure="kfac", noise_scale=1.0,
+                          fisher="exact", progress=False)
+    diag = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(), structure="diag", fisher="exact",
+                          progress=False)
     assert kfac.num_params == sum(p.numel() for p in model.parameters())
     kron = [b for b in kfac.blocks if isinstance(b, KroneckerBlock)]
     lstm = [f"lstm.weight_{k}_l{layer}{sfx}" for layer in (0, 1) for sfx in ("", "_reverse") for k in ("ih", "hh")]
@@ -100,7 +102,8 @@ def test_lstm_attention_model_under_kfac_keeps_every_parameter():
 
 def test_changing_n_and_tau_is_closed_form_without_eigendecomposition(monkeypatch):
     model, loader = _linear_problem()
-    post = lt.fit_laplace(model, loader, structure="kfac", noise_scale=1.0, fisher="mc", progress=False)
+    post = lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(), structure="kfac", noise_scale=1.0,
+                          fisher="mc", progress=False)
     blk = post.blocks[0]
     calls = []
     real = torch.linalg.eigh
@@ -123,7 +126,8 @@ def test_conv_kfac_factors_use_unfolded_patches():
     model = nn.Sequential(conv, nn.Flatten())
     x = torch.randn(4, 2, 4, 4, dtype=torch.float64)
     y = torch.randn(4, 48, dtype=torch.float64)
-    post = lt.fit_laplace(model, [(x, y)], structure="kfac", noise_scale=1.0, fisher="exact", progress=False)
+    post = lt.fit_laplace(model, [(x, y)], likelihood=lt.GaussianLikelihood(), structure="kfac", noise_scale=1.0,
+                          fisher="exact", progress=False)
     (blk,) = post.blocks
     patches = torch.nn.functional.unfold(x, 3, padding=1).transpose(1, 2)  # [B, 16, 18]
     a = torch.cat([patches, torch.ones(4, 16, 1, dtype=torch.float64)], -1).reshape(-1, 19)

@@ -18,7 +18,7 @@ from .distributed import rank_world
 from .evaluate import Evaluation, evaluate_models, seed_for, table_markdown, write_tables
 from .models import MODEL_NAMES, get_preset
 from .plots import plot_calibration, plot_error_boxes, plot_training, plot_trajectories, plot_uncertain_trajectory
-from .train import eval_loader, get_train_config, load_model, load_split, pose_likelihood, split_validation, train_model
+from .train import eval_loader, get_train_config, load_model, load_split, split_validation, train_model
 from .uncertainty import ChainLoader, SequenceUncertainty, sampled_relative, summarise
 
 POSE_LABELS = ("tx", "ty", "tz", "rx (pitch)", "ry (yaw)", "rz (roll)")
@@ -115,7 +115,9 @@ def run_uncertainty(data: Data, model, out: Path, config: UncertaintyConfig | No
     """Fit, tune and sample the Laplace posterior of ``model``; figures and ``uncertainty.json`` under ``out``."""
     config = config or UncertaintyConfig()
     out.mkdir(parents=True, exist_ok=True)
-    likelihood = pose_likelihood()
+    # one noise per output, its ratios from the MAP residuals (the library's default): the training loss's
+    # β = 1000 puts the rotation noise 1000× below the translation's, while the residuals differ per axis
+    likelihood = None
     t0 = time.perf_counter()
     post = lt.fit_laplace(model, eval_loader(data.train, config.window), likelihood=likelihood,
                           structure=config.structure, fisher=config.fisher, subset=config.subset, seed=config.seed,

@@ -199,6 +199,38 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
     return Estimate(blocks, count, *_residuals(sq_sum, n_elem, likelihood))
 
 
+def residual_variance(model: nn.Module, loader: Iterable, progress: bool = True) -> Tensor:
+    """Mean squared residual of the model per output (last dimension) ``[D]``, from one forward pass without
+    gradients (model in eval mode); summed over ranks under ``torch.distributed``."""
+    sums: Tensor | None = None
+    rows = 0
+    device = next(model.parameters()).device
+    with torch.no_grad():
+        for index, item in enumerate(tqdm(loader, desc="residuals", disable=not progress, unit="batch",
+                                          leave=False)):
+            inputs, targets = split_batch(item, index)
+            inputs = to_device(inputs, device)
+            check_finite(input_tensors(inputs), "inputs", index)
+            check_finite([targets], "targets", index)
+            output = call(model, inputs)
+            if not isinstance(output, Tensor) or output.shape != targets.shape:
+                raise ValueError(f"targets of batch {index} have shape {tuple(targets.shape)} but the model output "
+                                 f"has shape {tuple(getattr(output, 'shape', ()))}; they must match")
+            r = (output - targets.to(output)) ** 2
+            r = r.reshape(-1, r.shape[-1]) if r.dim() > 1 else r[:, None]
+            sums = r.sum(0) if sums is None else sums + r.sum(0)
+            rows += r.shape[0]
+    if sums is None:
+        raise ValueError("the training loader yielded no batch")
+    if _rank_world()[1] > 1:
+        import torch.distributed as dist
+
+        stats = torch.cat([sums.double(), torch.tensor([float(rows)], dtype=torch.float64, device=sums.device)])
+        dist.all_reduce(stats)
+        sums, rows = stats[:-1].to(sums.dtype), int(stats[-1])
+    return sums / rows
+
+
 def _residuals(sums: Tensor, rows: int, likelihood: Likelihood) -> tuple[Tensor, int, float | None]:
     """(residual variance [D], rows, the data's log likelihood or None) from the accumulated sums."""
     return sums[:-1] / rows, rows, None if likelihood.learns_noise else float(sums[-1])
