@@ -17,14 +17,17 @@ noise jointly by marginal likelihood (its README recipe), GLM and MC predictives
 from __future__ import annotations
 
 import argparse
-import math
-import statistics
+import sys
 import warnings
+from pathlib import Path
 
 import torch
 from torch import nn
 
-import laplace_toolkit as lt
+sys.path.insert(0, str(Path(__file__).parent))
+from common import laplace_torch_marglik, print_two_column_table  # noqa: E402
+
+import laplace_toolkit as lt  # noqa: E402
 
 TRAIN_RANGE, OUT_RANGE = (0.0, 8.0), (8.0, 10.0)
 
@@ -96,21 +99,12 @@ def ours(model, x, y, val, tests, seed: int, configs=CONFIGS) -> dict[str, tuple
 def laplace_torch(model, x, y, tests) -> dict[str, tuple[float, float]]:
     """laplace-torch 0.5.1: prior precision and σ by marginal likelihood, GLM and MC predictives."""
     try:
-        from laplace import Laplace
+        import laplace  # noqa: F401
     except ImportError as err:
         return {"laplace-torch": (f"not installed ({err})",) * 2}
-    loader = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(x, y), batch_size=len(x))
     out = {}
     for structure in ("diag", "kron", "full"):
-        la = Laplace(model, "regression", subset_of_weights="all", hessian_structure=structure)
-        la.fit(loader)
-        log_prior, log_sigma = torch.ones(1, requires_grad=True), torch.ones(1, requires_grad=True)
-        opt = torch.optim.Adam([log_prior, log_sigma], lr=1e-1)
-        for _ in range(100):
-            opt.zero_grad()
-            (-la.log_marginal_likelihood(log_prior.exp(), log_sigma.exp())).backward()
-            opt.step()
-        sigma2 = float(log_sigma.exp()) ** 2
+        la, sigma2 = laplace_torch_marglik(model, x, y, structure)
         for pred_type, kwargs in (("glm", {}), ("nn", {"link_approx": "mc", "n_samples": 100})):
             res = []
             for xt, yt in tests:
@@ -141,17 +135,7 @@ def main() -> None:
             results.setdefault(k, []).append(v)
         print(f"seed {seed} done", flush=True)
     print(f"\ntest NLL, mean ± std over {args.seeds} seeds (lower is better)")
-    print(f"{'configuration':<52} {'in range [0, 8]':>18} {'out of range [8, 10]':>22}")
-    for k, vals in results.items():
-        if isinstance(vals[0][0], str):
-            print(f"{k:<52} {vals[0][0]}")
-            continue
-        cols = []
-        for j in range(2):
-            v = [r[j] for r in vals]
-            sd = statistics.stdev(v) if len(v) > 1 else math.nan
-            cols.append(f"{statistics.mean(v):8.3f} ± {sd:5.3f}")
-        print(f"{k:<52} {cols[0]:>18} {cols[1]:>22}")
+    print_two_column_table(results, ("in range [0, 8]", "out of range [8, 10]"), 52, (18, 22))
 
 
 if __name__ == "__main__":

@@ -16,14 +16,18 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import torch
 from torch import nn
 
-import laplace_toolkit as lt
+sys.path.insert(0, str(Path(__file__).parent))
+from common import laplace_torch_marglik, print_two_column_table  # noqa: E402
+
+import laplace_toolkit as lt  # noqa: E402
 
 DATASETS = {"housing": ("MASS", "Boston", "medv"), "concrete": ("modeldata", "concrete", "compressive_strength")}
 #: Lakshminarayanan et al. (2017), Table 1: test NLL, MC dropout / deep ensembles (5 networks)
@@ -80,22 +84,14 @@ def ours(model, x, y, val, xt, yt, y_std, seed) -> dict[str, tuple[float, float]
 
 def laplace_torch(model, x, y, xt, yt, y_std) -> dict[str, tuple[float, float]]:
     try:
-        from laplace import Laplace
+        import laplace  # noqa: F401
     except ImportError as err:
         return {"laplace-torch": (f"not installed ({err})",) * 2}
-    loader = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(x, y), batch_size=len(x))
     out = {}
     for structure in ("diag", "kron", "full"):
-        la = Laplace(model, "regression", subset_of_weights="all", hessian_structure=structure)
-        la.fit(loader)
-        log_prior, log_sigma = torch.ones(1, requires_grad=True), torch.ones(1, requires_grad=True)
-        opt = torch.optim.Adam([log_prior, log_sigma], lr=1e-1)
-        for _ in range(100):
-            opt.zero_grad()
-            (-la.log_marginal_likelihood(log_prior.exp(), log_sigma.exp())).backward()
-            opt.step()
+        la, sigma2 = laplace_torch_marglik(model, x, y, structure)
         f_mu, f_var = la(xt, pred_type="glm")
-        var = f_var.reshape(f_mu.shape).detach() + float(log_sigma.exp()) ** 2
+        var = f_var.reshape(f_mu.shape).detach() + sigma2
         out[f"laplace-torch {structure} glm marglik"] = scores(f_mu.detach(), var, yt, y_std)
     return out
 
@@ -132,17 +128,7 @@ def main() -> None:
                 results.setdefault(k, []).append(v)
         print(f"\nUCI {name}: {len(x_all)} rows, {args.splits} splits ({time.perf_counter() - start:.0f} s); "
               f"mean ± standard error")
-        print(f"{'configuration':<44} {'test NLL':>16} {'test RMSE':>16}")
-        for k, vals in results.items():
-            if isinstance(vals[0][0], str):
-                print(f"{k:<44} {vals[0][0]}")
-                continue
-            cols = []
-            for j in range(2):
-                v = [r[j] for r in vals]
-                se = statistics.stdev(v) / math.sqrt(len(v)) if len(v) > 1 else math.nan
-                cols.append(f"{statistics.mean(v):7.3f} ± {se:5.3f}")
-            print(f"{k:<44} {cols[0]:>16} {cols[1]:>16}")
+        print_two_column_table(results, ("test NLL", "test RMSE"), 44, (16, 16), standard_error=True)
         md, de = PUBLISHED[name]
         print(f"{'published: MC dropout / deep ensembles':<44} {md:>7.2f} / {de:.2f}")
 

@@ -31,3 +31,45 @@ def row(label: str, value: float | str, floor: float, floor_name: str, target: s
     if isinstance(value, str):
         return f"{label:<48} {'error':>9}  {value}"
     return f"{label:<48} {value * 1e3:8.1f}ms  {value / floor:6.2f}× {floor_name}  {target}"
+
+
+def laplace_torch_marglik(model, x, y, structure: str, steps: int = 100):
+    """laplace-torch 0.5.1 fitted on ``(x, y)`` with its README recipe: Adam on the log marginal likelihood over
+    prior precision and noise σ. Returns ``(la, σ²)``."""
+    import torch
+    from laplace import Laplace
+
+    loader = torch.utils.data.DataLoader(torch.utils.data.TensorDataset(x, y), batch_size=len(x))
+    la = Laplace(model, "regression", subset_of_weights="all", hessian_structure=structure)
+    la.fit(loader)
+    log_prior, log_sigma = torch.ones(1, requires_grad=True), torch.ones(1, requires_grad=True)
+    opt = torch.optim.Adam([log_prior, log_sigma], lr=1e-1)
+    for _ in range(steps):
+        opt.zero_grad()
+        (-la.log_marginal_likelihood(log_prior.exp(), log_sigma.exp())).backward()
+        opt.step()
+    return la, float(log_sigma.exp()) ** 2
+
+
+def print_two_column_table(results: dict, headers: tuple[str, str], label_width: int, widths: tuple[int, int],
+                           standard_error: bool = False) -> None:
+    """Rows ``{label: [(a, b), …]}`` (one pair per seed or split) as ``mean ± spread`` columns; the spread is the
+    standard deviation, or the standard error with ``standard_error``. A row whose first value is a string
+    (a peer that is not installed) prints that string."""
+    import math
+    import statistics
+
+    print(f"{'configuration':<{label_width}} {headers[0]:>{widths[0]}} {headers[1]:>{widths[1]}}")
+    for label, vals in results.items():
+        if isinstance(vals[0][0], str):
+            print(f"{label:<{label_width}} {vals[0][0]}")
+            continue
+        cols = []
+        for j in range(2):
+            v = [r[j] for r in vals]
+            spread = statistics.stdev(v) if len(v) > 1 else math.nan
+            if standard_error:
+                spread /= math.sqrt(len(v))
+            cols.append(f"{statistics.mean(v):8.3f} ± {spread:5.3f}")
+        print(f"{label:<{label_width}} {cols[0]:>{widths[0]}} {cols[1]:>{widths[1]}}")
+

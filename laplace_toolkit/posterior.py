@@ -168,6 +168,12 @@ class Posterior:
         rv = self.residual_variance.double()
         return float(self.num_rows * (0.5 * torch.log(lam / (2 * math.pi)) - 0.5 * lam * rv).sum())
 
+    def _map_norm_sq(self) -> float:
+        """``‖θ*‖²`` over the Bayesian parameters (θ* never changes: computed once)."""
+        if getattr(self, "_norm_sq", None) is None:
+            self._norm_sq = sum(float((self.map_params[n].double() ** 2).sum()) for n in self.names)
+        return self._norm_sq
+
     def log_evidence(self, scale: float | None = None, prior_precision: float | None = None,
                      noise_scale: float | None = None) -> float:
         """Laplace log marginal likelihood for (N, τ, σ²) (default: the posterior's), in O(P):
@@ -180,7 +186,7 @@ class Posterior:
         N = _positive("scale", self.scale if scale is None else scale)
         tau = _positive("prior_precision", self.prior_precision if prior_precision is None else prior_precision)
         s2 = _positive("noise_scale", self.noise_scale if noise_scale is None else noise_scale)
-        sq = sum(float((self.map_params[n].double() ** 2).sum()) for n in self.names)
+        sq = self._map_norm_sq()
         logdet = float(self.log_det_precision(N, tau, s2))
         return (N / self.num_train) * self.log_likelihood(s2) + 0.5 * self.num_params * math.log(tau) \
             - 0.5 * tau * sq - 0.5 * logdet

@@ -110,14 +110,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
             check_finite(input_tensors(inputs), "inputs", index)
             check_finite([targets], "targets", index)
             B = batch_size(inputs)
-            taps.clear()
-            taps.recording = True
-            try:
-                output = call(model, inputs)
-            finally:
-                taps.recording = False
-            if not isinstance(output, Tensor):
-                raise TypeError(f"the model must return one tensor, got {type(output).__name__}")
+            output = taps.forward(model, inputs)
             expected = likelihood.target_shape(output)
             if targets.shape != expected:
                 raise ValueError(

@@ -25,7 +25,7 @@ from typing import Callable
 import torch
 from torch import Tensor, nn
 
-from ..batches import Inputs, batch_size, call
+from ..batches import Inputs, batch_size
 from . import fallback
 from .blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
 from .taps import Tap, attach
@@ -137,14 +137,7 @@ def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: I
     full = [b for b in blocks if isinstance(b, FullBlock)]
     tapped = set() if full else set(names)
     with attach(model, tapped) as taps:
-        taps.clear()
-        taps.recording = True
-        try:
-            output = call(model, inputs)
-        finally:
-            taps.recording = False
-        if not isinstance(output, Tensor):
-            raise TypeError(f"the model must return one tensor, got {type(output).__name__}")
+        output = taps.forward(model, inputs)
         B = batch_size(inputs)
         K = output[0].numel()
         eye = torch.eye(K, dtype=output.dtype, device=output.device).reshape(K, 1, *output.shape[1:])

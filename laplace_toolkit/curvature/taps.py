@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..batches import Inputs, call
 from .attention import attention_forward, unrollable_attention
 from .recurrent import RECURRENT_TYPES, recurrent_forward
 
@@ -100,6 +101,18 @@ class TapSet:
     def clear(self) -> None:
         for t in self.taps:
             t.clear()
+
+    def forward(self, model: nn.Module, inputs: Inputs) -> Tensor:
+        """Run ``model`` on ``inputs`` with every tap recording (cleared first); the output must be one tensor."""
+        self.clear()
+        self.recording = True
+        try:
+            output = call(model, inputs)
+        finally:
+            self.recording = False
+        if not isinstance(output, Tensor):
+            raise TypeError(f"the model must return one tensor, got {type(output).__name__}")
+        return output
 
     def bypassed_names(self) -> list[str]:
         """Parameters of taps whose op ran through a forward no tap sees, in this forward pass."""
