@@ -7,6 +7,9 @@ stored the residual variance as ``noise_variance``) load with the noise level se
 
 from __future__ import annotations
 
+import os
+import pickle
+import tempfile
 from pathlib import Path
 
 import torch
@@ -41,6 +44,47 @@ def posterior_state(post: Posterior) -> dict:
     }
 
 
+def save_posterior(post: Posterior, path: str | Path) -> None:
+    """Write ``post`` to ``path`` atomically: into a temporary file in the same folder, flushed to disk, then
+    renamed over ``path`` (``os.replace``), so a failed or interrupted save leaves the previous file intact."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(posterior_state(post), f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _read(path: str | Path) -> dict:
+    """The saved state, or one ``ValueError`` naming ``path`` for anything that is not a readable posterior."""
+    expected = f"a laplace_toolkit posterior (format {', '.join(map(str, READABLE_VERSIONS))})"
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except (RuntimeError, EOFError, pickle.UnpicklingError, OSError, ValueError, KeyError) as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ValueError(f"{path} is not readable as {expected}: {reason}") from err
+    if not isinstance(state, dict) or "format_version" not in state:
+        raise ValueError(f"{path} holds no laplace_toolkit posterior (expected {expected})")
+    version = state["format_version"]
+    if version not in READABLE_VERSIONS:
+        newer = isinstance(version, int) and version > FORMAT_VERSION
+        raise ValueError(f"{path} is posterior format {version!r}; this laplace_toolkit reads "
+                         f"{READABLE_VERSIONS}" + ("; it was written by a newer release" if newer else ""))
+    missing = [k for k in ("names", "shapes", "map_params", "blocks", "likelihood", "num_train", "structure",
+                           "fisher", "scale", "prior_precision") if k not in state]
+    if missing:
+        raise ValueError(f"{path} is an incomplete posterior (missing {missing}); expected {expected}")
+    return state
+
+
 def _block(b: dict, mv) -> Block:
     moved = {k: mv(v) if isinstance(v, Tensor) else v for k, v in b.items()}
     if b["kind"] == "diag":
@@ -53,12 +97,11 @@ def _block(b: dict, mv) -> Block:
 def load_posterior(path: str | Path, model: nn.Module) -> Posterior:
     """Load a posterior saved by :meth:`Posterior.save` for ``model``.
 
-    Uses ``torch.load(weights_only=True)``; refuses a file whose parameter names or shapes differ from
-    the model's, naming the first mismatch.
+    Uses ``torch.load(weights_only=True)``. Any file that is not a readable posterior (truncated, something
+    else, a newer format) raises one ``ValueError`` that names the path and what was expected; a file whose
+    parameter names or shapes differ from the model's is refused, naming the first mismatch.
     """
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(state, dict) or state.get("format_version") not in READABLE_VERSIONS:
-        raise ValueError(f"{path} is not a laplace_toolkit posterior (formats {READABLE_VERSIONS})")
+    state = _read(path)
     params = dict(model.named_parameters())
     for name, shape in zip(state["names"], state["shapes"]):
         if name not in params:

@@ -303,8 +303,11 @@ class Posterior:
         return posterior_state(self)
 
     def save(self, path: str | Path) -> None:
-        """Write :meth:`state_dict` with ``torch.save`` (see :mod:`laplace_toolkit.persistence`)."""
-        torch.save(self.state_dict(), path)
+        """Write :meth:`state_dict` with ``torch.save``, atomically: a failed save leaves the old file intact
+        (see :mod:`laplace_toolkit.persistence`)."""
+        from .persistence import save_posterior
+
+        save_posterior(self, path)
 
     def __repr__(self) -> str:
         return (f"Posterior(structure={self.structure!r}, fisher={self.fisher!r}, "

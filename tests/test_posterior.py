@@ -51,18 +51,30 @@ def test_sample_is_reproducible_and_an_iterator():
     assert not torch.equal(a[0]["0.weight"], c[0]["0.weight"])
 
 
-@pytest.mark.parametrize("structure", ["diag", "kfac"])
+@pytest.mark.parametrize("structure", ["diag", "kfac", "full"])
 def test_save_load_round_trip(tmp_path, structure):
-    post, loader = _fit(structure=structure)
-    post.scale, post.prior_precision = 5.0, 2.0
+    """Everything a posterior answers survives a save and a load beside a fresh model instance: the
+    hyperparameters, the likelihood's vector precision, the noise, the evidence, both predictives."""
+    post, loader = _fit(structure=structure, likelihood=lt.GaussianLikelihood([2.0, 0.5]))
+    post.scale, post.prior_precision, post.noise_scale = 5.0, 2.0, 0.3
     path = tmp_path / "post.pt"
     post.save(path)
-    back = lt.load_posterior(path, post.model)
-    assert (back.scale, back.prior_precision, back.structure) == (5.0, 2.0, structure)
+    fresh = mlp()
+    fresh.load_state_dict(post.model.state_dict())
+    back = lt.load_posterior(path, fresh)
+    assert (back.scale, back.prior_precision, back.noise_scale, back.structure, back.fisher) == \
+        (5.0, 2.0, 0.3, structure, post.fisher)
+    x = loader[0][0]
+    torch.testing.assert_close(back.likelihood.precision_like(x[:, :2]), post.likelihood.precision_like(x[:, :2]))
+    torch.testing.assert_close(back.noise_variance, post.noise_variance, rtol=0, atol=0)
+    torch.testing.assert_close(back.residual_variance, post.residual_variance, rtol=0, atol=0)
+    assert back.log_evidence() == post.log_evidence()
     for n in post.names:
         torch.testing.assert_close(back.variance()[n], post.variance()[n], rtol=0, atol=0)
-    x = loader[0][0]
-    torch.testing.assert_close(back.predict(x, seed=3).mean, post.predict(x, seed=3).mean)
+    for method in ("mc", "glm"):
+        a, b = back.predict(x, seed=3, method=method), post.predict(x, seed=3, method=method)
+        torch.testing.assert_close(a.mean, b.mean)
+        torch.testing.assert_close(a.total_variance, b.total_variance)
 
 
 def test_load_refuses_other_model(tmp_path):
@@ -121,3 +133,47 @@ def test_fit_leaves_model_bit_identical_and_in_its_mode():
     assert all(m.training for m in model.modules())
     assert "forward" not in model.lstm.__dict__
     assert not model.lstm._forward_hooks and not model.head._forward_hooks
+
+
+def test_a_failed_save_leaves_the_previous_file_intact(tmp_path, monkeypatch):
+    post, _ = _fit(structure="diag")
+    path = tmp_path / "post.pt"
+    post.save(path)
+    good = path.read_bytes()
+    real_save = torch.save
+
+    def dies_midway(obj, f, *a, **k):
+        f.write(b"PK\x03\x04 partial")  # a zip header and then the disk is full
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", dies_midway)
+    post.prior_precision = 123.0
+    with pytest.raises(OSError, match="No space"):
+        post.save(path)
+    monkeypatch.setattr(torch, "save", real_save)
+    assert path.read_bytes() == good and [p.name for p in tmp_path.iterdir()] == ["post.pt"]
+    assert lt.load_posterior(path, post.model).prior_precision == 1.0
+
+
+def test_unreadable_files_raise_one_value_error_naming_the_path(tmp_path):
+    post, _ = _fit(structure="diag")
+    path = tmp_path / "post.pt"
+    post.save(path)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
+    with pytest.raises(ValueError, match=r"truncated\.pt is not readable as a laplace_toolkit posterior"):
+        lt.load_posterior(truncated, post.model)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(ValueError, match=r"other\.pt holds no laplace_toolkit posterior"):
+        lt.load_posterior(other, post.model)
+    state = torch.load(path, weights_only=True)
+    state["format_version"] = 99
+    newer = tmp_path / "newer.pt"
+    torch.save(state, newer)
+    with pytest.raises(ValueError, match=r"newer\.pt is posterior format 99.*newer release"):
+        lt.load_posterior(newer, post.model)
+    text = tmp_path / "notes.pt"
+    text.write_text("not a torch file at all")
+    with pytest.raises(ValueError, match=r"notes\.pt is not readable"):
+        lt.load_posterior(text, post.model)
