@@ -155,7 +155,7 @@ class Posterior:
         """``log det(N·c·F + τI)`` (for the posterior's N, τ and σ² unless given)."""
         Nc = self.curvature_scale(scale, noise_scale)
         tau = self.prior_precision if prior_precision is None else prior_precision
-        return sum(b.log_det_precision(Nc, tau) for b in self.blocks)
+        return torch.stack([b.log_det_precision(Nc, tau).double() for b in self.blocks]).sum()
 
     def log_likelihood(self, noise_scale: float | None = None) -> float:
         """``log p(D | θ*)`` of the training data at θ_MAP, from the residuals of the fitting pass:

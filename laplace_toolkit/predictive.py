@@ -73,13 +73,15 @@ class StreamingMoments:
     (Chan et al.'s pairwise update of count, mean and sum of squared deviations)."""
 
     def __init__(self) -> None:
-        self.n, self.mean, self.m2 = 0, None, None
+        self.n = 0
+        self.mean: Tensor | None = None
+        self.m2: Tensor | None = None
 
     def add(self, outputs: Tensor) -> None:
         k = outputs.shape[0]
         mean_b = outputs.mean(0)
         m2_b = ((outputs - mean_b) ** 2).sum(0)
-        if self.mean is None:
+        if self.mean is None or self.m2 is None:
             self.n, self.mean, self.m2 = k, mean_b, m2_b
             return
         n = self.n + k
@@ -90,5 +92,7 @@ class StreamingMoments:
 
     def moments(self) -> tuple[Tensor, Tensor]:
         """Mean and unbiased variance of everything added so far."""
+        if self.mean is None or self.m2 is None:
+            raise ValueError("no outputs were added")
         var = self.m2 / (self.n - 1) if self.n > 1 else torch.zeros_like(self.mean)
         return self.mean, var

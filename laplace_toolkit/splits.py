@@ -39,7 +39,8 @@ def region_split(scores: Sequence | np.ndarray | Tensor, val_fraction: float = 0
             raise ValueError("a group split needs at least 2 groups")
         order = np.random.default_rng(seed).permutation(len(labels))
         counts = np.bincount(inverse, minlength=len(labels))
-        chosen, held = [], 0
+        chosen: list[int] = []
+        held = 0
         for g in order:
             if held >= val_fraction * n or len(chosen) == len(labels) - 1:
                 break

@@ -289,5 +289,6 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     best_trial = study.best_trial
     posterior.scale = 10.0 ** best_trial.params["log10_scale"]
     posterior.prior_precision = 10.0 ** best_trial.params["log10_prior"]
+    assert best_trial.value is not None  # a completed trial
     return TuneResult(posterior.scale, posterior.prior_precision, float(best_trial.value), initial, study,
                       posterior.noise_scale)

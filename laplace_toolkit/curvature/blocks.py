@@ -41,11 +41,12 @@ class DiagonalBlock:
 
     def jacobian_variance(self, jac: dict[str, Tensor], scale: float, prior: float) -> Tensor:
         """``J Σ Jᵀ`` for rows ``jac`` ({name: [C, *shape]}) → [C]: ``Σ_p J_p² / (N·f_p + τ)``."""
-        return sum((jac[k] ** 2 / (scale * f + prior)).flatten(1).sum(1) for k, f in self.fisher.items())
+        return torch.stack([(jac[k] ** 2 / (scale * f + prior)).flatten(1).sum(1)
+                            for k, f in self.fisher.items()]).sum(0)
 
     def log_det_precision(self, scale: float, prior: float) -> Tensor:
         """``log det(N·F + τI)`` over this block."""
-        return sum(torch.log(scale * f + prior).sum() for f in self.fisher.values())
+        return torch.stack([torch.log(scale * f + prior).sum() for f in self.fisher.values()]).sum()
 
     def state_dict(self) -> dict:
         return {"kind": "diag", "fisher": dict(self.fisher)}

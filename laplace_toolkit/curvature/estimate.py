@@ -71,6 +71,7 @@ def _all_reduce_statistics(diag: dict[str, Tensor], factors: dict[int, list[Tens
                              "every rank must run every Kronecker-factored layer")
         for t in factors[id(tap)]:
             dist.all_reduce(t)
+    assert sq_sum is not None  # this rank saw a batch
     dist.all_reduce(sq_sum)
     return int(counts[0]), int(counts[1]), sq_sum
 
@@ -162,7 +163,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
             if structure == "full":
                 torch.distributed.all_reduce(full_F)
             count, n_elem, sq_sum = _all_reduce_statistics(diag, factors, kfac_taps, count, n_elem, sq_sum)
-        if count == 0:
+        if count == 0 or sq_sum is None:
             raise ValueError("the training loader yielded no batch")
         if structure == "full":
             F = full_F / count

@@ -31,7 +31,7 @@ def _vmapped(model: nn.Module, params: dict[str, Tensor], inputs: Inputs, vector
         def f(q: dict[str, Tensor]) -> Tensor:
             return call(lambda *a, **k: functional_call(model, q, a, k), x1)[0]
 
-        _, pullback = vjp(f, p)
+        pullback = vjp(f, p)[1]
         grads = vmap(pullback)(v)[0]  # {name: [K, *shape]}
         return {n: torch.tensordot(ws, g ** 2, dims=1) for n, g in grads.items()}
 
@@ -97,7 +97,7 @@ def per_sample_gradients(model: nn.Module, names: list[str], inputs: Inputs, vec
                 def f(q: dict[str, Tensor]) -> Tensor:
                     return call(lambda *a, **k: functional_call(model, q, a, k), x1)[0]
 
-                _, pullback = vjp(f, params)
+                pullback = vjp(f, params)[1]
                 return _flat_grads(vmap(pullback)(v)[0], names, 1)  # [K, P]
 
             return vmap(one, in_dims=(0, 1), out_dims=1)(inputs, vectors).detach()

@@ -60,31 +60,25 @@ def recurrent_forward(m: nn.LSTM | nn.GRU, taps: "TapSet", inner: dict[str, "Tap
                 seq = layer_in.flip(1) if d else layer_in
                 gi = taps.linear(inner.get("weight_ih" + sfx), seq, w_ih, b_ih)  # [B, T, G·H]
                 tap_hh = inner.get("weight_hh" + sfx)
-                if is_lstm:
-                    state = (hx[0][k], hx[1][k])
-                else:
-                    state = hx[k]
+                h: Tensor = hx[0][k] if is_lstm else hx[k]
+                c: Tensor = hx[1][k] if is_lstm else h
                 hs = []
                 for t in range(T):
-                    h_prev = state[0] if is_lstm else state
-                    gh = taps.linear(tap_hh, h_prev, w_hh, b_hh)
+                    gh = taps.linear(tap_hh, h, w_hh, b_hh)
                     if is_lstm:
-                        state = _cell_lstm(gi[:, t] + gh, state)
-                        hs.append(state[0])
+                        h, c = _cell_lstm(gi[:, t] + gh, (h, c))
                     else:
                         ri, zi, ni = gi[:, t].chunk(3, -1)
                         rh, zh, nh = gh.chunk(3, -1)
                         r, zg = torch.sigmoid(ri + rh), torch.sigmoid(zi + zh)
                         n = torch.tanh(ni + r * nh)
-                        state = (1 - zg) * n + zg * state
-                        hs.append(state)
+                        h = (1 - zg) * n + zg * h
+                    hs.append(h)
                 out = torch.stack(hs, 1)
                 outs.append(out.flip(1) if d else out)
+                h_n.append(h)
                 if is_lstm:
-                    h_n.append(state[0])
-                    c_n.append(state[1])
-                else:
-                    h_n.append(state)
+                    c_n.append(c)
             layer_in = outs[0] if dirs == 1 else torch.cat(outs, -1)
         out = layer_in if m.batch_first else layer_in.transpose(0, 1)
         hn = torch.stack(h_n, 0)

@@ -144,14 +144,15 @@ class TapSet:
                 for t in self.taps:
                     t.muted = False
             if grads is not None:
-                for t in self.taps:
-                    t.batched = {}
+                batched: dict[int, dict[int, Tensor]] = {id(t): {} for t in self.taps}
                 for (t, i, _), g in zip(calls, grads):
                     if g is not None:
-                        t.batched[i] = t.transforms[i](g.flatten(0, 1)).unflatten(0, (K, -1))
+                        batched[id(t)][i] = t.transforms[i](g.flatten(0, 1)).unflatten(0, (K, -1))
+                for t in self.taps:
+                    t.batched = batched[id(t)]
                 return
-        anchors = [o if o._version == t.versions[i] else t.anchor for t, i, o in calls]
-        anchors = [a for a in anchors if a is not None]
+        candidates = [o if o._version == t.versions[i] else t.anchor for t, i, o in calls]
+        anchors = [a for a in candidates if a is not None]
         for k in range(K):
             self.new_vector()
             torch.autograd.grad(output, anchors, vectors[k], retain_graph=True, allow_unused=True)
@@ -179,7 +180,8 @@ def _conv_record(m: nn.Conv2d) -> Callable[[Tap, Tensor, Tensor], None]:
     def rec(tap: Tap, x: Tensor, out: Tensor) -> None:
         if x.dim() == 3:
             raise ValueError(f"{tap.label}: unbatched Conv2d input is not supported")
-        a = F.unfold(x, m.kernel_size, m.dilation, m.padding, m.stride).transpose(1, 2)
+        padding = m.padding if not isinstance(m.padding, str) else 0  # a string padding is refused by _padding_ok
+        a = F.unfold(x, m.kernel_size, m.dilation, padding, m.stride).transpose(1, 2)
         tap.record(a, out, lambda g: g.flatten(2).transpose(1, 2))
     return rec
 
@@ -192,7 +194,8 @@ def _norm_input(m: nn.Module, x: Tensor) -> tuple[Tensor, Callable[[Tensor], Ten
         flat = lambda t: t.reshape(t.shape[0], -1, *t.shape[t.dim() - k:]).flatten(2)  # noqa: E731
         return flat(xhat), flat
     shape = [1, -1] + [1] * (x.dim() - 2)
-    if m.track_running_stats and not m.training:
+    assert isinstance(m, nn.modules.batchnorm._BatchNorm)
+    if m.track_running_stats and not m.training and m.running_mean is not None and m.running_var is not None:
         mean, var = m.running_mean.view(shape), m.running_var.view(shape)
     else:  # batch statistics: samples interact; the diagonal treats the statistics as constants
         dims = [0] + list(range(2, x.dim()))
@@ -216,7 +219,7 @@ def _make_module_tap(name: str, m: nn.Module, selected: set[str]) -> tuple[Tap, 
             x = args[0]
             tap.record(x.reshape(x.shape[0], -1, x.shape[-1]) if x.dim() > 1 else x[:, None, None],
                        out, lambda g: g.reshape(g.shape[0], -1, g.shape[-1]))
-    elif t is nn.Conv2d and _padding_ok(m):
+    elif isinstance(m, nn.Conv2d) and t is nn.Conv2d and _padding_ok(m):
         tap = Tap("linear", names, name, kfac=True)
         rec = _conv_record(m)
 
@@ -238,7 +241,8 @@ def _make_module_tap(name: str, m: nn.Module, selected: set[str]) -> tuple[Tap, 
                        lambda g: g.reshape(g.shape[0], -1, g.shape[-1]))
     else:
         return None
-    tap.anchor = m.weight if "weight" in names else m.bias
+    anchor = m.weight if "weight" in names else m.bias
+    tap.anchor = anchor if isinstance(anchor, Tensor) else None
     return tap, hook
 
 
