@@ -16,12 +16,14 @@ validation set (one re-contraction of fixed Jacobians for the GLM predictive).
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import socket
 import time
+import warnings
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from typing import Any, Callable, Iterable
 
 import optuna
 import torch
@@ -154,13 +156,37 @@ def _cat(preds: list[Prediction]) -> Prediction:
                       concat_outputs([p.total_variance for p in preds]))
 
 
-def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int = 8) -> optuna.Study:
-    """Create or load the study; retried because workers that create one new SQLite file at the same
-    moment race in Optuna's schema set-up (``UNIQUE constraint failed: alembic_version``)."""
+def _rdb_storage(url: str, heartbeat_interval: int | None, grace_period: int | None,
+                 max_retry: int) -> optuna.storages.RDBStorage:
+    """An RDB storage whose workers send heartbeats: the trial of a worker that died (no heartbeat for
+    ``grace_period`` s) is failed by the next worker and retried up to ``max_retry`` times."""
+    if heartbeat_interval is None:
+        return optuna.storages.RDBStorage(url)
+    params = inspect.signature(optuna.storages.RDBStorage.__init__).parameters
+    retry: Any
+    with warnings.catch_warnings():  # Optuna marks heartbeats experimental; they are what makes workers mortal
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        if "heartbeat_stale_trial_callback" in params and hasattr(optuna.storages,
+                                                                 "RetryHeartbeatStaleTrialCallback"):
+            retry = {"heartbeat_stale_trial_callback": optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry)}
+        else:  # Optuna < 5
+            retry = {"failed_trial_callback": optuna.storages.RetryFailedTrialCallback(max_retry)}
+        return optuna.storages.RDBStorage(url, heartbeat_interval=heartbeat_interval, grace_period=grace_period,
+                                          **retry)
+
+
+def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int = 8,
+                heartbeat_interval: int | None = None, grace_period: int | None = None,
+                max_retry: int = 3) -> optuna.Study:
+    """Create or load the study (a URL becomes a heartbeat RDB storage); retried because workers that create
+    one new SQLite file at the same moment race in Optuna's schema set-up (``UNIQUE constraint failed:
+    alembic_version``)."""
     name = study_name or ("laplace_toolkit" if storage is not None else None)
     for attempt in range(attempts):
         try:
-            return optuna.create_study(storage=storage, study_name=name, load_if_exists=storage is not None,
+            store = _rdb_storage(storage, heartbeat_interval, grace_period, max_retry) \
+                if isinstance(storage, str) else storage
+            return optuna.create_study(storage=store, study_name=name, load_if_exists=storage is not None,
                                        direction="minimize", sampler=sampler, pruner=pruner)
         except Exception as e:  # sqlalchemy's IntegrityError / OperationalError, without importing it
             if storage is None or attempt == attempts - 1 or "sqlalchemy" not in type(e).__module__:
@@ -197,7 +223,8 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
          study_name: str | None = None, scale_range: tuple[float, float] = DEFAULT_SCALE_RANGE,
          prior_range: tuple[float, float] = DEFAULT_PRIOR_RANGE, sampler: optuna.samplers.BaseSampler | None = None,
          pruner: optuna.pruners.BasePruner | None = None, timeout: float | None = None,
-         progress: bool = True, method: str | None = None, learn_noise: bool = True) -> TuneResult:
+         progress: bool = True, method: str | None = None, learn_noise: bool = True,
+         heartbeat_interval: int | None = 30, grace_period: int | None = None, max_retry: int = 3) -> TuneResult:
     """Tune the posterior's hyperparameters and set them on it; the obvious call needs no keyword.
 
     ``tune(post)``: τ and the noise level σ² maximise the Laplace evidence (no validation data; N stays).
@@ -221,6 +248,9 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         scale_range, prior_range: log-uniform ranges for N and τ (default 1e-4 … 1e10 each).
         sampler: default ``GPSampler(seed=seed)``; pruner: default none (``optuna.pruners`` prune over
             validation batches). timeout: seconds for this call. progress: Optuna's progress bar.
+        heartbeat_interval, grace_period, max_retry: with a storage URL, each worker sends a heartbeat every
+            ``heartbeat_interval`` s (None: off); a trial whose worker fell silent for ``grace_period`` s
+            (default 2 × the interval) is failed by the next worker and retried up to ``max_retry`` times.
 
     The first Optuna trial of a new study is the posterior's current (N, τ). NaN or inf objective values
     mark a trial as failed; the study goes on. ``TuneResult.value`` is the minimised objective (for the
@@ -263,7 +293,8 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = _open_study(storage, study_name, sampler or optuna.samplers.GPSampler(seed=seed),
-                        pruner or optuna.pruners.NopPruner())
+                        pruner or optuna.pruners.NopPruner(), heartbeat_interval=heartbeat_interval,
+                        grace_period=grace_period, max_retry=max_retry)
     if not study.trials and s_lo <= start[0] <= s_hi and p_lo <= start[1] <= p_hi:
         study.enqueue_trial({"log10_scale": math.log10(start[0]), "log10_prior": math.log10(start[1])})
 

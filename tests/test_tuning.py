@@ -188,3 +188,54 @@ def test_optuna_arguments_with_an_evidence_objective_fail_clearly(tmp_path):
         lt.tune(post, val, storage=f"sqlite:///{tmp_path / 't.db'}", study_name="s")
     with pytest.raises(ValueError, match="needs a val_loader"):
         lt.tune(post, objective="evidence+nll")
+
+
+SLOW_WORKER = textwrap.dedent("""
+    import sys, time
+    sys.path.insert(0, {tests!r})
+    from test_tuning import problem
+    import laplace_toolkit as lt
+
+    def slow_nll(pred, y):
+        time.sleep(float(sys.argv[3]))
+        return float(lt.metrics.gaussian_nll(pred.mean, pred.total_variance, y))
+
+    post, val = problem()
+    lt.tune(post, val, n_trials=int(sys.argv[2]), objective=slow_nll, method="mc", storage=sys.argv[1],
+            study_name="mortal", progress=False, heartbeat_interval=1, grace_period=2)
+""")
+
+
+@pytest.mark.slow
+def test_a_killed_worker_s_trial_is_failed_and_retried_by_the_next(tmp_path):
+    import signal
+    import time
+
+    url = f"sqlite:///{tmp_path / 'mortal.db'}"
+    script = tmp_path / "worker.py"
+    script.write_text(SLOW_WORKER.format(tests=str(ROOT / "tests")))
+    victim = subprocess.Popen([sys.executable, str(script), url, "5", "8"])
+    deadline = time.time() + 120
+    running = []
+    while time.time() < deadline and not running:
+        time.sleep(0.5)
+        try:
+            study = optuna.load_study(study_name="mortal", storage=url)
+        except Exception:  # the study does not exist yet
+            continue
+        running = [t for t in study.trials if t.state == optuna.trial.TrialState.RUNNING]
+    assert running, "the first worker never started a trial"
+    victim.send_signal(signal.SIGKILL)
+    victim.wait(timeout=30)
+    time.sleep(3)  # longer than the grace period: the dead worker's heartbeat is stale
+    rescuer = subprocess.Popen([sys.executable, str(script), url, "2", "0"])
+    assert rescuer.wait(timeout=240) == 0
+    trials = optuna.load_study(study_name="mortal", storage=url).trials
+    states = [t.state for t in trials]
+    assert optuna.trial.TrialState.RUNNING not in states
+    failed = [t for t in trials if t.state == optuna.trial.TrialState.FAIL]
+    assert [t.number for t in failed] == [running[0].number]
+    retried = [t for t in trials if t.system_attrs.get("failed_trial") == running[0].number]
+    assert len(retried) == 1 and retried[0].state == optuna.trial.TrialState.COMPLETE
+    assert retried[0].params == running[0].params
+    assert sum(s == optuna.trial.TrialState.COMPLETE for s in states) == 2
