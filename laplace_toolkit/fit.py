@@ -23,7 +23,8 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
                 fisher: str = "auto", subset: Subset = None, mc_samples: int = 1, seed: int = 0,
                 progress: bool = True, scale: float | None = None,
                 prior_precision: float = 1.0, noise_scale: float | None = None) -> Posterior:
-    """Laplace posterior ``N(θ_MAP, (N·F + τI)⁻¹)`` of a trained regressor, from one pass over the data.
+    """Laplace posterior ``N(θ_MAP, (N·F/σ² + τI)⁻¹)`` of a trained regressor, from one pass over the data
+    (and a forward pass before it for the default likelihood of a multi-output model).
 
     Args:
         model: the trained model (left exactly as it was; run in eval mode during the pass).
@@ -43,7 +44,8 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         mc_samples: target draws per sample for ``fisher="mc"``.
         seed: seeds the MC targets.
         progress: show a progress bar over batches.
-        scale, prior_precision: N (default: number of training samples) and τ (default 1).
+        scale: N (default: number of training samples).
+        prior_precision: τ (default 1).
         noise_scale: σ², the common noise level, ``noise_variance = σ² / likelihood.precision``; default the
             maximum-likelihood value of the MAP residuals (``1.0`` takes the likelihood's precision as given).
             :func:`laplace_toolkit.tune` learns it with τ.

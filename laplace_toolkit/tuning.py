@@ -241,16 +241,21 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
             posterior's default predictive, :data:`laplace_toolkit.posterior.DEFAULT_METHOD`).
         learn_noise: learn σ² with τ (the evidence objectives); false keeps ``posterior.noise_scale``.
         n_trials: Optuna trials run by this call (a resumed or shared study keeps its earlier trials).
-        n_samples, seed: posterior samples per MC prediction (the paper's T = 30) and their seed.
+        n_samples: posterior samples per MC prediction (the paper's T = 30).
+        seed: the seed of those samples and of the default sampler.
         storage: None (in memory) or an Optuna storage URL, e.g. ``"sqlite:///tune.db"``: resumable,
             and several processes may tune one study together.
         study_name: the study's name in ``storage`` (default ``"laplace_toolkit"``).
-        scale_range, prior_range: log-uniform ranges for N and τ (default 1e-4 … 1e10 each).
-        sampler: default ``GPSampler(seed=seed)``; pruner: default none (``optuna.pruners`` prune over
-            validation batches). timeout: seconds for this call. progress: Optuna's progress bar.
-        heartbeat_interval, grace_period, max_retry: with a storage URL, each worker sends a heartbeat every
-            ``heartbeat_interval`` s (None: off); a trial whose worker fell silent for ``grace_period`` s
-            (default 2 × the interval) is failed by the next worker and retried up to ``max_retry`` times.
+        scale_range: log-uniform range of N (default 1e-4 … 1e10).
+        prior_range: log-uniform range of τ (default 1e-4 … 1e10).
+        sampler: default ``GPSampler(seed=seed)``.
+        pruner: default none (``optuna.pruners`` prune over validation batches).
+        timeout: seconds for this call.
+        progress: Optuna's progress bar.
+        heartbeat_interval: with a storage URL, each worker sends a heartbeat every this many seconds (None: off).
+        grace_period: a trial whose worker fell silent this long (default 2 × the interval) is failed by the
+            next worker.
+        max_retry: how many times such a trial is retried.
 
     The first Optuna trial of a new study is the posterior's current (N, τ). NaN or inf objective values
     mark a trial as failed; the study goes on. ``TuneResult.value`` is the minimised objective (for the
