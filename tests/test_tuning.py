@@ -49,9 +49,16 @@ def test_tuning_is_reproducible_and_sets_the_posterior():
 
 
 def test_common_random_numbers_make_the_objective_deterministic():
+    """One evaluator re-scales the same draws whatever the global RNG does between trials; a second one with
+    the same seed draws the same; another seed draws differently."""
     post, val = problem()
-    ev = ValidationEvaluator(post, val, 30, 0)
-    assert ev.evaluate(50.0, 2.0) == ev.evaluate(50.0, 2.0)
+    ev = ValidationEvaluator(post, val, 30, 0, method="mc")
+    first = ev.evaluate(50.0, 2.0)
+    torch.manual_seed(12345)
+    torch.randn(1000)  # disturb the global generator
+    assert ev.evaluate(50.0, 2.0) == first
+    assert ValidationEvaluator(post, val, 30, 0, method="mc").evaluate(50.0, 2.0) == first
+    assert ValidationEvaluator(post, val, 30, 1, method="mc").evaluate(50.0, 2.0) != first
 
 
 def test_sqlite_study_resumes(tmp_path):

@@ -38,6 +38,21 @@ def test_quick_demo_writes_table_figures_and_report(demo):
 
 
 @pytest.mark.slow
+def test_quick_demo_uncertainty_json_holds_the_summary(demo):
+    import math
+
+    report = json.loads((demo / "uncertainty" / "uncertainty.json").read_text())
+    assert report["num_params"] > 0 and len(report["labels"]) == 6
+    assert set(report["summary"]) == {"nominal", report["config"]["degraded"]}
+    for summary in report["summary"].values():
+        assert len(summary["spearman"]) == len(summary["mean_std"]) == 6
+        assert all(s > 0 for s in summary["mean_std"])
+        assert all(-1 <= r <= 1 for r in summary["spearman"])
+        assert math.isfinite(summary["nll"]) and 0 <= summary["miscalibration"] <= 0.5
+        assert summary["end_position_std"] > 0
+
+
+@pytest.mark.slow
 def test_trained_mha_beats_constant_velocity(demo):
     results = json.loads((demo / "results.json").read_text())
     mha = results["mha"]["nominal"]["pooled"]

@@ -60,7 +60,10 @@ def test_causal_mask_hides_the_future():
     y = x.clone()
     y[:, 3:] += 1.0
     torch.testing.assert_close(fusion(x)[:, :3], fusion(y)[:, :3])
-    assert not torch.allclose(AttentionFusion(16, 4)(x)[:, :3], AttentionFusion(16, 4)(y)[:, :3])
+    # the control: the same module without the mask (same weights) lets the future reach the past
+    open_fusion = AttentionFusion(16, 4, causal=False).eval()
+    open_fusion.load_state_dict(fusion.state_dict())
+    assert not torch.allclose(open_fusion(x)[:, :3], open_fusion(y)[:, :3])
 
 
 def test_bad_shapes_are_named():
