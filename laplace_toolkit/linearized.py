@@ -15,8 +15,9 @@ import torch
 from torch import Tensor
 
 from .batches import Inputs, batch_size, call, map_inputs
+from .curvature.blocks import FullBlock
 from .curvature.output_jacobians import Linearisation, linearise
-from .predictive import Prediction  # noqa: F401 (the return type)
+from .predictive import Prediction
 
 if TYPE_CHECKING:
     from .posterior import Posterior
@@ -29,7 +30,9 @@ def linearise_chunks(posterior: "Posterior", inputs: Inputs, chunk_size: int | N
     """:class:`Linearisation` of ``inputs`` in chunks of ``chunk_size`` samples (default: memory-bounded)."""
     B = batch_size(inputs)
     if chunk_size is None:
-        widest = max(posterior.map_params[n].numel() for n in posterior.names)
+        # the largest piece per output element: a weight's gradient, or every parameter's for a full block
+        full = any(isinstance(b, FullBlock) for b in posterior.blocks)
+        widest = posterior.num_params if full else max(posterior.map_params[n].numel() for n in posterior.names)
         one = map_inputs(lambda t: t[:1], inputs)
         k = linearise_outputs(posterior, one)
         chunk_size = max(1, MAX_CHUNK_ELEMENTS // max(k * widest, 1))
