@@ -2,7 +2,7 @@
 
 from .curvature.blocks import EigendecompositionError
 from .fit import fit_laplace
-from .likelihood import GaussianLikelihood, HeteroscedasticGaussianLikelihood
+from .likelihood import GaussianLikelihood, HeteroscedasticGaussianLikelihood, Likelihood
 from .persistence import load_posterior
 from .posterior import Posterior
 from .predictive import Prediction
@@ -15,6 +15,7 @@ __all__ = [
     "EigendecompositionError",
     "GaussianLikelihood",
     "HeteroscedasticGaussianLikelihood",
+    "Likelihood",
     "Posterior",
     "Prediction",
     "TuneResult",

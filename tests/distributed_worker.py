@@ -17,8 +17,9 @@ def main(out: str) -> None:
     shard = [(x[i:i + 8], y[i:i + 8]) for i in range(8 * rank, len(x), 8 * world)]  # interleaved batches
     results = {}
     for structure, fisher in (("diag", "exact"), ("diag", "empirical"), ("kfac", "exact"), ("diag", "mc")):
+        likelihood = lt.GaussianLikelihood([1.0, 2.0]) if fisher == "mc" else None  # fixed: the oracle refits shards
         post = lt.fit_laplace(wrapped if fisher == "empirical" else model, shard, structure=structure,
-                              fisher=fisher, progress=False)
+                              fisher=fisher, likelihood=likelihood, progress=False)
         results[f"{structure}-{fisher}"] = {"fisher": post.fisher_diagonal(), "variance": post.variance(),
                                             "noise": post.noise_variance, "n": post.num_train}
     torch.save(results, f"{out}/rank{rank}.pt")

@@ -39,11 +39,18 @@ def test_two_ranks_equal_one_process(two_ranks, config):
         torch.testing.assert_close(r["noise"], single.noise_variance)
 
 
-def test_mc_ranks_agree_and_match_single_within_mc_noise(two_ranks):
+def test_mc_ranks_agree_and_equal_the_shards_refitted_with_each_ranks_stream(two_ranks):
     a, b = (r["diag-mc"]["fisher"] for r in two_ranks)
     for name in a:
         torch.testing.assert_close(a[name], b[name])  # every rank holds the same posterior
+    # the oracle: rank r draws from seed + 1_000_003·r; one process refits each shard with that seed
     model, x, y = problem()
-    exact = lt.fit_laplace(model, [(x, y)], fisher="exact", progress=False).fisher_diagonal()
-    rel = [((a[n] - exact[n]).norm() / exact[n].norm()).item() for n in exact]
-    assert max(rel) < 0.6  # one MC draw per sample over 48 samples: unbiased, noisy
+    likelihood = lt.GaussianLikelihood([1.0, 2.0])
+    shards = [[(x[i:i + 8], y[i:i + 8]) for i in range(8 * r, 48, 16)] for r in range(2)]
+    fits = [lt.fit_laplace(model, shard, fisher="mc", likelihood=likelihood, seed=1_000_003 * r,
+                           progress=False).fisher_diagonal() for r, shard in enumerate(shards)]
+    for name in a:
+        torch.testing.assert_close(a[name], 0.5 * (fits[0][name] + fits[1][name]), rtol=1e-10, atol=1e-12)
+    # and the ranks' streams differ: the same stream on both would give another Fisher
+    same = lt.fit_laplace(model, shards[1], fisher="mc", likelihood=likelihood, seed=0, progress=False)
+    assert not torch.allclose(0.5 * (fits[0][name] + same.fisher_diagonal()[name]), a[name])

@@ -140,3 +140,36 @@ def test_failed_eigendecomposition_names_the_layer():
     bad = torch.full((3, 3), float("nan"), dtype=torch.float64)
     with pytest.raises(lt.EigendecompositionError, match="'enc.fc'"):
         KroneckerBlock("enc.fc", "enc.fc.weight", None, torch.Size([3, 3]), bad, torch.eye(3))
+
+
+@pytest.mark.parametrize("fisher", ["empirical", "mc"])
+def test_kfac_with_weights_shared_over_positions_matches_the_expand_convention_by_hand(fisher):
+    """A Linear applied at every position of a sequence: A averages ã ãᵀ over positions, G sums g gᵀ over
+    them (Eschenhagen et al., 2023), for the backward vectors the likelihood draws (mc: the fit's stream)."""
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 2)).double()
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(6, 5, 3, generator=g, dtype=torch.float64)  # 6 sequences of 5 positions
+    y = torch.randn(6, 5, 2, generator=g, dtype=torch.float64)
+    likelihood = lt.GaussianLikelihood(torch.tensor([1.5, 3.0], dtype=torch.float64))
+    post = lt.fit_laplace(model, [(x, y)], likelihood=likelihood, structure="kfac", fisher=fisher, seed=7,
+                          noise_scale=1.0, progress=False)
+    blocks = {b.weight: b for b in post.blocks}
+    h_pre = x @ model[0].weight.T + model[0].bias
+    h_pre.retain_grad()
+    h = torch.tanh(h_pre)
+    h.retain_grad()
+    out = h @ model[2].weight.T + model[2].bias
+    vectors, weights = likelihood.backward_vectors(out.detach(), y, fisher, 1, torch.Generator().manual_seed(7))
+    G0, G2 = torch.zeros(4, 4, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64)
+    for v, w in zip(vectors, weights):
+        g0, g2 = torch.autograd.grad((v * out).sum(), (h_pre, out), retain_graph=True)
+        G0 += w * g0.reshape(-1, 4).T @ g0.reshape(-1, 4)
+        G2 += w * g2.reshape(-1, 2).T @ g2.reshape(-1, 2)
+    ones = torch.ones(6, 5, 1, dtype=torch.float64)
+    a0 = torch.cat([x, ones], -1).reshape(-1, 4)
+    a2 = torch.cat([h.detach(), ones], -1).reshape(-1, 5)
+    torch.testing.assert_close(blocks["0.weight"].A, a0.T @ a0 / (6 * 5))
+    torch.testing.assert_close(blocks["2.weight"].A, a2.T @ a2 / (6 * 5))
+    torch.testing.assert_close(blocks["0.weight"].G, G0 / 6)
+    torch.testing.assert_close(blocks["2.weight"].G, G2 / 6)

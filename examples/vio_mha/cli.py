@@ -71,12 +71,16 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def _uncertainty_config(args):
-    from .pipeline import UncertaintyConfig
+def _uncertainty_config(args, name: str):
+    """Configuration ``name`` (``laplace_step.CONFIGURATIONS``) with the flags the user gave replacing fields."""
+    from dataclasses import replace
+
+    from .laplace_step import CONFIGURATIONS
 
     subset = [t for t in args.subset.split(",") if t] if args.subset else None
-    return UncertaintyConfig(structure=args.structure, trials=args.trials, samples=args.samples,
-                             tune_samples=args.tune_samples, objective=args.objective, subset=subset)
+    flags = dict(structure=args.structure, trials=args.trials, samples=args.samples, tune_samples=args.tune_samples,
+                 objective=args.objective, subset=subset)
+    return replace(CONFIGURATIONS[name], **{k: v for k, v in flags.items() if v is not None})
 
 
 def cmd_uncertainty(args) -> int:
@@ -85,16 +89,20 @@ def cmd_uncertainty(args) -> int:
 
     data = _data(args)
     model = load_model(args.checkpoint, args.device)
-    report = run_uncertainty(data, model, Path(args.out), _uncertainty_config(args), args.device, not args.quiet)
+    config = _uncertainty_config(args, args.config or ("main" if model.predicts_variance else "paper"))
+    report = run_uncertainty(data, model, Path(args.out), config, not args.quiet)
     print(uncertainty_markdown(report))
     return 0
 
 
 def cmd_demo(args) -> int:
+    from dataclasses import replace
+
     from .pipeline import Data, run_evaluate, run_train, run_uncertainty, write_report
 
-    if "mha" not in args.models:
-        raise SystemExit("error: the demo's uncertainty step needs the MHA model; add mha to --models")
+    needed = {"mha_nll", "mha"}
+    if not needed & set(args.models):
+        raise SystemExit("error: the demo's uncertainty step needs an MHA model; add mha_nll or mha to --models")
     out = Path(args.out)
     timings = {}
     t = time.perf_counter()
@@ -119,25 +127,32 @@ def cmd_demo(args) -> int:
     ev = run_evaluate(data, models, out, tuple(DEGRADATIONS), args.device)
     timings["evaluate"] = time.perf_counter() - t
     t = time.perf_counter()
-    print("[4/4] Laplace posterior of MHA: fit, tune N and τ, sample")
-    config = _uncertainty_config(args)
-    if args.quick:
-        config.trials, config.samples, config.tune_samples = 4, 8, 4
-    report = run_uncertainty(data, models["mha"], out / "uncertainty", config, args.device, not args.quiet)
+    # the main configuration in uncertainty/, the paper's beside it in uncertainty/paper/
+    runs = [(n, m) for n, m in (("main", "mha_nll"), ("paper", "mha")) if m in models]
+    folders = {name: "uncertainty" if i == 0 else f"uncertainty/{name}" for i, (name, _) in enumerate(runs)}
+    print("[4/4] Laplace posteriors (" + ", ".join(f"{n}: {m}" for n, m in runs) + "): fit, tune, sample")
+    reports = {}
+    for name, kind in runs:
+        config = _uncertainty_config(args, name)
+        if args.quick:
+            config = replace(config, trials=4, samples=8, tune_samples=4)
+        reports[name] = run_uncertainty(data, models[kind], out / folders[name], config, not args.quiet)
     timings["uncertainty"] = time.perf_counter() - t
     timings["total"] = sum(timings.values())
-    path = write_report(out, ev, report, timings, histories, args.preset)
+    path = write_report(out, ev, reports, timings, histories, args.preset, folders)
     (out / "timings.json").write_text(json.dumps(timings, indent=1))
     print(f"report: {path} ({timings['total']:.0f} s)")
     return 0
 
 
 def _uncertainty_args(p) -> None:
-    p.add_argument("--structure", default="diag", choices=["diag", "kfac"], help="posterior structure")
-    p.add_argument("--trials", type=int, default=15, help="Optuna trials tuning N and τ")
-    p.add_argument("--samples", type=int, default=30, help="posterior samples T for the predictions")
-    p.add_argument("--tune-samples", type=int, default=10, help="posterior samples per tuning trial")
-    p.add_argument("--objective", default="nll", choices=["nll", "crps", "calibration"], help="tuning objective")
+    p.add_argument("--structure", choices=["diag", "kfac", "full"], help="posterior structure (default: the "
+                   "configuration's, diag)")
+    p.add_argument("--trials", type=int, help="Optuna trials tuning N and τ (default 15)")
+    p.add_argument("--samples", type=int, help="posterior samples T for the predictions (default 30)")
+    p.add_argument("--tune-samples", type=int, help="posterior samples per tuning trial (default 10)")
+    p.add_argument("--objective", choices=["evidence", "evidence+nll", "nll", "crps", "calibration"],
+                   help="tuning objective (main: evidence; paper: nll on nominal held-out windows)")
     p.add_argument("--subset", help="comma-separated module names of the Bayesian part, e.g. "
                                     "fusion,project_visual,project_inertial (default: every parameter)")
 
@@ -154,7 +169,7 @@ def add_pipeline_commands(sub) -> None:
     p = sub.add_parser("train", help="train the networks (checkpoints <out>/<model>.pt, resumable)")
     _common(p)
     p.set_defaults(out="vio_out/checkpoints")
-    p.add_argument("--models", type=_models, default=MODEL_NAMES, help="comma-separated: deepvo,vinet,soft,mha")
+    p.add_argument("--models", type=_models, default=MODEL_NAMES, help="comma-separated: deepvo,vinet,soft,mha,mha_nll")
     p.add_argument("--epochs", type=int)
     p.add_argument("--lr", type=float)
     p.add_argument("--batch-size", type=int)
@@ -172,7 +187,9 @@ def add_pipeline_commands(sub) -> None:
     p = sub.add_parser("uncertainty", help="Laplace posterior of a trained model: fit, tune, sample, figures")
     _common(p)
     p.set_defaults(out="vio_out/uncertainty")
-    p.add_argument("--checkpoint", default="vio_out/checkpoints/mha.pt")
+    p.add_argument("--checkpoint", default="vio_out/checkpoints/mha_nll.pt")
+    p.add_argument("--config", choices=["main", "paper"],
+                   help="the configuration the flags start from (default: main for mha_nll, paper otherwise)")
     _uncertainty_args(p)
     p.set_defaults(func=cmd_uncertainty)
 

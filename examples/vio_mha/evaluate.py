@@ -10,9 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
-from .data.degrade import DEGRADATIONS, Degradation
+from .data.degrade import DEGRADATIONS, degrade_split
 from .data.windows import SequenceTensors, contiguous_windows, stack_windows
 from .geometry import integrate
 from .kitti_metrics import SequenceResult, evaluate_sequences, json_safe
@@ -21,10 +20,9 @@ from .models import DISPLAY_NAMES, OdometryNet, count_parameters
 CONSTANT_VELOCITY = "constant velocity"
 
 
-def window_batches(seq: SequenceTensors, window: int, batch_size: int, degrade: Degradation | None, seed: int):
-    """Yield ((images, imu), targets, starts) over contiguous windows, in order, degraded when asked."""
+def window_batches(seq: SequenceTensors, window: int, batch_size: int):
+    """Yield ((images, imu), targets, starts) over contiguous windows, in order."""
     windows = contiguous_windows(seq.frames, window)
-    gen = torch.Generator().manual_seed(seed)
     groups: list[list[tuple[int, int]]] = []
     for w in windows:
         if groups and len(groups[-1]) < batch_size and groups[-1][0][1] == w[1]:
@@ -33,19 +31,17 @@ def window_batches(seq: SequenceTensors, window: int, batch_size: int, degrade: 
             groups.append([w])
     for group in groups:
         (images, imu), targets = stack_windows([seq.window(s, ln) for s, ln in group])
-        if degrade is not None:
-            images, imu = degrade(images, imu, gen)
         yield (images, imu), targets, [s for s, _ in group]
 
 
 @torch.no_grad()
-def predict_relative(model: nn.Module, seq: SequenceTensors, window: int = 10, degrade: Degradation | None = None,
-                     seed: int = 0, batch_size: int = 16, device: str = "cpu") -> torch.Tensor:
+def predict_relative(model: OdometryNet, seq: SequenceTensors, window: int = 10, batch_size: int = 16,
+                     device: str = "cpu") -> torch.Tensor:
     """Relative poses (F−1, 6) predicted over contiguous windows of ``seq``."""
     model.eval()
     out = []
-    for (images, imu), _, _ in window_batches(seq, window, batch_size, degrade, seed):
-        out.append(model(images.to(device), imu.to(device)).cpu().flatten(0, 1))
+    for (images, imu), _, _ in window_batches(seq, window, batch_size):
+        out.append(model.poses(model(images.to(device), imu.to(device))).cpu().flatten(0, 1))
     return torch.cat(out)
 
 
@@ -67,29 +63,30 @@ class Evaluation:
     trajectories: dict[str, dict[str, dict[str, np.ndarray]]] = field(default_factory=dict)
     ground_truth: dict[str, np.ndarray] = field(default_factory=dict)
     parameters: dict[str, tuple[int, str]] = field(default_factory=dict)
-
-
-def seed_for(degradation: str, sequence: str) -> int:
-    """The degradation seed of a (preset, sequence) pair: every model sees the same corrupted data."""
-    return 1000 * list(DEGRADATIONS).index(degradation) + int(sequence[:2])
+    imu_gaps: dict[str, int] = field(default_factory=dict)  # per test sequence: intervals across an OXTS gap
 
 
 def evaluate_models(models: dict[str, OdometryNet], test: dict[str, SequenceTensors], motion: torch.Tensor,
                     degradations=tuple(DEGRADATIONS), window: int = 10, device: str = "cpu") -> Evaluation:
-    """Every model (and the constant-velocity reference) × every degradation preset × every test sequence."""
-    ev = Evaluation(ground_truth={n: s.poses for n, s in test.items()})
-    for kind, model in {**models, CONSTANT_VELOCITY: None}.items():
+    """Every model (and the constant-velocity reference) × every degradation preset × every test sequence.
+
+    Each preset degrades each test sequence once (``degrade_split``, seeded per sequence), for all models.
+    """
+    ev = Evaluation(ground_truth={n: s.poses for n, s in test.items()},
+                    imu_gaps={n: int(np.asarray(s.imu_gaps).sum()) for n, s in test.items()})
+    everyone = {**models, CONSTANT_VELOCITY: None}
+    for kind, model in everyone.items():
         ev.results[kind], ev.trajectories[kind] = {}, {}
         if model is not None:
             fusion = model.fusion_parameters()
             ev.parameters[kind] = (count_parameters(model), "–" if kind in ("deepvo", "vinet") else f"{fusion:,}")
-        for deg in degradations:
+    for deg in degradations:
+        degraded = degrade_split(test, deg)[0]
+        for kind, model in everyone.items():
             trajs = {}
-            for name, seq in test.items():
-                if model is None:
-                    rel = constant_velocity(seq, motion)
-                else:
-                    rel = predict_relative(model, seq, window, DEGRADATIONS[deg], seed_for(deg, name), device=device)
+            for name, seq in degraded.items():
+                rel = constant_velocity(seq, motion) if model is None else predict_relative(model, seq, window,
+                                                                                            device=device)
                 trajs[name] = to_trajectory(rel)
             ev.trajectories[kind][deg] = trajs
             ev.results[kind][deg] = evaluate_sequences({n: (test[n].poses, trajs[n]) for n in test})
@@ -144,12 +141,22 @@ def per_sequence_markdown(ev: Evaluation, degradation: str = "nominal") -> str:
     return "\n".join(lines)
 
 
+def gaps_note(ev: Evaluation) -> str:
+    """A line flagging the test intervals whose IMU was interpolated across an OXTS gap (kept in the metric)."""
+    flagged = {n: c for n, c in ev.imu_gaps.items() if c}
+    if not flagged:
+        return "No test interval spans an IMU gap."
+    return ("IMU gaps (OXTS samples missing for over 25 ms; the IMU is interpolated across them and the intervals "
+            "stay in the metric): " + ", ".join(f"sequence {n}: {c} intervals" for n, c in flagged.items()) + ".")
+
+
 def write_tables(ev: Evaluation, out: str | Path) -> dict[str, Path]:
     """Write ``table.md``, ``table.csv`` and ``results.json`` (per sequence, per length) under ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"md": out / "table.md", "csv": out / "table.csv", "json": out / "results.json"}
-    paths["md"].write_text(table_markdown(ev) + "\n\nPer sequence, nominal:\n\n" + per_sequence_markdown(ev) + "\n")
+    paths["md"].write_text(table_markdown(ev) + "\n\n" + gaps_note(ev) + "\n\nPer sequence, nominal:\n\n"
+                           + per_sequence_markdown(ev) + "\n")
     rows = table_rows(ev)
     with open(paths["csv"], "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))

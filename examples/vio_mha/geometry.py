@@ -2,8 +2,9 @@
 
 Conventions (every function below):
 
-- A rotation from Euler angles ``(rx, ry, rz)`` is ``R = Rz(rz) · Ry(ry) · Rx(rx)`` (roll about x first,
-  then pitch about y, then yaw about z, all about the *fixed* axes). ``matrix_to_euler`` returns
+- A rotation from Euler angles ``(rx, ry, rz)`` is ``R = Rz(rz) · Ry(ry) · Rx(rx)`` (about x first,
+  then y, then z, all about the *fixed* axes). In KITTI's camera frame (x right, y down, z forward) these
+  are pitch (rx), yaw (ry) and roll (rz), the names the rest of the showcase uses. ``matrix_to_euler`` returns
   ``ry ∈ [−π/2, π/2]`` and ``rx, rz ∈ (−π, π]``; at gimbal lock (``|ry| = π/2``) it puts ``rz = 0``.
   ``euler_to_matrix(matrix_to_euler(R)) == R`` for every rotation, and
   ``matrix_to_euler(euler_to_matrix(a)) == a`` for every ``a`` inside those ranges off the lock.

@@ -1,49 +1,38 @@
 """Laplace uncertainty for a trained odometry network, through the library's public API only.
 
-``fit_laplace`` (diagonal MC Fisher, the paper's choice) on the training windows, ``tune`` of N and τ on
-validation windows (nominal and degraded), then T = 30 parameter samples: every sampled relative-pose
-sequence is composed into a sampled trajectory, which gives a position variance along the path.
+A posterior's S parameter samples (``functional_call``) give, per relative pose, the epistemic variance of
+the predicted mean; the noise is the model's own ``e^s`` (``mha_nll``) or the learned constant noise. The
+predictive std is ``sqrt(epistemic + noise)``. Sampled trajectories compose, per parameter sample, the
+sampled relative poses ``μ_θ + sqrt(noise_θ)·ε``, which gives a position spread along the path.
+
+Every summary is taken on the intervals a corruption hit (``Hits.interval``): the std ratio compares the
+same intervals degraded and nominal.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from itertools import chain
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 from torch.func import functional_call
 
 import laplace_toolkit as lt
 from laplace_toolkit import metrics
 
-from .data.degrade import Degradation
 from .data.windows import SequenceTensors
 from .evaluate import window_batches
 from .geometry import integrate
-
-
-class ChainLoader:
-    """Several loaders read one after the other (e.g. nominal and degraded validation windows)."""
-
-    def __init__(self, *loaders):
-        self.loaders = loaders
-
-    def __iter__(self):
-        return chain(*self.loaders)
-
-    def __len__(self) -> int:
-        return sum(len(x) for x in self.loaders)
+from .models import OdometryNet
 
 
 @torch.no_grad()
-def sampled_relative(posterior: lt.Posterior, model: nn.Module, seq: SequenceTensors, n_samples: int = 30,
-                     window: int = 10, degrade: Degradation | None = None, seed: int = 0, degrade_seed: int = 0
-                     ) -> Tensor:
-    """Relative poses (S, F−1, 6) of ``seq`` under S posterior parameter sets (via ``functional_call``)."""
+def sampled_outputs(posterior: lt.Posterior, model: OdometryNet, seq: SequenceTensors, n_samples: int = 30,
+                    window: int = 10, seed: int = 0) -> Tensor:
+    """Network outputs (S, F−1, K) of ``seq`` under S posterior parameter sets (K = 6, or 12 for ``mha_nll``)."""
     model.eval()
-    batches = list(window_batches(seq, window, 16, degrade, degrade_seed))
+    batches = list(window_batches(seq, window, 16))
     out = []
     for params in posterior.sample(n_samples, seed=seed):
         rel = [functional_call(model, params, (images, imu)).flatten(0, 1) for (images, imu), _, _ in batches]
@@ -53,26 +42,46 @@ def sampled_relative(posterior: lt.Posterior, model: nn.Module, seq: SequenceTen
 
 @dataclass
 class SequenceUncertainty:
-    """Samples and summaries of one sequence under one degradation."""
+    """Samples and summaries of one sequence under one condition.
+
+    ``outputs`` (S, F−1, K): sampled network outputs; ``noise_variance`` (6,): the constant noise (used when
+    K = 6); ``hits`` (F−1,): the intervals the condition's corruption touched (all True when nominal).
+    """
 
     name: str
-    degradation: str
-    relative: Tensor          # (S, F−1, 6) sampled relative poses
-    targets: Tensor           # (F−1, 6)
-    noise_variance: Tensor    # (6,)
+    condition: str
+    outputs: Tensor
+    targets: Tensor
+    noise_variance: Tensor
+    hits: Tensor
+    seed: int = 0
     trajectories: np.ndarray = field(init=False)  # (S, F, 4, 4)
 
     def __post_init__(self):
-        self.trajectories = integrate(self.relative.double()).numpy()
+        gen = torch.Generator().manual_seed(self.seed)
+        eps = torch.randn(self.sampled_noise.shape, generator=gen)
+        self.trajectories = integrate((self.outputs[..., :6] + self.sampled_noise.sqrt() * eps).double()).numpy()
+
+    @property
+    def sampled_noise(self) -> Tensor:
+        """Noise variance (S, F−1, 6) of every sample: ``e^s`` or the constant."""
+        if self.outputs.shape[-1] == 12:
+            return self.outputs[..., 6:].exp()
+        return self.noise_variance.expand(self.outputs.shape)
 
     @property
     def mean(self) -> Tensor:
-        return self.relative.mean(0)
+        return self.outputs[..., :6].mean(0)
+
+    @property
+    def epistemic(self) -> Tensor:
+        """Variance of the sampled means (F−1, 6)."""
+        return self.outputs[..., :6].var(0)
 
     @property
     def variance(self) -> Tensor:
-        """Epistemic variance of the relative poses (F−1, 6)."""
-        return self.relative.var(0)
+        """Predictive variance (F−1, 6): epistemic + mean noise."""
+        return self.epistemic + self.sampled_noise.mean(0)
 
     @property
     def std(self) -> Tensor:
@@ -88,19 +97,28 @@ class SequenceUncertainty:
         return p.mean(0), p.std(0, ddof=1)
 
 
-def summarise(items: list[SequenceUncertainty]) -> dict:
-    """Spearman(error, std) per output, and mean predicted std, pooled over sequences."""
-    err = torch.cat([u.error for u in items])
-    std = torch.cat([u.std for u in items])
-    mean = torch.cat([u.mean for u in items])
-    var = torch.cat([u.variance for u in items])
-    tgt = torch.cat([u.targets for u in items])
-    total = var + items[0].noise_variance
-    return {
+def _cat(items: list[SequenceUncertainty], attr: str) -> Tensor:
+    return torch.cat([getattr(u, attr)[u.hits] for u in items])
+
+
+def summarise(items: list[SequenceUncertainty], nominal: list[SequenceUncertainty] | None = None) -> dict:
+    """Metrics over the hit intervals of ``items`` (pooled over sequences); with ``nominal`` (the same
+    sequences undegraded) also the std ratio degraded / nominal on those intervals, per output."""
+    mean, var, tgt = _cat(items, "mean"), _cat(items, "variance"), _cat(items, "targets")
+    std = var.sqrt()
+    out = {
+        "intervals": int(sum(int(u.hits.sum()) for u in items)),
         "spearman": metrics.error_std_spearman(mean, var, tgt, per_dim=True).tolist(),
         "mean_std": std.mean(0).tolist(),
-        "mean_error": err.mean(0).tolist(),
-        "nll": float(metrics.gaussian_nll(mean, total, tgt)),
-        "miscalibration": float(metrics.miscalibration_area(mean, total, tgt)),
+        "mean_epistemic_std": _cat(items, "epistemic").sqrt().mean(0).tolist(),
+        "mean_error": (mean - tgt).abs().mean(0).tolist(),
+        "nll": float(metrics.gaussian_nll(mean, var, tgt)),
+        "miscalibration": float(metrics.miscalibration_area(mean, var, tgt)),
         "end_position_std": float(np.mean([np.linalg.norm(u.position_mean_std()[1][-1]) for u in items])),
     }
+    if nominal is not None:
+        base = torch.cat([n.std[u.hits] for n, u in zip(nominal, items)])
+        ratio = std.mean(0) / base.mean(0)
+        out["std_ratio"] = ratio.tolist()
+        out["mean_std_ratio"] = float(ratio.mean())
+    return out

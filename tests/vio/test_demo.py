@@ -24,14 +24,15 @@ def demo(tmp_path_factory):
 def test_quick_demo_writes_table_figures_and_report(demo):
     for name in ("table.md", "table.csv", "results.json", "report.md", "checkpoints/training.png", "timings.json",
                  "uncertainty/uncertainty.json", "uncertainty/calibration.png", "uncertainty/uncertainty_vs_error.png",
-                 "uncertainty/posterior.pt", "checkpoints/mha.pt"):
+                 "uncertainty/posterior.pt", "uncertainty/paper/uncertainty.json", "checkpoints/mha.pt",
+                 "checkpoints/mha_nll.pt"):
         assert (demo / name).is_file(), name
     report = (demo / "report.md").read_text()
     for image in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report):
         assert (demo / image).is_file(), image
     assert len(re.findall(r"trajectories_\d\d\.png", report)) == 4
     table = (demo / "table.md").read_text()
-    for model in ("DeepVO", "VINet", "VIO Soft", "MHA", "constant velocity"):
+    for model in ("DeepVO", "VINet", "VIO Soft", "MHA", "MHA (NLL)", "constant velocity"):
         assert model in table
     deepvo = next(line for line in table.splitlines() if line.startswith("| DeepVO"))
     assert deepvo.split("|")[6].strip() == "N/A"  # inertial t_rel: DeepVO sees no IMU
@@ -41,15 +42,27 @@ def test_quick_demo_writes_table_figures_and_report(demo):
 def test_quick_demo_uncertainty_json_holds_the_summary(demo):
     import math
 
-    report = json.loads((demo / "uncertainty" / "uncertainty.json").read_text())
-    assert report["num_params"] > 0 and len(report["labels"]) == 6
-    assert set(report["summary"]) == {"nominal", report["config"]["degraded"]}
-    for summary in report["summary"].values():
-        assert len(summary["spearman"]) == len(summary["mean_std"]) == 6
-        assert all(s > 0 for s in summary["mean_std"])
-        assert all(-1 <= r <= 1 for r in summary["spearman"])
-        assert math.isfinite(summary["nll"]) and 0 <= summary["miscalibration"] <= 0.5
-        assert summary["end_position_std"] > 0
+    from examples.vio_mha.laplace_step import CONDITIONS
+
+    main = json.loads((demo / "uncertainty" / "uncertainty.json").read_text())
+    paper = json.loads((demo / "uncertainty" / "paper" / "uncertainty.json").read_text())
+    assert main["config"]["model"] == "mha_nll" and main["likelihood"] == "HeteroscedasticGaussianLikelihood"
+    assert paper["config"]["model"] == "mha" and paper["config"]["objective"] == "nll"
+    for report in (main, paper):
+        assert report["num_params"] > 0 and len(report["labels"]) == 6
+        assert set(report["summary"]) == set(CONDITIONS) and report["config"]["degraded"] == "vision"
+        nominal = report["summary"]["nominal"]
+        for name, summary in report["summary"].items():
+            assert len(summary["spearman"]) == len(summary["mean_std"]) == 6
+            assert all(s > 0 for s in summary["mean_std"])
+            assert all(-1 <= r <= 1 for r in summary["spearman"])
+            assert math.isfinite(summary["nll"]) and 0 <= summary["miscalibration"] <= 0.5
+            assert summary["end_position_std"] > 0
+            assert 0 < summary["intervals"] <= nominal["intervals"]
+            if name != "nominal":  # the ratio is this condition's std over nominal's on the same intervals
+                base = summary["nominal_on_hits"]["mean_std"]
+                for r, s, b in zip(summary["std_ratio"], summary["mean_std"], base):
+                    assert r == pytest.approx(s / b, rel=1e-6)
 
 
 @pytest.mark.slow

@@ -1,5 +1,6 @@
-"""The reader on a tiny KITTI tree built here: raw OXTS at 100 Hz with jitter and a gap, the .mat form,
-windows, and a clear error for every malformed input."""
+"""The reader on a tiny KITTI tree built here: raw OXTS at 100 Hz with jitter and a gap, synced and extract
+drives whose image rows are offset as in KITTI's sequence 04, the .mat form, windows, and a clear error for
+every malformed input."""
 
 import numpy as np
 import pytest
@@ -13,6 +14,8 @@ from examples.vio_mha.geometry import integrate
 from examples.vio_mha.kitti_metrics import write_poses
 
 FRAMES = 6
+# camera times with jitter, as KITTI's: the cross-check of frame differences can see a shifted row
+FRAME_T = np.arange(FRAMES) * 0.1 + np.array([0, 0.004, -0.003, 0.0035, -0.004, 0.003])
 
 
 def oxts_value(t):
@@ -24,12 +27,14 @@ def stamp(base, seconds):
     return str(base + np.timedelta64(int(round(seconds * 1e9)), "ns")).replace("T", " ")
 
 
-def build_tree(root, name="07", gap=False):
+def build_tree(root, name="07", gap=False, extract_offset=3, sync_shift=0):
+    """``extract_offset``: extra image rows at the start of the extract drive (never to be read);
+    ``sync_shift``: extra rows at the start of the synced drive (a misaligned tree)."""
     seq = root / "sequences" / name
     (seq / "image_2").mkdir(parents=True)
     for i in range(FRAMES):
         Image.fromarray(np.full((8, 12, 3), i * 10, np.uint8)).save(seq / "image_2" / f"{i:06d}.png")
-    np.savetxt(seq / "times.txt", np.arange(FRAMES) * 0.1)
+    np.savetxt(seq / "times.txt", FRAME_T, fmt="%.9f")
     rel = torch.zeros(FRAMES - 1, 6, dtype=torch.float64)
     rel[:, 2] = 1.0
     rel[:, 4] = 0.01
@@ -50,23 +55,50 @@ def build_tree(root, name="07", gap=False):
         fields = np.zeros(30)
         fields[11:14], fields[17:20] = v[:3], v[3:]
         (d / "oxts" / "data" / f"{i:010d}.txt").write_text(" ".join(map(str, fields)) + "\n")
-    (d / "image_02" / "timestamps.txt").write_text(
-        "\n".join(stamp(base, 0.1 * (j - first)) for j in range(first + FRAMES)) + "\n")
+    synced = np.concatenate([0.1 * (np.arange(first + sync_shift) - first - sync_shift), FRAME_T])
+    extract = np.concatenate([-0.1 * first - 0.1 * np.arange(extract_offset, 0, -1), synced])
+    (d / "image_02" / "timestamps.txt").write_text("\n".join(stamp(base, x) for x in extract) + "\n")
+    sync = root / "raw" / date / f"{date}_drive_{drive}_sync" / "image_02"
+    sync.mkdir(parents=True)
+    (sync / "timestamps.txt").write_text("\n".join(stamp(base, x) for x in synced) + "\n")
     return d
 
 
 def expected_imu():
-    frame_t = np.arange(FRAMES) * 0.1
-    q = np.concatenate([(frame_t[:-1, None] + 0.01 * np.arange(10)).ravel(), frame_t[-1:]])
+    q = np.concatenate([(FRAME_T[:-1, None] + np.diff(FRAME_T)[:, None] * np.arange(10) / 10).ravel(), FRAME_T[-1:]])
     return oxts_value(q)
 
 
 def test_oxts_synchronised_to_ten_samples_per_interval(tmp_path):
-    build_tree(tmp_path)
+    build_tree(tmp_path)  # the extract drive's image rows start 3 frames early: read, they would shift the IMU
     seq = load_sequence(tmp_path, "07")
     assert seq.imu.shape == ((FRAMES - 1) * 10 + 1, 6)
     np.testing.assert_allclose(seq.imu, expected_imu(), atol=1e-9)
     assert not seq.imu_gaps.any()
+
+
+def test_missing_synced_timestamps_are_refused(tmp_path):
+    build_tree(tmp_path)
+    date, drive, _, _ = KITTI_DRIVES["07"]
+    (tmp_path / "raw" / date / f"{date}_drive_{drive}_sync" / "image_02" / "timestamps.txt").unlink()
+    with pytest.raises(ValueError, match=r"_sync/image_02/timestamps.txt: missing.*synced raw drive"):
+        load_sequence(tmp_path, "07")
+
+
+def test_synced_rows_offset_from_times_txt_are_refused_naming_the_offset(tmp_path):
+    build_tree(tmp_path, sync_shift=2)
+    with pytest.raises(ValueError, match=r"rows 0–5 disagree with .*times.txt by up to .* ms.*offset of \+2 frames"):
+        load_sequence(tmp_path, "07")
+
+
+def test_non_increasing_oxts_samples_are_dropped_and_counted(tmp_path):
+    d = build_tree(tmp_path)
+    lines = (d / "oxts/timestamps.txt").read_text().split("\n")[:-1]
+    lines[10] = lines[9]  # a repeated time: that sample is dropped, the rest are used
+    (d / "oxts/timestamps.txt").write_text("\n".join(lines) + "\n")
+    with pytest.warns(UserWarning, match="dropped 1 OXTS samples"):
+        seq = load_sequence(tmp_path, "07")
+    np.testing.assert_allclose(seq.imu, expected_imu(), atol=1e-9)  # linear signal: interpolation unchanged
 
 
 def test_gap_is_flagged(tmp_path):
@@ -117,8 +149,7 @@ def test_synchronise_linear_signal_directly():
     (lambda r, d: (d / "oxts/data/0000000004.txt").write_text("1 2 3\n"), "0000000004.txt:1: .*30 fields, found 3"),
     (lambda r, d: (r / "sequences/07/times.txt").write_text("0\n0.1\n0.05\n0.3\n0.4\n0.5\n"),
      "times.txt:3: times must"),
-    (lambda r, d: (d / "oxts/timestamps.txt").write_text(
-        "\n".join(reversed((d / "oxts/timestamps.txt").read_text().split("\n")[:-1])) + "\n"), "timestamps.txt:2:"),
+    (lambda r, d: (d / "oxts/timestamps.txt").write_text("2011-09-30 12:00:00\nnot a time\n"), "timestamps.txt:2:"),
 ])
 def test_malformed_inputs_name_file_and_line(tmp_path, corrupt, message):
     d = build_tree(tmp_path)

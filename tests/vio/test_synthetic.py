@@ -123,8 +123,11 @@ def test_reader_loads_the_synthetic_tree(tiny_tree):
         oxts = load_sequence(root, name, imu="oxts")
         mat = load_sequence(root, name, imu="mat")
         assert oxts.frames == frames and oxts.imu.shape == ((frames - 1) * 10 + 1, 6)
-        np.testing.assert_allclose(oxts.imu, mat.imu, atol=1e-6)
-        assert not oxts.imu_gaps.any()
+        # the raw stream has cfg.oxts_dropouts gaps of 50 ms: flagged, and elsewhere the same as the .mat form
+        assert 1 <= oxts.imu_gaps.sum() <= 2 * cfg.oxts_dropouts
+        rows = np.repeat(~oxts.imu_gaps, 10)
+        np.testing.assert_allclose(oxts.imu[:-1][rows], mat.imu[:-1][rows], atol=1e-6)
+        assert not np.allclose(oxts.imu[:-1][~rows], mat.imu[:-1][~rows], atol=1e-6)
         # poses start at the identity and move ~forward (camera z) at driving speed
         assert np.allclose(oxts.poses[0], np.eye(4))
         step = np.linalg.norm(np.diff(oxts.poses[:, :3, 3], axis=0), axis=1)

@@ -8,7 +8,14 @@ Layout read (``root`` is the odometry tree; raw drives default to ``root/raw``):
     root/imus/XX.mat                          optional: key imu_data_interp, ((frames−1)·10+1) × 6
     raw/DATE/DATE_drive_DDDD_extract/oxts/data/NNNNNNNNNN.txt       30 fields, ~100 Hz
     raw/DATE/DATE_drive_DDDD_extract/oxts/timestamps.txt
-    raw/DATE/DATE_drive_DDDD_extract/image_02/timestamps.txt        raw image times (optional)
+    raw/DATE/DATE_drive_DDDD_sync/image_02/timestamps.txt           synced image times (required for OXTS)
+
+The odometry devkit's frame ranges (``KITTI_DRIVES``) index the *synced* raw frames, so odometry frame k
+is row ``first + k`` of the synced drive's ``image_02/timestamps.txt``; the extract drive's image rows can
+include frames the synced one dropped (sequence 04's drive starts three frames earlier there), so they
+are never used. The mapped frame times are cross-checked against ``times.txt``: their differences must
+agree within ``MAX_TIME_MISMATCH``, else the reader refuses, naming the file and the frame offset that
+would fit.
 
 The IMU of a sequence is one array of ``(frames − 1)·S + 1`` rows (S = 10 samples per frame interval,
 channels ax, ay, az [m/s²], wx, wy, wz [rad/s] in the body frame); interval ``k`` is rows
@@ -44,15 +51,19 @@ GYRO_FIELDS = slice(17, 20)   # wx, wy, wz
 SAMPLES_PER_FRAME = 10
 # an IMU interval is flagged when two consecutive OXTS samples are further apart than this (s)
 MAX_OXTS_GAP = 0.025
+# the synced image times and times.txt (written from them, to the µs) must agree in their frame-to-frame
+# differences within this (s); a whole-frame offset shows wherever the camera times jitter by more
+MAX_TIME_MISMATCH = 0.001
 
 
-def drive_dir(raw_root: str | Path, sequence: str) -> Path:
-    """Raw drive folder of an odometry sequence, e.g. ``raw/2011_10_03/2011_10_03_drive_0027_extract``."""
+def drive_dir(raw_root: str | Path, sequence: str, kind: str = "extract") -> Path:
+    """Raw drive folder of an odometry sequence, e.g. ``raw/2011_10_03/2011_10_03_drive_0027_extract``
+    (``kind="sync"``: the synced drive)."""
     if sequence not in KITTI_DRIVES:
         raise ValueError(f"sequence {sequence!r} has no public raw drive (KITTI's 03 has none); "
                          f"use --imu mat or one of {sorted(KITTI_DRIVES)}")
     date, drive, _, _ = KITTI_DRIVES[sequence]
-    return Path(raw_root) / date / f"{date}_drive_{drive}_extract"
+    return Path(raw_root) / date / f"{date}_drive_{drive}_{kind}"
 
 
 def read_times(path: str | Path) -> np.ndarray:
@@ -71,8 +82,12 @@ def read_times(path: str | Path) -> np.ndarray:
     return np.asarray(values)
 
 
-def read_timestamps(path: str | Path) -> tuple[np.ndarray, int]:
-    """KITTI raw timestamps (``2011-10-03 12:55:34.123456789``) → (seconds since the first (n,), first in ns)."""
+def read_timestamps(path: str | Path, drop_non_increasing: bool = False) -> tuple[np.ndarray, int]:
+    """KITTI raw timestamps (``2011-10-03 12:55:34.123456789``) → (seconds since the first (n,), first in ns).
+
+    Non-increasing times raise, naming the line; with ``drop_non_increasing`` they become NaN instead (the
+    caller drops those samples).
+    """
     path = Path(path)
     stamps = []
     with open(path) as fh:
@@ -87,6 +102,10 @@ def read_timestamps(path: str | Path) -> tuple[np.ndarray, int]:
         raise ValueError(f"{path}: no timestamps")
     ns = np.asarray(stamps, dtype="datetime64[ns]").astype(np.int64)
     seconds = (ns - ns[0]) * 1e-9
+    if drop_non_increasing:
+        running = np.maximum.accumulate(seconds)
+        keep = np.concatenate([[True], seconds[1:] > running[:-1]])
+        return np.where(keep, seconds, np.nan), ns[0]
     bad = np.nonzero(np.diff(seconds) <= 0)[0]
     if len(bad):
         raise ValueError(f"{path}:{bad[0] + 2}: timestamps must increase strictly")
@@ -99,9 +118,12 @@ def _check_increasing(values: list[float], path: Path, lineno: int) -> None:
 
 
 def read_oxts(drive: str | Path) -> tuple[np.ndarray, int, np.ndarray]:
-    """All OXTS samples of a raw drive → (times (n,) s since the first, first time (ns), imu (n, 6))."""
+    """All OXTS samples of a raw drive → (times (n,) s since the first, first time (ns), imu (n, 6)).
+
+    A sample whose time does not increase on every earlier one is dropped, with a warning that counts them.
+    """
     drive = Path(drive)
-    times, t0 = read_timestamps(drive / "oxts" / "timestamps.txt")
+    times, t0 = read_timestamps(drive / "oxts" / "timestamps.txt", drop_non_increasing=True)
     files = sorted((drive / "oxts" / "data").glob("*.txt"))
     if len(files) != len(times):
         raise ValueError(f"{drive / 'oxts'}: {len(files)} data files but {len(times)} timestamps")
@@ -113,7 +135,50 @@ def read_oxts(drive: str | Path) -> tuple[np.ndarray, int, np.ndarray]:
         values = np.asarray(parts, dtype=np.float64)
         imu[i, :3] = values[ACCEL_FIELDS]
         imu[i, 3:] = values[GYRO_FIELDS]
-    return times, t0, imu
+    keep = ~np.isnan(times)
+    if not keep.all():
+        warnings.warn(f"{drive / 'oxts' / 'timestamps.txt'}: dropped {int((~keep).sum())} OXTS samples whose time "
+                      "does not increase", stacklevel=2)
+    return times[keep], t0, imu[keep]
+
+
+def frame_offset(times: np.ndarray, candidates: np.ndarray, first: int, max_shift: int = 10) -> tuple[int, float]:
+    """The row r (|r − first| ≤ ``max_shift``) from which the differences of ``candidates`` best match those
+    of ``times``, and the largest difference mismatch (s) there."""
+    best = (first, np.inf)
+    d = np.diff(times)
+    for r in range(max(0, first - max_shift), first + max_shift + 1):
+        if r + len(times) > len(candidates):
+            break
+        err = float(np.abs(np.diff(candidates[r:r + len(times)]) - d).max())
+        if err < best[1]:
+            best = (r, err)
+    return best
+
+
+def synced_frame_times(raw_root: str | Path, name: str, times: np.ndarray, times_file: Path) -> tuple[np.ndarray, int]:
+    """Times (s, on the synced drive's clock) and that clock's origin (ns) of the odometry frames of sequence
+    ``name``: rows ``first …`` of the synced drive's ``image_02/timestamps.txt``, checked against ``times``
+    (``times_file``). Raises, naming the files and the frame offset, when they disagree."""
+    first = KITTI_DRIVES[name][2]
+    stamp_file = drive_dir(raw_root, name, "sync") / "image_02" / "timestamps.txt"
+    if not stamp_file.is_file():
+        raise ValueError(f"{stamp_file}: missing; the devkit's frame range {first}–{KITTI_DRIVES[name][3]} of "
+                         f"sequence {name} indexes the synced raw drive, whose image timestamps place the frames "
+                         "in time (the extract drive's rows can be offset by dropped frames), or use --imu mat")
+    stamps, t0 = read_timestamps(stamp_file)
+    if len(stamps) < first + len(times):
+        raise ValueError(f"{stamp_file}: {len(stamps)} timestamps, sequence {name} needs rows {first}–"
+                         f"{first + len(times) - 1}")
+    mapped = stamps[first:first + len(times)]
+    mismatch = float(np.abs(np.diff(mapped) - np.diff(times)).max()) if len(times) > 1 else 0.0
+    if mismatch > MAX_TIME_MISMATCH:
+        k, err = frame_offset(times, stamps, first)
+        hint = (f"; rows {k}… fit within {err * 1e3:.1f} ms, an offset of {k - first:+d} frames"
+                if err <= MAX_TIME_MISMATCH else "")
+        raise ValueError(f"{stamp_file}: rows {first}–{first + len(times) - 1} disagree with {times_file} by up to "
+                         f"{mismatch * 1e3:.1f} ms between frames (allowed {MAX_TIME_MISMATCH * 1e3:g} ms){hint}")
+    return mapped, t0
 
 
 def synchronise_imu(imu_times: np.ndarray, imu: np.ndarray, frame_times: np.ndarray,
@@ -192,9 +257,8 @@ def load_sequence(root: str | Path, name: str, imu: str = "oxts", raw_root: str 
                   samples: int = SAMPLES_PER_FRAME) -> Sequence:
     """Read sequence ``name`` of the odometry tree at ``root``.
 
-    ``imu="oxts"`` reads the raw drive (``raw_root``, default ``root/raw``) through ``KITTI_DRIVES`` and
-    synchronises it to the raw image timestamps (``image_02/timestamps.txt``, rows ``first…``; without that
-    file, ``times.txt`` offset to the first OXTS sample); ``imu="mat"`` reads ``root/imus/XX.mat``.
+    ``imu="oxts"`` reads the raw drive's OXTS (``raw_root``, default ``root/raw``) and interpolates it at the
+    frame times of :func:`synced_frame_times`; ``imu="mat"`` reads ``root/imus/XX.mat``.
     """
     root = Path(root)
     seq_dir = root / "sequences" / name
@@ -215,20 +279,12 @@ def load_sequence(root: str | Path, name: str, imu: str = "oxts", raw_root: str 
         return Sequence(name, paths, times, poses, data)
     if imu != "oxts":
         raise ValueError(f"imu must be 'oxts' or 'mat', got {imu!r}")
-    drive = drive_dir(raw_root or root / "raw", name)
-    imu_times, imu_t0, values = read_oxts(drive)
+    raw_root = raw_root or root / "raw"
+    imu_times, imu_t0, values = read_oxts(drive_dir(raw_root, name))
     first, last = KITTI_DRIVES[name][2:]
     if len(times) > last - first + 1:
         raise ValueError(f"sequence {name} has {len(times)} frames, its raw drive range {first}–{last} fewer")
-    stamp_file = drive / "image_02" / "timestamps.txt"
-    if stamp_file.is_file():
-        img_s, img_t0 = read_timestamps(stamp_file)
-        if len(img_s) < first + len(times):
-            raise ValueError(f"{stamp_file}: {len(img_s)} timestamps, sequence {name} needs rows {first}–"
-                             f"{first + len(times) - 1}")
-        frame_times = img_s[first:first + len(times)] + (img_t0 - imu_t0) * 1e-9
-    else:
-        warnings.warn(f"{stamp_file} missing: aligning times.txt to the first OXTS sample", stacklevel=2)
-        frame_times = times - times[0]
+    mapped, img_t0 = synced_frame_times(raw_root, name, times, seq_dir / "times.txt")
+    frame_times = mapped + (img_t0 - imu_t0) * 1e-9
     data, gaps = synchronise_imu(imu_times, values, frame_times, samples)
     return Sequence(name, paths, times, poses, data, gaps)

@@ -4,6 +4,11 @@ Per sequence: a smooth random drive (``trajectory.py``), the exact 100 Hz IMU wi
 10 Hz camera images of a textured ground plane with poles and pillars (``render.py``), KITTI poses of the
 camera, ``times.txt``, raw OXTS files of the drive named in ``KITTI_DRIVES`` and the ``imus/XX.mat`` form.
 Deterministic for a seed; a finished tree carries ``synthetic.json`` and is re-used when it matches.
+
+Like real KITTI, the camera times jitter (``camera_jitter``), the raw drive exists twice — ``_sync`` with the
+image timestamps the devkit's frame ranges index, ``_extract`` with the 100 Hz OXTS and image rows that
+start ``extract_offset`` frames earlier (frames the synced drive dropped) — and the OXTS stream has
+``oxts_dropouts`` gaps of 50 ms, so the demo runs the reader's alignment and gap handling.
 """
 
 from __future__ import annotations
@@ -22,11 +27,11 @@ from scipy.io import savemat
 from tqdm.auto import tqdm
 
 from ..kitti_metrics import write_poses
-from .kitti import KITTI_DRIVES, SAMPLES_PER_FRAME
+from .kitti import KITTI_DRIVES, synchronise_imu
 from .render import BODY_FROM_CAMERA, random_world, render
 from .trajectory import IMU_RATE, IMUNoise, random_trajectory
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 CAMERA_RATE = 10.0
 # frames per sequence (KITTI's lengths divided by about 5, at least 300 so every test sequence has 100 m segments)
 DEFAULT_FRAMES = {"00": 900, "01": 300, "02": 900, "03": 300, "04": 271, "05": 600, "06": 400, "07": 400,
@@ -45,6 +50,9 @@ class SyntheticConfig:
     image_size: tuple[int, int] = (64, 192)
     seed: int = 0
     noise: IMUNoise = field(default_factory=IMUNoise)
+    camera_jitter: float = 0.002   # s, uniform, on every frame time but the first
+    extract_offset: int = 3        # extra image rows at the start of the extract drive
+    oxts_dropouts: int = 2         # 50 ms OXTS gaps per sequence
 
     def as_json(self) -> dict:
         d = asdict(self)
@@ -78,8 +86,9 @@ def write_sequence(root: Path, name: str, frames: int, config: SyntheticConfig, 
     """Generate and write one sequence (images, poses, times, raw OXTS and imus/XX.mat) under ``root``."""
     duration = (frames - 1) / CAMERA_RATE
     traj = random_trajectory(duration + 0.5, rng)
-    t_imu = np.arange(0, round(duration * IMU_RATE) + 1) / IMU_RATE
+    t_imu = np.arange(0, round(duration * IMU_RATE) + 6) / IMU_RATE  # 50 ms past the last frame
     t_cam = np.arange(frames) / CAMERA_RATE
+    t_cam[1:] += rng.uniform(-config.camera_jitter, config.camera_jitter, frames - 1)
     body = traj.pose(t_cam)
     cam = body @ BODY_FROM_CAMERA
     world = random_world(traj.position(np.arange(0, traj.duration, 0.1))[:, :2], rng)
@@ -89,24 +98,33 @@ def write_sequence(root: Path, name: str, frames: int, config: SyntheticConfig, 
         Image.fromarray(render(world, cam[i], config.image_size)).save(seq_dir / "image_2" / f"{i:06d}.png")
         if bar is not None:
             bar.update(1)
-    np.savetxt(seq_dir / "times.txt", t_cam, fmt="%.6e")
+    np.savetxt(seq_dir / "times.txt", t_cam, fmt="%.9f")
     write_poses(root / "poses" / f"{name}.txt", np.linalg.inv(cam[0]) @ cam)
     imu = config.noise.apply(traj.imu(t_imu), rng)
     (root / "imus").mkdir(exist_ok=True)
-    savemat(root / "imus" / f"{name}.mat", {"imu_data_interp": imu[: (frames - 1) * SAMPLES_PER_FRAME + 1]})
+    # the pre-synchronised form: the complete 100 Hz stream interpolated at 10 samples per frame interval
+    savemat(root / "imus" / f"{name}.mat", {"imu_data_interp": synchronise_imu(t_imu, imu, t_cam)[0]})
     if name not in KITTI_DRIVES:  # like KITTI's 03: no raw drive
         return
     date, drive, first, _ = KITTI_DRIVES[name]
     drive_dir = root / "raw" / date / f"{date}_drive_{drive}_extract"
+    sync_dir = root / "raw" / date / f"{date}_drive_{drive}_sync"
     (drive_dir / "oxts" / "data").mkdir(parents=True, exist_ok=True)
     (drive_dir / "image_02").mkdir(parents=True, exist_ok=True)
+    (sync_dir / "image_02").mkdir(parents=True, exist_ok=True)
     base = np.datetime64(f"{date.replace('_', '-')}T12:00:00", "ns")
     # raw image rows before the odometry range exist in KITTI; their times precede the OXTS recording
-    raw_cam = np.arange(-first, frames) / CAMERA_RATE
-    (drive_dir / "image_02" / "timestamps.txt").write_text("\n".join(_timestamp(base, raw_cam)) + "\n")
-    (drive_dir / "oxts" / "timestamps.txt").write_text("\n".join(_timestamp(base, t_imu)) + "\n")
-    pose_imu = traj.pose(t_imu)
-    lines = _oxts_lines(pose_imu, traj.velocity(t_imu), imu, traj.angles(t_imu))
+    synced = np.concatenate([np.arange(-first, 0) / CAMERA_RATE, t_cam])
+    extract = np.concatenate([(np.arange(-config.extract_offset, 0) - first) / CAMERA_RATE, synced])
+    (sync_dir / "image_02" / "timestamps.txt").write_text("\n".join(_timestamp(base, synced)) + "\n")
+    (drive_dir / "image_02" / "timestamps.txt").write_text("\n".join(_timestamp(base, extract)) + "\n")
+    keep = np.ones(len(t_imu), dtype=bool)
+    for start in rng.integers(20, max(21, len(t_imu) - 20), config.oxts_dropouts):
+        keep[start:start + 5] = False  # 5 samples lost: a 60 ms step between the samples around them
+    t_out = t_imu[keep]
+    (drive_dir / "oxts" / "timestamps.txt").write_text("\n".join(_timestamp(base, t_out)) + "\n")
+    pose_imu = traj.pose(t_out)
+    lines = _oxts_lines(pose_imu, traj.velocity(t_out), imu[keep], traj.angles(t_out))
     for i, line in enumerate(lines):
         (drive_dir / "oxts" / "data" / f"{i:010d}.txt").write_text(line + "\n")
 

@@ -90,14 +90,14 @@ class WindowLoader:
     """An iterable of ``((images, imu), targets)`` batches over fixed windows; every batch has one length.
 
     Windows are grouped by length (so they stack), then cut into batches of ``batch_size``; ``shuffle`` with
-    ``seed`` reorders them each epoch (``set_epoch``). ``degrade(inputs, generator) → inputs`` is applied on
-    the fly when given.
+    ``seed`` reorders them each epoch (``set_epoch``). Degraded data is degraded sequences
+    (``degrade.degrade_sequence``), so windows that share a frame agree on it.
     """
 
     def __init__(self, data: dict[str, SequenceTensors], windows: list[tuple[str, int, int]], batch_size: int = 8,
-                 shuffle: bool = False, seed: int = 0, degrade=None):
+                 shuffle: bool = False, seed: int = 0):
         self.data, self.windows, self.batch_size = data, list(windows), batch_size
-        self.shuffle, self.seed, self.epoch, self.degrade = shuffle, seed, 0, degrade
+        self.shuffle, self.seed, self.epoch = shuffle, seed, 0
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -117,9 +117,5 @@ class WindowLoader:
         return len(self.batches())
 
     def __iter__(self):
-        gen = torch.Generator().manual_seed(self.seed * 1000 + self.epoch)
         for group in self.batches():
-            (images, imu), targets = stack_windows([self.data[s].window(st, ln) for s, st, ln in group])
-            if self.degrade is not None:
-                images, imu = self.degrade(images, imu, gen)
-            yield (images, imu), targets
+            yield stack_windows([self.data[s].window(st, ln) for s, st, ln in group])

@@ -11,10 +11,18 @@ deepvo     none (vision only)                             2-layer LSTM
 vinet      concat(v, u)                                   2-layer bidirectional LSTM
 soft       x ⊙ sigmoid(W x), x = concat(W_v v, W_u u)     2-layer bidirectional LSTM
 mha        W · MultiHeadSelfAttention(x) over time        2-layer bidirectional LSTM
+mha_nll    as mha                                        as mha, and a log-variance per output
 =========  ============================================  ===========================================
+
+``mha_nll`` returns (B, T, 12): the six poses, then six log-variances ``s`` of ``N(y; μ, diag(e^s))`` (the
+model of ``lt.HeteroscedasticGaussianLikelihood``), trained with the Gaussian NLL. ``s`` carries the fixed
+offsets ``−log λ`` of the paper's weighting λ = (1, 1, 1, β, β, β), so the head predicts the noise relative
+to the β ratios.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor, nn
@@ -22,8 +30,12 @@ from torch import Tensor, nn
 from .encoders import FlowNetEncoder, IMUEncoder
 from .presets import Preset, get_preset
 
-MODEL_NAMES = ("deepvo", "vinet", "soft", "mha")
-DISPLAY_NAMES = {"deepvo": "DeepVO", "vinet": "VINet", "soft": "VIO Soft", "mha": "MHA"}
+MODEL_NAMES = ("deepvo", "vinet", "soft", "mha", "mha_nll")
+DISPLAY_NAMES = {"deepvo": "DeepVO", "vinet": "VINet", "soft": "VIO Soft", "mha": "MHA", "mha_nll": "MHA (NLL)"}
+#: the suffix of a network that also predicts its log-variance
+NLL_SUFFIX = "_nll"
+#: the paper's four networks
+PAPER_MODELS = MODEL_NAMES[:4]
 
 
 class SoftFusion(nn.Module):
@@ -61,14 +73,20 @@ class AttentionFusion(nn.Module):
 
 
 class OdometryNet(nn.Module):
-    """One of the four networks (``kind`` in ``MODEL_NAMES``) at the sizes of ``preset``."""
+    """One of the networks (``kind`` in ``MODEL_NAMES``) at the sizes of ``preset``.
 
-    def __init__(self, kind: str, preset: Preset | str = "tiny", heads: int | None = None, causal: bool = False):
+    ``beta``: the rotation weight λ of ``mha_nll``'s log-variance offsets (ignored by the others).
+    """
+
+    def __init__(self, kind: str, preset: Preset | str = "tiny", heads: int | None = None, causal: bool = False,
+                 beta: float = 1000.0):
         super().__init__()
         if kind not in MODEL_NAMES:
             raise ValueError(f"unknown model {kind!r}; choose one of {MODEL_NAMES}")
         preset = get_preset(preset)
-        self.kind, self.preset = kind, preset
+        self.name, self.preset = kind, preset
+        self.predicts_variance = kind.endswith(NLL_SUFFIX)
+        kind = self.kind = kind.removesuffix(NLL_SUFFIX)
         self.visual = FlowNetEncoder(preset)
         v, u = preset.visual_features, preset.inertial_features
         bidirectional = kind != "deepvo"
@@ -88,9 +106,16 @@ class OdometryNet(nn.Module):
         self.core = nn.LSTM(width, preset.core_hidden, preset.core_layers, batch_first=True,
                             bidirectional=bidirectional)
         self.dropout = nn.Dropout(preset.core_dropout)
-        self.head = nn.Linear(preset.core_hidden * (2 if bidirectional else 1), 6)
+        outputs = 12 if self.predicts_variance else 6
+        self.head = nn.Linear(preset.core_hidden * (2 if bidirectional else 1), outputs)
         scale = torch.tensor([1.0, 1.0, 1.0] + [preset.rotation_scale] * 3)
+        offset = torch.tensor([0.0, 0.0, 0.0] + [-math.log(beta)] * 3)
+        if self.predicts_variance:  # means scaled, log-variances offset by −log λ
+            scale, offset = torch.cat([scale, torch.ones(6)]), torch.cat([torch.zeros(6), offset])
+        else:
+            offset = torch.zeros(6)
         self.register_buffer("output_scale", scale, persistent=False)
+        self.register_buffer("output_offset", offset, persistent=False)
 
     def fused_features(self, images: Tensor, imu: Tensor) -> Tensor:
         """The core LSTM's input (B, T, D) for images (B, T+1, 3, H, W) and IMU (B, T, S, 6)."""
@@ -113,7 +138,11 @@ class OdometryNet(nn.Module):
             raise ValueError(f"imu must be (B, T, S, 6) with B, T = {images.shape[0]}, {images.shape[1] - 1}; "
                              f"got {tuple(imu.shape)}")
         out, _ = self.core(self.fused_features(images, imu))
-        return self.head(self.dropout(out)) * self.output_scale
+        return self.head(self.dropout(out)) * self.output_scale + self.output_offset
+
+    def poses(self, output: Tensor) -> Tensor:
+        """The six relative poses (..., 6) of an output (..., 6) or (..., 12)."""
+        return output[..., :6]
 
     def fusion_parameters(self) -> int:
         """Parameters of the fusion block (VINet's concatenation has none; its width is reported instead)."""
@@ -121,7 +150,7 @@ class OdometryNet(nn.Module):
 
 
 def build_model(kind: str, preset: Preset | str = "tiny", **kwargs) -> OdometryNet:
-    """``OdometryNet(kind, preset)``; see the module docstring for the four kinds."""
+    """``OdometryNet(kind, preset)``; see the module docstring for the kinds."""
     return OdometryNet(kind, preset, **kwargs)
 
 
@@ -136,7 +165,7 @@ def parameter_table(preset: Preset | str = "paper") -> list[dict]:
     """
     rows = []
     with torch.device("meta"):
-        for kind in MODEL_NAMES:
+        for kind in PAPER_MODELS:
             m = build_model(kind, preset)
             if kind == "vinet":
                 fusion = f"{m.preset.visual_features + m.preset.inertial_features:,} (concat width)"
