@@ -3,7 +3,8 @@
 Two configurations run side by side (docs/vio.md explains the difference):
 
 - ``main``: ``mha_nll`` (the MHA network that predicts its own log-variance) with the heteroscedastic
-  likelihood, a diagonal MC-Fisher posterior over every parameter, τ by the evidence (no validation data);
+  likelihood, a diagonal MC-Fisher posterior over every parameter, N and τ tuned as the paper does
+  (validation NLL in Optuna, nominal held-out windows);
 - ``paper``: the paper's recipe, ``mha`` with the diagonal MC Fisher over every parameter, N and τ tuned by
   validation NLL in Optuna — on *nominal* held-out windows, so no test corruption is seen when tuning.
 
@@ -47,7 +48,7 @@ class UncertaintyConfig:
     model: str = "mha_nll"
     structure: str = "diag"
     fisher: str = "mc"
-    objective: str = "evidence"
+    objective: str = "nll"
     trials: int = 15
     tune_samples: int = 10
     samples: int = 30
@@ -59,7 +60,7 @@ class UncertaintyConfig:
 
 
 MAIN = UncertaintyConfig()
-PAPER = UncertaintyConfig(name="paper", model="mha", objective="nll")
+PAPER = UncertaintyConfig(name="paper", model="mha")
 CONFIGURATIONS = {c.name: c for c in (MAIN, PAPER)}
 
 
