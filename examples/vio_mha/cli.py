@@ -152,7 +152,8 @@ def _uncertainty_args(p) -> None:
     p.add_argument("--samples", type=int, help="posterior samples T for the predictions (default 30)")
     p.add_argument("--tune-samples", type=int, help="posterior samples per tuning trial (default 10)")
     p.add_argument("--objective", choices=["evidence", "evidence+nll", "nll", "crps", "calibration"],
-                   help="tuning objective (default nll: Optuna on nominal held-out windows; evidence: no validation data)")
+                   help="tuning objective (default nll: Optuna on nominal held-out windows; evidence: no "
+                        "validation data)")
     p.add_argument("--subset", help="comma-separated module names of the Bayesian part, e.g. "
                                     "fusion,project_visual,project_inertial (default: every parameter)")
 
