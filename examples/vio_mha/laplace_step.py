@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -107,11 +107,6 @@ def sample_conditions(data, model, post: lt.Posterior, config: UncertaintyConfig
     return out
 
 
-def _restrict(items: list[SequenceUncertainty], like: list[SequenceUncertainty]) -> list[SequenceUncertainty]:
-    """``items`` (nominal) looked at on the intervals of ``like`` (a corruption's hits)."""
-    return [replace(u, hits=v.hits) for u, v in zip(items, like)]
-
-
 def run_uncertainty(data, model, out: Path, config: UncertaintyConfig | None = None, progress: bool = True) -> dict:
     """Fit, tune and sample one configuration; figures and ``uncertainty.json`` under ``out``."""
     config = config or UncertaintyConfig()
@@ -123,7 +118,7 @@ def run_uncertainty(data, model, out: Path, config: UncertaintyConfig | None = N
     for condition, items in per.items():
         if condition != "nominal":
             summary[condition] = summarise(items, nominal)
-            summary[condition]["nominal_on_hits"] = summarise(_restrict(nominal, items))
+            summary[condition]["nominal_on_hits"] = summarise(nominal, on=[u.hits for u in items])
     degraded = config.degraded if config.degraded in per else list(per)[-1]
     for cond in ("nominal", degraded):
         for u in per[cond]:

@@ -97,27 +97,30 @@ class SequenceUncertainty:
         return p.mean(0), p.std(0, ddof=1)
 
 
-def _cat(items: list[SequenceUncertainty], attr: str) -> Tensor:
-    return torch.cat([getattr(u, attr)[u.hits] for u in items])
+def summarise(items: list[SequenceUncertainty], nominal: list[SequenceUncertainty] | None = None,
+              on: list[Tensor] | None = None) -> dict:
+    """Metrics over the hit intervals of ``items`` (pooled over sequences; ``on``: other interval masks, one
+    per item); with ``nominal`` (the same sequences undegraded) also the std ratio degraded / nominal on those
+    intervals, per output."""
+    masks = on if on is not None else [u.hits for u in items]
 
+    def _cat(attr: str) -> Tensor:
+        return torch.cat([getattr(u, attr)[m] for u, m in zip(items, masks)])
 
-def summarise(items: list[SequenceUncertainty], nominal: list[SequenceUncertainty] | None = None) -> dict:
-    """Metrics over the hit intervals of ``items`` (pooled over sequences); with ``nominal`` (the same
-    sequences undegraded) also the std ratio degraded / nominal on those intervals, per output."""
-    mean, var, tgt = _cat(items, "mean"), _cat(items, "variance"), _cat(items, "targets")
+    mean, var, tgt = _cat("mean"), _cat("variance"), _cat("targets")
     std = var.sqrt()
     out = {
-        "intervals": int(sum(int(u.hits.sum()) for u in items)),
+        "intervals": int(sum(int(m.sum()) for m in masks)),
         "spearman": metrics.error_std_spearman(mean, var, tgt, per_dim=True).tolist(),
         "mean_std": std.mean(0).tolist(),
-        "mean_epistemic_std": _cat(items, "epistemic").sqrt().mean(0).tolist(),
+        "mean_epistemic_std": _cat("epistemic").sqrt().mean(0).tolist(),
         "mean_error": (mean - tgt).abs().mean(0).tolist(),
         "nll": float(metrics.gaussian_nll(mean, var, tgt)),
         "miscalibration": float(metrics.miscalibration_area(mean, var, tgt)),
         "end_position_std": float(np.mean([np.linalg.norm(u.position_mean_std()[1][-1]) for u in items])),
     }
     if nominal is not None:
-        base = torch.cat([n.std[u.hits] for n, u in zip(nominal, items)])
+        base = torch.cat([n.std[m] for n, m in zip(nominal, masks)])
         ratio = std.mean(0) / base.mean(0)
         out["std_ratio"] = ratio.tolist()
         out["mean_std_ratio"] = float(ratio.mean())
