@@ -23,7 +23,7 @@ from examples.vio_mha.data.degrade import DEGRADATIONS  # noqa: E402
 from examples.vio_mha.data.synthetic import DEFAULT_FRAMES, SyntheticConfig, generate  # noqa: E402
 from examples.vio_mha.evaluate import evaluate_models  # noqa: E402
 from examples.vio_mha.models import DISPLAY_NAMES, MODEL_NAMES, get_preset  # noqa: E402
-from examples.vio_mha.pipeline import Data, run_train  # noqa: E402
+from examples.vio_mha.pipeline import Data, load_models, run_train  # noqa: E402
 
 
 def cell(values: list[float]) -> str:
@@ -55,8 +55,6 @@ def main(argv=None) -> int:
         data = Data(base.train, base.val, base.test, base.motion, seed=seed)
         run_train(data, out / f"seed_{seed}" / "checkpoints", preset, MODEL_NAMES, progress=False, seed=seed,
                   epochs=args.epochs)
-        from examples.vio_mha.pipeline import load_models
-
         models = load_models(out / f"seed_{seed}" / "checkpoints", MODEL_NAMES)
         ev = evaluate_models(models, data.test, data.motion)
         for kind, by_deg in ev.results.items():

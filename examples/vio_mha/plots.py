@@ -21,8 +21,8 @@ from laplace_toolkit.plots import plot_calibration  # noqa: E402
 from .models import DISPLAY_NAMES  # noqa: E402
 
 GT_COLOUR = "tab:green"
-MODEL_COLOURS = {"mha": "tab:red", "soft": "tab:blue", "vinet": "tab:orange", "deepvo": "tab:purple",
-                 "constant velocity": "0.55"}
+MODEL_COLOURS = {"mha": "tab:red", "mha_nll": "tab:brown", "soft": "tab:blue", "vinet": "tab:orange",
+                 "deepvo": "tab:purple", "constant velocity": "0.55"}
 NOMINAL_COLOUR, DEGRADED_COLOUR = "tab:green", "tab:blue"
 
 
@@ -123,18 +123,26 @@ def plot_error_boxes(nominal: tuple[np.ndarray, np.ndarray], degraded: tuple[np.
 
 
 def plot_training(histories: dict[str, dict]) -> Figure:
-    """Training and validation loss per epoch of every model."""
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    for kind, h in histories.items():
-        c = MODEL_COLOURS.get(kind)
-        ax.plot(range(1, len(h["train"]) + 1), h["train"], color=c, lw=1.2, label=f"{DISPLAY_NAMES[kind]} train")
-        ax.plot(range(1, len(h["val"]) + 1), h["val"], color=c, lw=1.2, ls="--", label=f"{DISPLAY_NAMES[kind]} val")
-    ax.set_yscale("log")
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("loss per window (paper's eq. 7)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    """Training and validation loss per epoch of every model: the paper's loss (log scale) on the left, the
+    Gaussian NLL of the networks that predict their noise (``…_nll``, it can be negative) on the right."""
+    nll = {k: h for k, h in histories.items() if k.endswith("_nll")}
+    fig, axes = plt.subplots(1, 2 if nll else 1, figsize=(11.0 if nll else 6.5, 4.2), squeeze=False)
+    panels = [({k: h for k, h in histories.items() if k not in nll}, "loss per window (paper's eq. 7)", True)]
+    if nll:
+        panels.append((nll, "Gaussian NLL per window (fine-tuned from MHA)", False))
+    for ax, (group, label, log) in zip(axes[0], panels):
+        for kind, h in group.items():
+            c = MODEL_COLOURS.get(kind)
+            ax.plot(range(1, len(h["train"]) + 1), h["train"], color=c, lw=1.2, label=f"{DISPLAY_NAMES[kind]} train")
+            ax.plot(range(1, len(h["val"]) + 1), h["val"], color=c, lw=1.2, ls="--",
+                    label=f"{DISPLAY_NAMES[kind]} val")
+        if log:
+            ax.set_yscale("log")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     return fig
 
