@@ -208,8 +208,8 @@ class Posterior:
 
     def sample_stacked(self, n: int, seed: int | torch.Generator = 0) -> dict[str, Tensor]:
         """``n`` parameter sets as ``{name: [n, *shape]}`` drawn from the posterior."""
-        dev = self.deviations(self.noise(n, seed))
-        return {k: self.map_params[k] + d.to(self.map_params[k]) for k, d in dev.items()}
+        dev = self.deviations(self.noise(n, seed))  # fresh tensors: θ_MAP is added in place
+        return {k: d.to(self.map_params[k]).add_(self.map_params[k]) for k, d in dev.items()}
 
     def sample(self, n: int, seed: int | torch.Generator = 0) -> Iterator[dict[str, Tensor]]:
         """Iterator over ``n`` parameter sets ``{name: tensor}`` (Bayesian parameters only)."""

@@ -50,7 +50,7 @@ def _rank_world() -> tuple[int, int]:
     return 0, 1
 
 
-def _all_reduce_statistics(diag: dict[str, Tensor], factors: dict[int, list[Tensor]], kfac_taps: list,
+def _all_reduce_statistics(diag: dict[str, Tensor], factors: dict[int, kernels.KroneckerSums], kfac_taps: list,
                            count: int, n_elem: int, sq_sum: Tensor | None) -> tuple[int, int, Tensor]:
     """Sum the sufficient statistics of every rank's shard in place (one all-reduce per tensor):
     diagonal sums, Kronecker factor sums, sample and residual-row counts and residual sums."""
@@ -69,8 +69,12 @@ def _all_reduce_statistics(diag: dict[str, Tensor], factors: dict[int, list[Tens
         if id(tap) not in factors:
             raise ValueError(f"layer '{tap.label}' was not used on rank {dist.get_rank()}; under torch.distributed "
                              "every rank must run every Kronecker-factored layer")
-        for t in factors[id(tap)]:
+        sums = factors[id(tap)]
+        for t in (sums.aa, sums.G) + ((sums.a_sum,) if sums.a_sum is not None else ()):
             dist.all_reduce(t)
+        rows = torch.tensor([sums.rows], dtype=torch.float64, device=sums.aa.device)
+        dist.all_reduce(rows)
+        sums.rows = float(rows)
     assert sq_sum is not None  # this rank saw a batch
     dist.all_reduce(sq_sum)
     return int(counts[0]), int(counts[1]), sq_sum
@@ -95,7 +99,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
     # MC draws seeded per rank (rank 0 keeps the single-process stream): shards see independent draws
     generator = torch.Generator().manual_seed(seed + 1_000_003 * rank)
     diag = {n: torch.zeros_like(params[n], dtype=params[n].dtype).detach() for n in names}
-    factors: dict[int, list[Tensor]] = {}
+    factors: dict[int, kernels.KroneckerSums] = {}
     count = 0
     sq_sum: Tensor | None = None
     n_elem = 0
@@ -108,8 +112,6 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
         for index, item in enumerate(bar):
             inputs, targets = split_batch(item, index)
             inputs, targets = to_device(inputs, device), targets.to(device)
-            check_finite(input_tensors(inputs), "inputs", index)
-            check_finite([targets], "targets", index)
             B = batch_size(inputs)
             output = taps.forward(model, inputs)
             expected = likelihood.target_shape(output)
@@ -119,20 +121,26 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
                     f"has shape {tuple(output.shape)}; {type(likelihood).__name__} expects targets of shape "
                     f"{tuple(expected)}"
                 )
-            if not torch.isfinite(output).all():
-                raise ValueError(f"the model output of batch {index} contains NaN or inf")
             targets = targets.to(output.dtype)
             resid = (likelihood.mean(output.detach()) - targets) ** 2
             resid = resid.reshape(-1, resid.shape[-1]) if resid.dim() > 1 else resid[:, None]
             # per-output residual sums, then Σ log p(y | f) for a likelihood that predicts its own noise
-            logp = likelihood.log_prob(output.detach(), targets).sum() if not likelihood.learns_noise else 0.0
-            stats = torch.cat([resid.sum(0), torch.as_tensor(logp, dtype=resid.dtype, device=resid.device)[None]])
+            if likelihood.learns_noise:
+                stats = torch.nn.functional.pad(resid.sum(0), (0, 1))
+            else:
+                logp = likelihood.log_prob(output.detach(), targets).sum()
+                stats = torch.cat([resid.sum(0), logp[None]])
+            if not torch.isfinite(stats).all():  # one check per batch; the culprit is named only when it fails
+                check_finite(input_tensors(inputs), "inputs", index)
+                check_finite([targets], "targets", index)
+                if not torch.isfinite(output).all():
+                    raise ValueError(f"the model output of batch {index} contains NaN or inf")
             sq_sum = stats if sq_sum is None else sq_sum + stats
             n_elem += resid.shape[0]
 
             vectors, ws = likelihood.backward_vectors(output.detach(), targets, fisher, mc_samples, generator)
-            wt = torch.tensor(ws, dtype=vectors.dtype, device=device)
             if structure == "full":
+                wt = torch.tensor(ws, dtype=vectors.dtype, device=device)
                 del output
                 g = fallback.per_sample_gradients(model, names, inputs, vectors)  # [K, B, P]
                 g = (g * wt.sqrt().view(-1, 1, 1)).reshape(-1, g.shape[-1])
@@ -144,17 +152,15 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
                 if not tap.inputs:
                     continue  # the op was not used in this forward: no curvature
                 if tap in kfac_taps:
-                    A, G = kernels.kronecker_factors(tap, wt)
-                    acc = factors.setdefault(id(tap), [torch.zeros_like(A), torch.zeros_like(G)])
-                    acc[0] += A
-                    acc[1] += G
+                    factors[id(tap)] = kernels.add_kronecker_factors(tap, ws, factors.get(id(tap)))
                 else:
-                    kernels.add_squared_gradients(tap, wt, diag)
+                    kernels.add_squared_gradients(tap, ws, diag)
             del output
             bypassed = [n for n in taps.bypassed_names() if n not in leftover]
             bypassed_ever.update(bypassed)
             fallback_names = leftover + bypassed
             if fallback_names:
+                wt = torch.tensor(ws, dtype=vectors.dtype, device=device)
                 sq = fallback.squared_gradients(model, fallback_names, inputs, vectors, wt)
                 for n, s in sq.items():
                     diag[n] += s
@@ -176,7 +182,10 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
         for tap in kfac_taps:
             if id(tap) not in factors:
                 continue
-            A, G = factors[id(tap)]
+            A, G = factors[id(tap)].factors()
+            if not (torch.isfinite(A).all() and torch.isfinite(G).all()):
+                raise FloatingPointError(f"the Kronecker factors of layer '{tap.label}' contain NaN or inf "
+                                         "(are the inputs finite?)")
             w = tap.names["weight"]
             if bypassed_ever & set(tap.names.values()):
                 raise ValueError(f"layer '{tap.label}' ran both through its tapped forward and PyTorch's (e.g. "
@@ -187,7 +196,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
     rest = {n: diag[n].div_(count) for n in names if n not in in_kfac}
     for n, f in rest.items():
         if not torch.isfinite(f).all():
-            raise FloatingPointError(f"the Fisher of parameter '{n}' contains NaN or inf")
+            raise FloatingPointError(f"the Fisher of parameter '{n}' contains NaN or inf (are the inputs finite?)")
     if rest:
         blocks.insert(0, DiagonalBlock(rest))
     return Estimate(blocks, count, *_residuals(sq_sum, n_elem, likelihood))

@@ -1,11 +1,14 @@
 """Per-sample squared-gradient kernels and Kronecker factors, from what a :class:`Tap` recorded.
 
 Notation: ``a`` is a tap's input ``[B, S, in]``, ``gs`` the output gradients ``[K, B, S, out]`` of the K
-backward vectors with weights ``ws`` ``[K]``. The per-sample weight gradient of a linear op is
+backward vectors with weights ``ws`` (K numbers). The per-sample weight gradient of a linear op is
 ``G_n = Σ_s g_ns a_nsᵀ``; the diagonal kernel returns ``Σ_k w_k Σ_n G_n ⊙ G_n``.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
 
 import torch
 from torch import Tensor
@@ -22,13 +25,19 @@ def _chunks(batch: int, per_sample: int):
         yield slice(start, min(batch, start + step))
 
 
-def linear_squared(a: Tensor, gs: Tensor, ws: Tensor, W: Tensor, b: Tensor | None) -> None:
+def linear_squared(a: Tensor, gs: Tensor, ws: Sequence[float], W: Tensor, b: Tensor | None) -> None:
     """Add the weight ``[out, in]`` and bias ``[out]`` sums of squared per-sample gradients to ``W``, ``b``."""
     if a.shape[1] == 1:  # no weight sharing: Σ_n g_n² a_n²ᵀ is one matrix product, added in place
-        g2 = torch.tensordot(ws, gs[:, :, 0] ** 2, dims=1)
-        W.addmm_(g2.T, a[:, 0] ** 2)
+        g = gs[:, :, 0]
+        if len(ws) == 1:
+            g2, alpha = g[0] ** 2, ws[0]
+        else:
+            uniform = all(w == ws[0] for w in ws)
+            g2 = (g ** 2).sum(0) if uniform else torch.tensordot(g.new_tensor(ws), g ** 2, dims=1)
+            alpha = ws[0] if uniform else 1.0
+        W.addmm_(g2.T, a[:, 0] ** 2, alpha=alpha)
         if b is not None:
-            b += g2.sum(0)
+            b.add_(g2.sum(0), alpha=alpha)
         return
     for c in _chunks(a.shape[0], W.numel()):
         for g, w in zip(gs, ws):
@@ -38,7 +47,7 @@ def linear_squared(a: Tensor, gs: Tensor, ws: Tensor, W: Tensor, b: Tensor | Non
                 b += w * (g[c].sum(1) ** 2).sum(0)
 
 
-def elementwise_squared(u: Tensor, gs: Tensor, ws: Tensor) -> tuple[Tensor, Tensor]:
+def elementwise_squared(u: Tensor, gs: Tensor, ws: Sequence[float]) -> tuple[Tensor, Tensor]:
     """Scale ``[C]`` and shift ``[C]`` sums for ``y = u ⊙ γ + β`` (norm layers): ``G_n = Σ_s g_ns ⊙ u_ns``."""
     gamma = u.new_zeros(u.shape[-1])
     beta = u.new_zeros(u.shape[-1])
@@ -48,7 +57,7 @@ def elementwise_squared(u: Tensor, gs: Tensor, ws: Tensor) -> tuple[Tensor, Tens
     return gamma, beta
 
 
-def embedding_squared(idx: Tensor, gs: Tensor, ws: Tensor, num_embeddings: int,
+def embedding_squared(idx: Tensor, gs: Tensor, ws: Sequence[float], num_embeddings: int,
                       padding_idx: int | None) -> Tensor:
     """``[V, D]`` sums; a sample's gradient of row r sums ``g`` over its positions with index r."""
     B, S = idx.shape
@@ -64,7 +73,7 @@ def embedding_squared(idx: Tensor, gs: Tensor, ws: Tensor, num_embeddings: int,
     return out
 
 
-def add_squared_gradients(tap: Tap, ws: Tensor, acc: dict[str, Tensor]) -> None:
+def add_squared_gradients(tap: Tap, ws: Sequence[float], acc: dict[str, Tensor]) -> None:
     """Add the sums of squared per-sample gradients of the tap's parameters to ``acc`` (in place)."""
     a, gs = tap.input(), tap.output_grads()
     if tap.kind == "linear":
@@ -83,27 +92,55 @@ def add_squared_gradients(tap: Tap, ws: Tensor, acc: dict[str, Tensor]) -> None:
         acc[name] += parts[role].reshape(acc[name].shape)
 
 
-def kronecker_factors(tap: Tap, ws: Tensor) -> tuple[Tensor, Tensor]:
-    """Sums for ``A = Σ_{n,s} ã ãᵀ / S`` (``ã = [a, 1]`` with a bias) and ``G = Σ_k w_k Σ_{n,s} g gᵀ``.
+@dataclass
+class KroneckerSums:
+    """Running sums behind one layer's Kronecker factors (see :func:`add_kronecker_factors`).
+
+    ``aa`` ``[in, in]``: ``Σ aᵀa / S``; ``a_sum`` ``[in]``: ``Σ a / S``; ``rows``: ``Σ rows / S`` (the bias
+    column's entries); ``G`` ``[out, out]``: ``Σ_k w_k Σ gᵀg``. Sums over batches; divided by N at the end.
+    """
+
+    aa: Tensor
+    a_sum: Tensor | None
+    rows: float
+    G: Tensor
+
+    def factors(self) -> tuple[Tensor, Tensor]:
+        """``(A, G)`` sums, ``A = [[Σaᵀa, Σa], [Σaᵀ, rows]] / S`` with a bias, ``Σaᵀa / S`` without."""
+        if self.a_sum is None:
+            return self.aa, self.G
+        n = self.aa.shape[0]
+        A = self.aa.new_empty(n + 1, n + 1)
+        A[:n, :n], A[:n, n], A[n, :n], A[n, n] = self.aa, self.a_sum, self.a_sum, self.rows
+        return A, self.G
+
+
+def add_kronecker_factors(tap: Tap, ws: Sequence[float], acc: KroneckerSums | None) -> KroneckerSums:
+    """Add one batch to the sums for ``A = Σ_{n,s} ã ãᵀ / S`` (``ã = [a, 1]`` with a bias) and
+    ``G = Σ_k w_k Σ_{n,s} g gᵀ``; returns the sums (new ones when ``acc`` is None).
 
     The *expand* convention for weight sharing (Eschenhagen et al., 2023, "Kronecker-Factored
     Approximate Curvature for Modern Neural Network Architectures"): every shared position counts as
-    an extra sample in G, and A is averaged over positions.
+    an extra sample in G, and A is averaged over positions. Both products go in place into the
+    accumulators (``addmm_``); the bias row is assembled once, in :meth:`KroneckerSums.factors`.
     """
     a = tap.input()
     S = a.shape[1]
     a2 = a.reshape(-1, a.shape[-1])
-    A = a2.T @ a2
-    if "bias" in tap.names:  # [[aᵀa, Σa], [Σaᵀ, count]] without copying a next to a column of ones
-        total = a2.sum(0)
-        full = A.new_empty(A.shape[0] + 1, A.shape[1] + 1)
-        full[:-1, :-1], full[:-1, -1], full[-1, :-1], full[-1, -1] = A, total, total, a2.shape[0]
-        A = full
     gs = tap.output_grads()
-    if bool((ws == ws[0]).all()):  # the usual case: one weight for every vector
-        g = gs.reshape(-1, gs.shape[-1])
-        G = ws[0] * (g.T @ g)
+    out = gs.shape[-1]
+    if acc is None:
+        acc = KroneckerSums(a2.new_zeros(a2.shape[-1], a2.shape[-1]),
+                            a2.new_zeros(a2.shape[-1]) if "bias" in tap.names else None, 0.0,
+                            gs.new_zeros(out, out))
+    acc.aa.addmm_(a2.T, a2, alpha=1.0 / S)
+    if acc.a_sum is not None:
+        acc.a_sum.add_(a2.sum(0), alpha=1.0 / S)
+    acc.rows += a2.shape[0] / S
+    if all(w == ws[0] for w in ws):  # the usual case: one weight for every vector
+        g = gs.reshape(-1, out)
+        acc.G.addmm_(g.T, g, alpha=ws[0])
     else:
-        g = (gs * ws.sqrt().view(-1, 1, 1, 1)).reshape(-1, gs.shape[-1])
-        G = g.T @ g
-    return A / S, G
+        g = (gs * gs.new_tensor(ws).sqrt().view(-1, 1, 1, 1)).reshape(-1, out)
+        acc.G.addmm_(g.T, g)
+    return acc

@@ -81,6 +81,9 @@ class Tap:
             parts = []
             for i in range(len(self.inputs)):
                 got = [per_call.get(i) for per_call in self.grads]
+                if K == 1:  # one vector (the MC and empirical Fishers): a view, no copy
+                    parts.append(None if got[0] is None else got[0][None])
+                    continue
                 parts.append(None if all(g is None for g in got) else torch.stack(
                     [g if g is not None else torch.zeros_like(next(x for x in got if x is not None))
                      for g in got]))
