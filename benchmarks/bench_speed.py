@@ -1,5 +1,9 @@
 """The speed table: every fit, prediction and tuning trial against its floor and laplace-torch, one command.
 
+The fits compared with laplace-torch take ``GaussianLikelihood()`` (unit noise), the GGN / Fisher laplace-torch
+computes with its default σ = 1; the row "default fit" is ``fit_laplace(model, loader)`` itself, whose
+default likelihood takes one extra forward pass over the data for the noise ratios between outputs.
+
     python benchmarks/bench_speed.py [--repeats 5] [--rounds 2] [--threads 2] [--only PREFIX] [--no-peer]
 
 Every case runs in its own fresh Python process (``--worker CASE``), which builds the workload from its
@@ -152,7 +156,7 @@ def worker(name: str, repeats: int) -> dict:
             if isinstance(measured, float):  # the case reports its own per-item time (tuning trials)
                 times[-1] = measured
     except Exception as e:  # noqa: BLE001 - a peer that refuses a model: report its message
-        out["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:100]}"
+        out["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:64]}"
         return out
     out["times"], out["floors"] = times, floors
     return out

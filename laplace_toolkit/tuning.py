@@ -39,6 +39,11 @@ from .predictive import Prediction
 
 Objective = Callable[[Prediction, Tensor], float]
 
+#: the default sampler is Optuna's GPSampler when one objective evaluation takes at least this long, TPE when
+#: it is faster: GP's own cost, ≈ 0.1 s a trial on 2 cores, is then at most a fifth of the trial, while TPE's is
+#: ≈ 5 ms (``benchmarks/bench_tuning.py``; docs/tuning.md has the measurements)
+GP_MIN_EVALUATION_SECONDS = 0.5
+
 #: log-uniform search ranges: 14 orders of magnitude, covering the 8 seen in practice with margin
 DEFAULT_SCALE_RANGE = (1e-4, 1e10)
 DEFAULT_PRIOR_RANGE = (1e-4, 1e10)
@@ -69,6 +74,15 @@ class TuneResult:
     initial_value: float
     study: optuna.Study | None  # None for the evidence objectives (no Optuna trials)
     noise_scale: float = float("nan")
+    sampler: str | None = None  # the Optuna sampler's class name (None for the evidence objectives)
+
+
+def default_sampler(seed: int, evaluation_seconds: float) -> optuna.samplers.BaseSampler:
+    """The sampler ``tune`` uses when none is given: ``GPSampler(seed)`` if one evaluation of the objective takes
+    at least :data:`GP_MIN_EVALUATION_SECONDS`, else ``TPESampler(seed)``."""
+    if evaluation_seconds >= GP_MIN_EVALUATION_SECONDS:
+        return optuna.samplers.GPSampler(seed=seed)
+    return optuna.samplers.TPESampler(seed=seed)
 
 
 def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
@@ -248,7 +262,9 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         study_name: the study's name in ``storage`` (default ``"laplace_toolkit"``).
         scale_range: log-uniform range of N (default 1e-4 … 1e10).
         prior_range: log-uniform range of τ (default 1e-4 … 1e10).
-        sampler: default ``GPSampler(seed=seed)``.
+        sampler: default by the cost of one evaluation of the objective (the starting point's, timed):
+            ``GPSampler(seed=seed)`` from :data:`GP_MIN_EVALUATION_SECONDS` up, ``TPESampler(seed=seed)`` below
+            (GP's own cost per trial would dominate a cheap trial). ``TuneResult.sampler`` names the one used.
         pruner: default none (``optuna.pruners`` prune over validation batches).
         timeout: seconds for this call.
         progress: Optuna's progress bar.
@@ -294,10 +310,13 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     fn = _objective_fn(objective)
     evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed, method)
     start = (posterior.scale, posterior.prior_precision)
+    t0 = time.perf_counter()
     initial = evaluator.evaluate(*start, fn)
+    if sampler is None:
+        sampler = default_sampler(seed, time.perf_counter() - t0)
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = _open_study(storage, study_name, sampler or optuna.samplers.GPSampler(seed=seed),
+    study = _open_study(storage, study_name, sampler,
                         pruner or optuna.pruners.NopPruner(), heartbeat_interval=heartbeat_interval,
                         grace_period=grace_period, max_retry=max_retry)
     if not study.trials and s_lo <= start[0] <= s_hi and p_lo <= start[1] <= p_hi:
@@ -327,4 +346,4 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     posterior.prior_precision = 10.0 ** best_trial.params["log10_prior"]
     assert best_trial.value is not None  # a completed trial
     return TuneResult(posterior.scale, posterior.prior_precision, float(best_trial.value), initial, study,
-                      posterior.noise_scale)
+                      posterior.noise_scale, type(sampler).__name__)

@@ -246,3 +246,21 @@ def test_a_killed_worker_s_trial_is_failed_and_retried_by_the_next(tmp_path):
     assert len(retried) == 1 and retried[0].state == optuna.trial.TrialState.COMPLETE
     assert retried[0].params == running[0].params
     assert sum(s == optuna.trial.TrialState.COMPLETE for s in states) == 2
+
+
+def test_default_sampler_follows_the_cost_of_an_evaluation(monkeypatch):
+    """GP from GP_MIN_EVALUATION_SECONDS up, TPE below; ``tune`` times the start's evaluation and reports which."""
+    from laplace_toolkit import tuning
+
+    assert isinstance(tuning.default_sampler(0, tuning.GP_MIN_EVALUATION_SECONDS), optuna.samplers.GPSampler)
+    assert isinstance(tuning.default_sampler(0, 0.01), optuna.samplers.TPESampler)
+    post, val = problem()
+    fast = lt.tune(post, val, n_trials=3, objective="nll", progress=False)
+    assert fast.sampler == "TPESampler"  # this problem's evaluation takes milliseconds
+    monkeypatch.setattr(tuning, "GP_MIN_EVALUATION_SECONDS", 0.0)
+    post, val = problem()
+    assert lt.tune(post, val, n_trials=3, objective="nll", progress=False).sampler == "GPSampler"
+    post, val = problem()
+    given = lt.tune(post, val, n_trials=3, objective="nll", progress=False,
+                    sampler=optuna.samplers.RandomSampler(seed=0))
+    assert given.sampler == "RandomSampler"
