@@ -209,8 +209,9 @@ def main(argv=None) -> None:
     if args.worker:
         print(json.dumps(worker(args.worker, args.repeats)))
         return
+    gpu = "a GPU is present, but this table is of the CPU" if torch.cuda.is_available() else "no GPU on this machine"
     print(f"{args.threads} threads, {args.repeats} repeats × {args.rounds} fresh processes per case; "
-          f"torch {torch.__version__}, device cpu (no GPU on this machine)")
+          f"torch {torch.__version__}, device cpu ({gpu})")
     print(f"{'case':<50} {'ours':>9} {'/ floor':>16} {'laplace-torch':>14} {'ours/peer':>9}  target")
     checks: dict[str, set[float]] = {}
     for label, ours, peer, floor_name, target in ROWS:
