@@ -18,7 +18,6 @@ import argparse
 import math
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +26,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 import workloads as W  # noqa: E402
+from common import median_time  # noqa: E402
 
 import laplace_toolkit as lt  # noqa: E402
 from laplace_toolkit.tuning import DEFAULT_PRIOR_RANGE, DEFAULT_SCALE_RANGE, ValidationEvaluator  # noqa: E402
@@ -90,16 +90,6 @@ def workloads():
     Ys = torch.cumsum(Xs, 1) * 0.1 + 0.05 * torch.randn(128, 10, 6, generator=gv)
     sval = [(Xs[i:i + 32], Ys[i:i + 32]) for i in range(0, 128, 32)]
     yield "LSTM + attention, KFAC, GLM", lt.fit_laplace(smodel, sloader, progress=False), sval, "glm"
-
-
-def median_time(fn, repeats: int = 5) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def main(argv=None) -> None:
