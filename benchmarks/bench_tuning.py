@@ -39,6 +39,8 @@ SAMPLERS = {
     "gp-budget-deterministic": lambda seed: _budget_gp(seed, 256, 4, True),
     "tpe": lambda seed: optuna.samplers.TPESampler(seed=seed),
     "tpe-multivariate": lambda seed: optuna.samplers.TPESampler(seed=seed, multivariate=True),
+    "tpe-ei64": lambda seed: optuna.samplers.TPESampler(seed=seed, n_ei_candidates=64),
+    "tpe-multivariate-ei64": lambda seed: optuna.samplers.TPESampler(seed=seed, multivariate=True, n_ei_candidates=64),
     "tpe-startup5": lambda seed: optuna.samplers.TPESampler(seed=seed, n_startup_trials=5),
     "tpe-multivariate-startup5": lambda seed: optuna.samplers.TPESampler(seed=seed, multivariate=True,
                                                                           n_startup_trials=5),
