@@ -106,7 +106,8 @@ class KroneckerSums:
     G: Tensor
 
     def factors(self) -> tuple[Tensor, Tensor]:
-        """``(A, G)`` sums, ``A = [[Σaᵀa, Σa], [Σaᵀ, rows]] / S`` with a bias, ``Σaᵀa / S`` without."""
+        """``(A, G)`` sums: ``A = [[Σaᵀa, Σa], [Σaᵀ, rows]]`` with a bias, ``Σaᵀa`` without (each batch's
+        terms already divided by its S)."""
         if self.a_sum is None:
             return self.aa, self.G
         n = self.aa.shape[0]
