@@ -47,8 +47,8 @@ class World:
 
 def random_world(path_xy: np.ndarray, rng: np.random.Generator) -> World:
     """Texture and cylinders placed beside the path (n, 2) (never on it)."""
-    k = 14
-    freq = np.exp(rng.uniform(np.log(1 / 12.0), np.log(1 / 0.5), k))
+    k = 28
+    freq = np.exp(rng.uniform(np.log(1 / 10.0), np.log(1 / 0.3), k))
     theta = rng.uniform(0, np.pi, k)
     dirs = np.stack([np.cos(theta), np.sin(theta)], 1) * freq[:, None]
     amp = rng.uniform(0.5, 1.0, k) / np.sqrt(k)
@@ -88,9 +88,9 @@ def _ground_colour(world: World, xy: np.ndarray, footprint: np.ndarray) -> np.nd
     freq = np.linalg.norm(world.wave_dirs, axis=1)
     atten = np.exp(-(2.0 * freq[None, :] * footprint[:, None]) ** 2)
     v = (np.cos(phase) * world.wave_amp * atten).sum(1)
-    v = np.tanh(1.5 * v)
+    v = np.tanh(4.0 * v)
     base = np.array([0.42, 0.40, 0.36])
-    return base + v[:, None] * np.array([0.22, 0.20, 0.16])
+    return base + v[:, None] * np.array([0.36, 0.34, 0.30])
 
 
 def render(world: World, world_from_camera: np.ndarray, size: tuple[int, int]) -> np.ndarray:

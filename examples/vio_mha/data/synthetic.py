@@ -31,7 +31,7 @@ from .kitti import KITTI_DRIVES, synchronise_imu
 from .render import BODY_FROM_CAMERA, random_world, render
 from .trajectory import IMU_RATE, IMUNoise, random_trajectory
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 CAMERA_RATE = 10.0
 # frames per sequence (KITTI's lengths divided by about 5, at least 300 so every test sequence has 100 m segments)
 DEFAULT_FRAMES = {"00": 900, "01": 300, "02": 900, "03": 300, "04": 271, "05": 600, "06": 400, "07": 400,

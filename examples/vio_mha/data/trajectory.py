@@ -70,18 +70,29 @@ def _smooth(rng: np.random.Generator, duration: float, spacing: float, draw, t: 
     return CubicSpline(knots, draw(len(knots)), bc_type="natural")(t)
 
 
+def _piecewise_curvature(duration: float, rng: np.random.Generator, t: np.ndarray, ramp: float = 1.5) -> np.ndarray:
+    """Curvature (1/m) at ``t``: stretches of 3–9 s, half of them straight (exactly 0), the others arcs of
+    radius 15–100 m to either side; a moving average over ``ramp`` s turns each step into a linear ramp (a
+    clothoid, as roads are built)."""
+    edges = np.concatenate([[-ramp], np.cumsum(rng.uniform(3.0, 9.0, int(duration / 3.0) + 3)) - ramp])
+    turn = rng.random(len(edges)) < 0.5
+    value = np.where(turn, rng.choice([-1.0, 1.0], len(edges)) / rng.uniform(15.0, 100.0, len(edges)), 0.0)
+    dt = t[1] - t[0]
+    padded = np.arange(t[0] - ramp, t[-1] + ramp + dt / 2, dt)
+    steps = value[np.clip(np.searchsorted(edges, padded, side="right") - 1, 0, len(value) - 1)]
+    width = max(1, int(round(ramp / dt)))
+    smooth = np.convolve(steps, np.ones(width) / width, mode="same")
+    offset = int(round(ramp / dt))
+    return smooth[offset:offset + len(t)]
+
+
 def random_trajectory(duration: float, rng: np.random.Generator) -> Trajectory:
-    """A drive of ``duration`` s: speed 3–13 m/s, straights and turns of radius 12–150 m, mild slopes and roll."""
+    """A drive of ``duration`` s: speed 3–13 m/s; straights (half the time, curvature exactly 0 — there the
+    IMU says nothing of the speed) and turns of radius 15–100 m joined by clothoids; mild slopes and roll."""
     fine = np.arange(0.0, duration + 1.0 / FINE_RATE, 1.0 / FINE_RATE)
 
-    def curvature(k: int) -> np.ndarray:
-        turn = rng.random(k) < 0.5
-        radius = rng.uniform(15.0, 100.0, k)
-        return np.where(turn, rng.choice([-1.0, 1.0], k) / radius, 0.0)
-
     speed = np.clip(_smooth(rng, duration, 6.0, lambda k: rng.uniform(4.0, 12.0, k), fine), 3.0, 13.0)
-    kappa = _smooth(rng, duration, 4.0, curvature, fine)
-    kappa = np.clip(kappa, -1 / 12.0, 1 / 12.0)
+    kappa = _piecewise_curvature(duration, rng, fine)
     dt = 1.0 / FINE_RATE
     yaw_rate = speed * kappa
     yaw = rng.uniform(-np.pi, np.pi) + np.concatenate([[0.0], np.cumsum(0.5 * (yaw_rate[1:] + yaw_rate[:-1]) * dt)])
@@ -102,14 +113,19 @@ def random_trajectory(duration: float, rng: np.random.Generator) -> Trajectory:
 
 @dataclass
 class IMUNoise:
-    """IMU error model: white noise (per 100 Hz sample) and random-walk biases (per √s)."""
+    """IMU error model: white noise (per 100 Hz sample) and random-walk biases (per √s).
 
-    accel_noise: float = 0.03       # m/s²
-    gyro_noise: float = 0.002       # rad/s
-    accel_bias: float = 0.03        # initial bias std, m/s²
-    gyro_bias: float = 0.0005       # rad/s
-    accel_bias_walk: float = 0.002  # m/s² per √s
-    gyro_bias_walk: float = 0.00005  # rad/s per √s
+    The defaults are an uncalibrated consumer-grade MEMS unit (turn-on accelerometer bias of 30 mg) on a car,
+    not KITTI's survey-grade OXTS: the accelerometer cannot tell the speed from the centripetal acceleration
+    of a gentle turn, so translation needs the camera, as it does on a real car.
+    """
+
+    accel_noise: float = 0.1        # m/s²
+    gyro_noise: float = 0.003       # rad/s
+    accel_bias: float = 0.3         # initial bias std, m/s²
+    gyro_bias: float = 0.001        # rad/s
+    accel_bias_walk: float = 0.01   # m/s² per √s
+    gyro_bias_walk: float = 0.0001  # rad/s per √s
 
     def apply(self, imu: np.ndarray, rng: np.random.Generator, rate: float = IMU_RATE) -> np.ndarray:
         """Noisy copy of ``imu`` (n, 6)."""
