@@ -7,7 +7,8 @@ For each checkpoint (default: ``mha`` and ``mha_nll``), deterministic forward pa
 - per vision corruption (``occlusion``, ``noise_blur``, ``missing_images``, ``vision``), the mean absolute
   error per output on the intervals it hit, over the error on the same intervals undegraded; for a network
   that predicts its noise, also its predicted noise std there over nominal;
-- the camera gone (every image the sequence's first frame): the error over the nominal error, per output;
+- the camera gone (every image the sequence's first frame): the error over the nominal error, per output,
+  and the mean absolute errors themselves beside those of predicting the training mean motion;
 - for a noise-predicting network, the std over all test frames of each predicted log-variance.
 
 An honest predictive std can only rise under a corruption by about as much as these error ratios.
@@ -40,6 +41,10 @@ def fmt(t: torch.Tensor) -> str:
     return " ".join(f"{x:.2f}" for x in t.tolist())
 
 
+def fmt4(t: torch.Tensor) -> str:
+    return " ".join(f"{x:.4f}" for x in t.tolist())
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-root", default="vio_out/synthetic")
@@ -47,6 +52,8 @@ def main(argv=None) -> int:
     p.add_argument("--models", default="mha,mha_nll")
     args = p.parse_args(argv)
     data = Data.load(args.data_root, "tiny", progress=False)
+    targets = torch.cat([s.targets for s in data.test.values()])
+    print(f"training mean motion: mean absolute error per output {fmt4((targets - data.motion).abs().mean(0))}")
     for kind in args.models.split(","):
         model = load_model(Path(args.checkpoints) / f"{kind}.pt")
         nominal = outputs(model, data.test)
@@ -68,6 +75,7 @@ def main(argv=None) -> int:
         e0 = torch.cat([(nominal[n][:, :6] - s.targets).abs() for n, s in data.test.items()]).mean(0)
         e1 = torch.cat([(blind[n][:, :6] - s.targets).abs() for n, s in data.test.items()]).mean(0)
         print(f"  camera gone     error / nominal error: {fmt(e1 / e0)}")
+        print(f"  mean absolute error, nominal {fmt4(e0)}; camera gone {fmt4(e1)}")
         if model.predicts_variance:
             s = torch.cat([o[:, 6:] for o in nominal.values()])
             print(f"  log-variance std over test frames: {' '.join(f'{x:.3f}' for x in s.std(0).tolist())}")

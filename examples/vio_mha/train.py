@@ -229,6 +229,28 @@ def start_from_mean_network(model: OdometryNet, mean_model: OdometryNet, loader,
     model.head.bias[6:] = variance.log() - model.output_offset[6:]
 
 
+@torch.no_grad()
+def calibrate_noise(model: OdometryNet, loader, device: str = "cpu") -> torch.Tensor:
+    """Scale a noise-predicting network's variances so they fit ``loader``'s windows on average, per output.
+
+    ``c_d = mean over frames of (y_d − μ_d)² e^{−s_d}``, the maximum-likelihood factor on ``e^s`` (the z-scores'
+    mean square becomes 1); ``log c_d`` is added to ``model.noise_calibration``. The NLL fits ``e^s`` to the
+    training residuals, which are smaller than those of unseen frames. Returns ``c`` (6,); the means are
+    unchanged.
+    """
+    if not model.predicts_variance:
+        raise ValueError(f"{model.name} predicts no variance to calibrate")
+    model.eval()
+    total, count = 0.0, 0
+    for (images, imu), y in loader:
+        out = model(images.to(device), imu.to(device))
+        z2 = (out[..., :6] - y.to(device)) ** 2 * torch.exp(-out[..., 6:])
+        total, count = total + z2.flatten(0, -2).sum(0), count + z2[..., 0].numel()
+    factor = (total / max(count, 1)).clamp_min(1e-12)
+    model.noise_calibration += factor.log().to(model.noise_calibration)
+    return factor
+
+
 def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, SequenceTensors], preset: str = "tiny",
                 config: TrainConfig | None = None, checkpoint: str | Path | None = None, resume: bool = True,
                 device: str = "cpu", progress: bool = True, start_from: OdometryNet | None = None
@@ -240,7 +262,8 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
     with ``resume`` an existing checkpoint continues (a finished run returns at once). ``start_from``: for a
     network that predicts its variance, the trained mean network it starts from
     (:func:`start_from_mean_network`); it then trains ``config.finetune_epochs`` epochs of the NLL at a
-    third of the learning rate.
+    third of the learning rate. A network that predicts its variance is then calibrated on the validation
+    windows (:func:`calibrate_noise`, once; the factors are in ``history["noise_calibration"]``).
     """
     config = config or get_train_config(preset)
     rank, world = rank_world()
@@ -297,6 +320,12 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
             break
     if best_state is not None:
         model.load_state_dict(best_state)
+    if model.predicts_variance and not history.get("noise_calibration"):
+        history["noise_calibration"] = calibrate_noise(model, val_data, device).tolist()
+        if checkpoint and rank == 0 and checkpoint.is_file():
+            state = torch.load(checkpoint, map_location=device, weights_only=False)
+            state["best"], state["history"] = model.state_dict(), history
+            torch.save(state, checkpoint)
     model.eval()
     return model, history
 

@@ -112,3 +112,42 @@ def test_a_variance_network_starts_from_its_mean_network_and_the_residual_varian
         torch.testing.assert_close(h[..., 6:].exp(), expected.expand_as(h[..., 6:]), rtol=1e-4, atol=0)
     with pytest.raises(ValueError, match="cannot start"):
         train_model("mha_nll", data, data, "tiny", TrainConfig(epochs=1), start_from=build_model("soft", TINY))
+
+
+def test_noise_calibration_makes_the_mean_squared_z_score_one_per_output():
+    """After ``calibrate_noise`` the mean of (y − μ)² e^{−s} over the loader is 1 for every output, computed
+    here independently from the outputs; the means are untouched, and calibrating again changes nothing."""
+    from examples.vio_mha.train import calibrate_noise
+
+    torch.manual_seed(0)
+    data = {"00": sequence("00", f=31)}
+    het = build_model("mha_nll", TINY).eval()
+    loader = eval_loader(data, 10)
+    with torch.no_grad():
+        before = torch.cat([het(i, u) for (i, u), _ in loader])
+    factor = calibrate_noise(het, loader)
+    with torch.no_grad():
+        after = torch.cat([het(i, u) for (i, u), _ in loader])
+        targets = torch.cat([t for _, t in loader])
+    torch.testing.assert_close(after[..., :6], before[..., :6])
+    torch.testing.assert_close(after[..., 6:] - before[..., 6:], factor.log().expand_as(after[..., 6:]))
+    z2 = ((after[..., :6] - targets) ** 2 * torch.exp(-after[..., 6:])).reshape(-1, 6).mean(0)
+    torch.testing.assert_close(z2, torch.ones(6), rtol=1e-4, atol=0)
+    torch.testing.assert_close(calibrate_noise(het, loader), torch.ones(6), rtol=1e-4, atol=0)
+    assert "noise_calibration" in het.state_dict()
+    with pytest.raises(ValueError, match="no variance"):
+        calibrate_noise(build_model("mha", TINY), loader)
+
+
+def test_a_trained_variance_network_is_calibrated_once_and_saved(tmp_path):
+    data = {"00": sequence("00", f=31)}
+    config = TrainConfig(epochs=1, batch_size=4)
+    model, history = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
+    assert len(history["noise_calibration"]) == 6
+    from examples.vio_mha.train import load_model
+
+    loaded = load_model(tmp_path / "m.pt")
+    torch.testing.assert_close(loaded.noise_calibration, model.noise_calibration)
+    assert loaded.noise_calibration.abs().sum() > 0
+    again, history2 = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
+    torch.testing.assert_close(again.noise_calibration, model.noise_calibration)  # a finished run: not again
