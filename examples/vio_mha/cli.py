@@ -11,6 +11,10 @@ from .data.degrade import DEGRADATIONS
 from .data.synthetic import DEFAULT_FRAMES, QUICK_FRAMES, SyntheticConfig, generate
 from .models import MODEL_NAMES, get_preset
 
+#: epochs of ``demo --quick``: with 4, the quick world's MHA did not yet beat constant velocity (t_rel 46 %
+#: against 45 %); with 8 it does (32 %) and the quick demo takes 90 s
+QUICK_EPOCHS = 8
+
 
 def _common(p: argparse.ArgumentParser, data: bool = True) -> None:
     if data:
@@ -115,7 +119,7 @@ def cmd_demo(args) -> int:
     timings["generate + load"] = time.perf_counter() - t
     t = time.perf_counter()
     print(f"[2/4] training {', '.join(args.models)}")
-    epochs = args.epochs or (4 if args.quick else None)
+    epochs = args.epochs or (QUICK_EPOCHS if args.quick else None)
     histories = run_train(data, out / "checkpoints", args.preset, args.models, args.device, True, not args.quiet,
                           epochs=epochs)
     timings["train"] = time.perf_counter() - t
@@ -197,7 +201,7 @@ def add_pipeline_commands(sub) -> None:
     p = sub.add_parser("demo", help="everything on the synthetic world with the tiny preset; writes report.md")
     _common(p)
     p.set_defaults(data_root=None)
-    p.add_argument("--quick", action="store_true", help="a small world and 4 epochs (about a minute)")
+    p.add_argument("--quick", action="store_true", help="a small world and 8 epochs (about 1.5 minutes)")
     p.add_argument("--models", type=_models, default=MODEL_NAMES)
     p.add_argument("--epochs", type=int, help="default: the preset's")
     p.add_argument("--seed", type=int, default=0)
