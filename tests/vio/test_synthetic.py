@@ -144,3 +144,17 @@ def test_generation_is_deterministic_and_cached(tiny_tree, tmp_path):
     stamp = (other / "poses/04.txt").stat().st_mtime_ns
     generate(other, cfg, progress=False)
     assert (other / "poses/04.txt").stat().st_mtime_ns == stamp  # re-used, not rewritten
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_drives_are_half_straight_with_zero_yaw_rate_and_turns_no_tighter_than_15_m(seed):
+    """The documented road: on straights the heading does not change at all (so the IMU's turn cue is gone),
+    they take about half of a long drive, and the curvature |ψ̇| / v never exceeds 1 / 15 m."""
+    traj = random_trajectory(300.0, np.random.default_rng(seed))
+    t = np.arange(0.0, 299.0, 0.01)
+    yaw_rate = traj.angles(t, 1)[:, 2]
+    speed = np.linalg.norm(traj.velocity(t)[:, :2], axis=1)
+    straight = np.abs(yaw_rate) < 1e-9
+    assert 0.3 < straight.mean() < 0.7
+    assert (np.abs(yaw_rate) / speed).max() <= 1 / 15 + 1e-3
+    assert 3.0 - 1e-9 <= speed.min() and speed.max() <= 13.0 + 1e-6
