@@ -235,8 +235,8 @@ def calibrate_noise(model: OdometryNet, loader, device: str = "cpu") -> torch.Te
 
     ``c_d = mean over frames of (y_d − μ_d)² e^{−s_d}``, the maximum-likelihood factor on ``e^s`` (the z-scores'
     mean square becomes 1); ``log c_d`` is added to ``model.noise_calibration``. The NLL fits ``e^s`` to the
-    training residuals, which are smaller than those of unseen frames. Returns ``c`` (6,); the means are
-    unchanged.
+    training residuals, which differ from those of unseen frames (on the demo's checkpoint by factors of
+    0.05–2.0). Returns ``c`` (6,); the means are unchanged.
     """
     if not model.predicts_variance:
         raise ValueError(f"{model.name} predicts no variance to calibrate")
