@@ -9,7 +9,9 @@ For each checkpoint (default: ``mha`` and ``mha_nll``), deterministic forward pa
   that predicts its noise, also its predicted noise std there over nominal;
 - the camera gone (every image the sequence's first frame): the error over the nominal error, per output,
   and the mean absolute errors themselves beside those of predicting the training mean motion;
-- for a noise-predicting network, the std over all test frames of each predicted log-variance.
+- for a noise-predicting network, the std over all test frames of each predicted log-variance, and on the
+  nominal test frames the Spearman correlation of its noise std with the absolute error and the root mean
+  square z-score (the epistemic part left out).
 
 An honest predictive std can only rise under a corruption by about as much as these error ratios.
 """
@@ -22,6 +24,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
+from scipy.stats import spearmanr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -79,6 +82,11 @@ def main(argv=None) -> int:
         if model.predicts_variance:
             s = torch.cat([o[:, 6:] for o in nominal.values()])
             print(f"  log-variance std over test frames: {' '.join(f'{x:.3f}' for x in s.std(0).tolist())}")
+            err = torch.cat([(nominal[n][:, :6] - t.targets).abs() for n, t in data.test.items()])
+            noise_std = s.exp().sqrt()
+            rho = [spearmanr(err[:, d], noise_std[:, d])[0] for d in range(6)]
+            print(f"  noise alone, nominal test frames: Spearman(|error|, std) {fmt(torch.tensor(rho))}; "
+                  f"rms z-score {fmt(((err / noise_std) ** 2).mean(0).sqrt())}")
     return 0
 
 
