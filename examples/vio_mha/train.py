@@ -230,25 +230,81 @@ def start_from_mean_network(model: OdometryNet, mean_model: OdometryNet, loader,
 
 
 @torch.no_grad()
-def calibrate_noise(model: OdometryNet, loader, device: str = "cpu") -> torch.Tensor:
-    """Scale a noise-predicting network's variances so they fit ``loader``'s windows on average, per output.
+def _head_inputs(model: OdometryNet, loader, device: str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+    """The pose head's inputs (n, k) and the squared pose residuals (n, 6) of every frame of ``loader``."""
+    model.eval()
+    captured: list[torch.Tensor] = []
+    hook = model.head.register_forward_hook(lambda _m, inputs, _o: captured.append(inputs[0].flatten(0, -2)))
+    features, squares = [], []
+    try:
+        for (images, imu), y in loader:
+            out = model(images.to(device), imu.to(device))
+            features.append(captured.pop())
+            squares.append(((out[..., :6] - y.to(device)) ** 2).flatten(0, -2))
+    finally:
+        hook.remove()
+    return torch.cat(features).double(), torch.cat(squares).double()
 
-    ``c_d = mean over frames of (y_d − μ_d)² e^{−s_d}``, the maximum-likelihood factor on ``e^s`` (the z-scores'
-    mean square becomes 1); ``log c_d`` is added to ``model.noise_calibration``. The NLL fits ``e^s`` to the
-    training residuals, which differ from those of unseen frames (on the demo's checkpoint by factors of
-    0.05–2.0). Returns ``c`` (6,); the means are unchanged.
+
+def _fit_log_variance(x: torch.Tensor, squares: torch.Tensor, penalty: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``argmin_{w, b} mean_i ½(s_i + r²_i e^{−s_i}) + ½ penalty ‖w‖²`` with ``s = x w + b``, per output (convex).
+    x (n, k), squares (n, D) → w (k, D), b (D,)."""
+    w = torch.zeros(x.shape[1], squares.shape[1], dtype=x.dtype, requires_grad=True)
+    b = squares.mean(0).clamp_min(1e-30).log().requires_grad_(True)
+    opt = torch.optim.LBFGS([w, b], max_iter=500, tolerance_grad=1e-10, line_search_fn="strong_wolfe")
+
+    def objective():
+        opt.zero_grad()
+        s = x @ w + b
+        loss = (0.5 * (s + squares * torch.exp(-s))).mean(0).sum() + 0.5 * penalty * (w ** 2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(objective)
+    return w.detach(), b.detach()
+
+
+def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=(1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0),
+                   device: str = "cpu") -> list[float]:
+    """Refit a noise-predicting network's log-variance outputs on held-out windows, the means untouched.
+
+    The NLL fits ``e^s`` to the training residuals, which on unseen frames are up to 2× larger or 20× smaller
+    (the demo's checkpoint), and the log-variance rows of the head barely move in the fine-tuning epochs. So
+    after training, per output d, ``s_d = x w_d + b_d`` (x: the head's input, standardised) minimises
+    ``mean ½(s + r² e^{−s}) + ½ρ_d ‖w_d‖²`` over ``loader``'s frames (convex; L-BFGS), with ρ_d from
+    ``penalties`` by leave-one-sequence-out validation (the degraded copies ``name|preset`` of a sequence
+    are left out together), and is written into the head's rows 6–11. Returns ρ (6,).
     """
     if not model.predicts_variance:
-        raise ValueError(f"{model.name} predicts no variance to calibrate")
-    model.eval()
-    total, count = 0.0, 0
-    for (images, imu), y in loader:
-        out = model(images.to(device), imu.to(device))
-        z2 = (out[..., :6] - y.to(device)) ** 2 * torch.exp(-out[..., 6:])
-        total, count = total + z2.flatten(0, -2).sum(0), count + z2[..., 0].numel()
-    factor = (total / max(count, 1)).clamp_min(1e-12)
-    model.noise_calibration += factor.log().to(model.noise_calibration)
-    return factor
+        raise ValueError(f"{model.name} predicts no variance to fit")
+    h, squares = _head_inputs(model, loader, device)
+    mean, std = h.mean(0), h.std(0).clamp_min(1e-6)
+    x = (h - mean) / std
+    names = [name.split(MIX_SEP)[0] for group in loader.batches() for name, _, length in group for _ in range(length)]
+    sequence = torch.tensor([sorted(set(names)).index(n) for n in names])
+    chosen = [float(max(penalties))] * 6  # one sequence: nothing to validate on, the strongest penalty
+    if len(sequence.unique()) > 1:
+        scores = []
+        for rho in penalties:
+            held = torch.zeros(6, dtype=x.dtype)
+            for k in sequence.unique().tolist():
+                out = sequence == k
+                w, b = _fit_log_variance(x[~out], squares[~out], rho)
+                s = x[out] @ w + b
+                held = held + (0.5 * (s + squares[out] * torch.exp(-s))).sum(0)
+            scores.append(held)
+        chosen = [float(penalties[i]) for i in torch.stack(scores).argmin(0).tolist()]  # per output
+    w = torch.empty(x.shape[1], 6, dtype=x.dtype)
+    b = torch.empty(6, dtype=x.dtype)
+    for d, rho in enumerate(chosen):
+        wd, bd = _fit_log_variance(x, squares[:, d:d + 1], rho)
+        w[:, d], b[d] = wd[:, 0], bd[0]
+    # s = (W_h h + b_h)·scale + offset = x w + b, x = (h − mean) / std
+    scale, offset = model.output_scale[6:].double(), model.output_offset[6:].double()
+    with torch.no_grad():
+        model.head.weight[6:] = ((w / std[:, None]).T / scale[:, None]).to(model.head.weight)
+        model.head.bias[6:] = ((b - (mean / std) @ w - offset) / scale).to(model.head.bias)
+    return chosen
 
 
 def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, SequenceTensors], preset: str = "tiny",
@@ -262,8 +318,9 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
     with ``resume`` an existing checkpoint continues (a finished run returns at once). ``start_from``: for a
     network that predicts its variance, the trained mean network it starts from
     (:func:`start_from_mean_network`); it then trains ``config.finetune_epochs`` epochs of the NLL at a
-    third of the learning rate. A network that predicts its variance is then calibrated on the validation
-    windows (:func:`calibrate_noise`, once; the factors are in ``history["noise_calibration"]``).
+    third of the learning rate. A network that predicts its variance then has its log-variance refitted on
+    the validation windows (:func:`fit_noise_head`, once; the penalties are in
+    ``history["noise_head_penalties"]``).
     """
     config = config or get_train_config(preset)
     rank, world = rank_world()
@@ -320,8 +377,8 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
             break
     if best_state is not None:
         model.load_state_dict(best_state)
-    if model.predicts_variance and not history.get("noise_calibration"):
-        history["noise_calibration"] = calibrate_noise(model, val_data, device).tolist()
+    if model.predicts_variance and not history.get("noise_head_penalties"):
+        history["noise_head_penalties"] = fit_noise_head(model, val_data, device=device)
         if checkpoint and rank == 0 and checkpoint.is_file():
             state = torch.load(checkpoint, map_location=device, weights_only=False)
             state["best"], state["history"] = model.state_dict(), history

@@ -114,40 +114,71 @@ def test_a_variance_network_starts_from_its_mean_network_and_the_residual_varian
         train_model("mha_nll", data, data, "tiny", TrainConfig(epochs=1), start_from=build_model("soft", TINY))
 
 
-def test_noise_calibration_makes_the_mean_squared_z_score_one_per_output():
-    """After ``calibrate_noise`` the mean of (y − μ)² e^{−s} over the loader is 1 for every output, computed
-    here independently from the outputs; the means are untouched, and calibrating again changes nothing."""
-    from examples.vio_mha.train import calibrate_noise
+def _two_sequences():
+    return {"00": sequence("00", f=31, seed=1), "01": sequence("01", f=31, seed=2)}
+
+
+def test_noise_head_with_a_huge_penalty_predicts_the_log_mean_square_residual():
+    """Closed form: with ρ → ∞ the weights vanish and s_d is the constant minimising mean ½(s + r² e^{−s}),
+    log mean r²_d; the means are untouched."""
+    from examples.vio_mha.train import fit_noise_head
 
     torch.manual_seed(0)
-    data = {"00": sequence("00", f=31)}
     het = build_model("mha_nll", TINY).eval()
-    loader = eval_loader(data, 10)
+    loader = eval_loader(_two_sequences(), 10)
     with torch.no_grad():
         before = torch.cat([het(i, u) for (i, u), _ in loader])
-    factor = calibrate_noise(het, loader)
+    assert fit_noise_head(het, loader, penalties=(1e9,)) == [1e9] * 6
     with torch.no_grad():
         after = torch.cat([het(i, u) for (i, u), _ in loader])
         targets = torch.cat([t for _, t in loader])
     torch.testing.assert_close(after[..., :6], before[..., :6])
-    torch.testing.assert_close(after[..., 6:] - before[..., 6:], factor.log().expand_as(after[..., 6:]))
-    z2 = ((after[..., :6] - targets) ** 2 * torch.exp(-after[..., 6:])).reshape(-1, 6).mean(0)
-    torch.testing.assert_close(z2, torch.ones(6), rtol=1e-4, atol=0)
-    torch.testing.assert_close(calibrate_noise(het, loader), torch.ones(6), rtol=1e-4, atol=0)
-    assert "noise_calibration" in het.state_dict()
+    expected = ((before[..., :6] - targets) ** 2).reshape(-1, 6).mean(0).log()
+    torch.testing.assert_close(after[..., 6:].reshape(-1, 6), expected.expand(after[..., 6:].reshape(-1, 6).shape),
+                               rtol=0, atol=1e-3)
     with pytest.raises(ValueError, match="no variance"):
-        calibrate_noise(build_model("mha", TINY), loader)
+        fit_noise_head(build_model("mha", TINY), loader)
 
 
-def test_a_trained_variance_network_is_calibrated_once_and_saved(tmp_path):
-    data = {"00": sequence("00", f=31)}
-    config = TrainConfig(epochs=1, batch_size=4)
-    model, history = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
-    assert len(history["noise_calibration"]) == 6
+def test_noise_head_is_a_minimum_of_its_penalised_nll():
+    """The refitted head rows minimise mean ½(s + r² e^{−s}) + ½ρ‖w‖² (w: the weights on the standardised head
+    input), evaluated here from the model's outputs: no random nudge of the rows lowers it."""
+    from examples.vio_mha.train import _head_inputs, fit_noise_head
+
+    torch.manual_seed(0)
+    het = build_model("mha_nll", TINY).eval()
+    loader = eval_loader(_two_sequences(), 10)
+    rho = 1e-2
+    fit_noise_head(het, loader, penalties=(rho,))
+    h, _ = _head_inputs(het, loader)
+    std = h.std(0).clamp_min(1e-6)
+    targets = torch.cat([t for _, t in loader]).reshape(-1, 6).double()
+
+    def objective() -> float:
+        with torch.no_grad():
+            out = torch.cat([het(i, u) for (i, u), _ in loader]).reshape(-1, 12).double()
+            s, r2 = out[:, 6:], (out[:, :6] - targets) ** 2
+            w = het.head.weight[6:].double().T * het.output_scale[6:].double() * std[:, None]
+            return float((0.5 * (s + r2 * torch.exp(-s))).mean(0).sum() + 0.5 * rho * (w ** 2).sum())
+
+    best = objective()
+    weight, bias = het.head.weight.data.clone(), het.head.bias.data.clone()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        het.head.weight.data[6:] = weight[6:] + 1e-3 * torch.randn(weight[6:].shape, generator=gen)
+        het.head.bias.data[6:] = bias[6:] + 1e-3 * torch.randn(6, generator=gen)
+        assert objective() >= best - 1e-7
+    het.head.weight.data, het.head.bias.data = weight, bias
+
+
+def test_a_trained_variance_network_gets_its_noise_head_fitted_once_and_saved(tmp_path):
     from examples.vio_mha.train import load_model
 
+    data = _two_sequences()
+    config = TrainConfig(epochs=1, batch_size=4)
+    model, history = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
+    assert len(history["noise_head_penalties"]) == 6
     loaded = load_model(tmp_path / "m.pt")
-    torch.testing.assert_close(loaded.noise_calibration, model.noise_calibration)
-    assert loaded.noise_calibration.abs().sum() > 0
-    again, history2 = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
-    torch.testing.assert_close(again.noise_calibration, model.noise_calibration)  # a finished run: not again
+    torch.testing.assert_close(loaded.head.weight, model.head.weight)
+    again, _ = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
+    torch.testing.assert_close(again.head.weight, model.head.weight)  # a finished run is not refitted

@@ -17,8 +17,7 @@ mha_nll    as mha                                        as mha, and a log-varia
 ``mha_nll`` returns (B, T, 12): the six poses, then six log-variances ``s`` of ``N(y; μ, diag(e^s))`` (the
 model of ``lt.HeteroscedasticGaussianLikelihood``), trained with the Gaussian NLL. ``s`` carries the fixed
 offsets ``−log λ`` of the paper's weighting λ = (1, 1, 1, β, β, β), so the head predicts the noise relative
-to the β ratios, and a per-output calibration ``log c_d`` (the buffer ``noise_calibration``, fitted on the
-validation windows after training by ``train.calibrate_noise``).
+to the β ratios.
 """
 
 from __future__ import annotations
@@ -117,8 +116,6 @@ class OdometryNet(nn.Module):
             offset = torch.zeros(6)
         self.register_buffer("output_scale", scale, persistent=False)
         self.register_buffer("output_offset", offset, persistent=False)
-        if self.predicts_variance:  # log c_d of the calibrated noise c_d·e^s (train.calibrate_noise; saved)
-            self.register_buffer("noise_calibration", torch.zeros(6))
 
     def fused_features(self, images: Tensor, imu: Tensor) -> Tensor:
         """The core LSTM's input (B, T, D) for images (B, T+1, 3, H, W) and IMU (B, T, S, 6)."""
@@ -141,10 +138,7 @@ class OdometryNet(nn.Module):
             raise ValueError(f"imu must be (B, T, S, 6) with B, T = {images.shape[0]}, {images.shape[1] - 1}; "
                              f"got {tuple(imu.shape)}")
         out, _ = self.core(self.fused_features(images, imu))
-        offset = self.output_offset
-        if self.predicts_variance:
-            offset = offset + torch.cat([torch.zeros_like(self.noise_calibration), self.noise_calibration])
-        return self.head(self.dropout(out)) * self.output_scale + offset
+        return self.head(self.dropout(out)) * self.output_scale + self.output_offset
 
     def poses(self, output: Tensor) -> Tensor:
         """The six relative poses (..., 6) of an output (..., 6) or (..., 12)."""
