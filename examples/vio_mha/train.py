@@ -264,6 +264,46 @@ def _fit_log_variance(x: torch.Tensor, squares: torch.Tensor, penalty: float) ->
     return w.detach(), b.detach()
 
 
+def sequence_groups(loader: WindowLoader) -> torch.Tensor:
+    """(n,) int: the source sequence of every frame of ``loader`` in its order, a sequence's degraded copies
+    ``name|preset`` counted as the sequence."""
+    names = [name.split(MIX_SEP)[0] for group in loader.batches() for name, _, length in group for _ in range(length)]
+    return torch.tensor([sorted(set(names)).index(n) for n in names])
+
+
+def choose_penalties(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor,
+                     penalties=(1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)) -> list[float]:
+    """Per output, the penalty of :func:`_fit_log_variance` with the least held-out NLL
+    ``Σ ½(s + r² e^{−s})`` when each group of ``groups`` (n,) int is left out in turn; with one group
+    (nothing to validate on), the strongest. x (n, k) standardised, squares (n, D) → D penalties."""
+    if len(groups.unique()) < 2:
+        return [float(max(penalties))] * squares.shape[1]
+    scores = []
+    for rho in penalties:
+        held = torch.zeros(squares.shape[1], dtype=x.dtype)
+        for k in groups.unique().tolist():
+            out = groups == k
+            w, b = _fit_log_variance(x[~out], squares[~out], rho)
+            s = x[out] @ w + b
+            held = held + (0.5 * (s + squares[out] * torch.exp(-s))).sum(0)
+        scores.append(held)
+    return [float(penalties[i]) for i in torch.stack(scores).argmin(0).tolist()]
+
+
+def fit_noise_map(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor,
+                  penalties=(1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)) -> tuple[torch.Tensor, torch.Tensor, list[float]]:
+    """The log-variance map ``s = x w + b`` of :func:`_fit_log_variance`, each output d at its penalty
+    ρ_d from :func:`choose_penalties`. x (n, k) standardised, squares (n, D), groups (n,) → w (k, D), b (D,),
+    ρ (D,)."""
+    chosen = choose_penalties(x, squares, groups, penalties)
+    w = torch.empty(x.shape[1], squares.shape[1], dtype=x.dtype)
+    b = torch.empty(squares.shape[1], dtype=x.dtype)
+    for d, rho in enumerate(chosen):
+        wd, bd = _fit_log_variance(x, squares[:, d:d + 1], rho)
+        w[:, d], b[d] = wd[:, 0], bd[0]
+    return w, b, chosen
+
+
 def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=(1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0),
                    device: str = "cpu") -> list[float]:
     """Refit a noise-predicting network's log-variance outputs on held-out windows, the means untouched.
@@ -280,25 +320,7 @@ def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=(1e-3, 1e
     h, squares = _head_inputs(model, loader, device)
     mean, std = h.mean(0), h.std(0).clamp_min(1e-6)
     x = (h - mean) / std
-    names = [name.split(MIX_SEP)[0] for group in loader.batches() for name, _, length in group for _ in range(length)]
-    sequence = torch.tensor([sorted(set(names)).index(n) for n in names])
-    chosen = [float(max(penalties))] * 6  # one sequence: nothing to validate on, the strongest penalty
-    if len(sequence.unique()) > 1:
-        scores = []
-        for rho in penalties:
-            held = torch.zeros(6, dtype=x.dtype)
-            for k in sequence.unique().tolist():
-                out = sequence == k
-                w, b = _fit_log_variance(x[~out], squares[~out], rho)
-                s = x[out] @ w + b
-                held = held + (0.5 * (s + squares[out] * torch.exp(-s))).sum(0)
-            scores.append(held)
-        chosen = [float(penalties[i]) for i in torch.stack(scores).argmin(0).tolist()]  # per output
-    w = torch.empty(x.shape[1], 6, dtype=x.dtype)
-    b = torch.empty(6, dtype=x.dtype)
-    for d, rho in enumerate(chosen):
-        wd, bd = _fit_log_variance(x, squares[:, d:d + 1], rho)
-        w[:, d], b[d] = wd[:, 0], bd[0]
+    w, b, chosen = fit_noise_map(x, squares, sequence_groups(loader), penalties)
     # s = (W_h h + b_h)·scale + offset = x w + b, x = (h − mean) / std
     scale, offset = model.output_scale[6:].double(), model.output_offset[6:].double()
     with torch.no_grad():

@@ -182,3 +182,34 @@ def test_a_trained_variance_network_gets_its_noise_head_fitted_once_and_saved(tm
     torch.testing.assert_close(loaded.head.weight, model.head.weight)
     again, _ = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
     torch.testing.assert_close(again.head.weight, model.head.weight)  # a finished run is not refitted
+
+
+def test_leave_one_sequence_out_picks_a_weak_penalty_for_a_real_signal_and_the_strongest_for_none():
+    """Synthetic truth: r ~ N(0, e^{x w}) with a strong w on feature 0 (output 0), and r independent of x
+    (output 1). Held-out NLL favours fitting the signal and shrinking the noise-only weights to zero."""
+    from examples.vio_mha.train import choose_penalties
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(3000, 8, generator=gen, dtype=torch.float64)
+    s_true = torch.stack([1.5 * x[:, 0], torch.zeros(3000, dtype=torch.float64)], 1)
+    r = torch.randn(3000, 2, generator=gen, dtype=torch.float64) * (s_true / 2).exp()
+    groups = torch.arange(3000) % 3
+    penalties = (1e-3, 1e-1, 10.0, 1e4)
+    chosen = choose_penalties(x, r ** 2, groups, penalties)
+    assert chosen[0] <= 1e-1 and chosen[1] >= 10.0
+    assert choose_penalties(x, r ** 2, torch.zeros(3000, dtype=torch.long), penalties) == [1e4, 1e4]
+
+
+def test_sequence_groups_count_a_sequence_and_its_degraded_copies_as_one():
+    from examples.vio_mha.train import MIX_SEP, sequence_groups
+
+    base = _two_sequences()
+    mixed = {f"{n}{MIX_SEP}{p}": s for p in ("nominal", "vision") for n, s in base.items()}
+    loader = eval_loader(mixed, 10)
+    groups = sequence_groups(loader)
+    frames = torch.cat([t for _, t in loader]).reshape(-1, 6)
+    assert len(groups) == len(frames) and sorted(groups.unique().tolist()) == [0, 1]
+    # each base sequence contributes the frames of both its copies
+    per_copy = {n: sum(ln for batch in loader.batches() for name, _, ln in batch if name == n) for n in mixed}
+    assert int((groups == 0).sum()) == per_copy[f"00{MIX_SEP}nominal"] + per_copy[f"00{MIX_SEP}vision"]
+    assert int((groups == 1).sum()) == per_copy[f"01{MIX_SEP}nominal"] + per_copy[f"01{MIX_SEP}vision"]

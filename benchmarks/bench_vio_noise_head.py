@@ -1,0 +1,185 @@
+"""Could the VIO noise head see a failing camera, and does the tuned (N, τ) matter? Two checks on a demo's output.
+
+    python benchmarks/bench_vio_noise_head.py --data-root vio_out/synthetic --checkpoints vio_out/checkpoints
+    python benchmarks/bench_vio_noise_head.py --posterior vio_out/uncertainty/posterior.pt --tune-trials 40
+
+**Noise-head features.** ``train.fit_noise_head`` refits ``mha_nll``'s six log-variances as a linear map of
+the pose head's input ``h`` (the core LSTM's output). Here the same fit (``train.fit_noise_map``: penalised
+Gaussian NLL, penalty per output by leave-one-sequence-out on the validation windows the training used) is
+made from three feature sets — ``h``; the visual encoder's output ``v`` for the frame pair; both — with the
+means frozen, and judged on the test sequences:
+
+- how well each feature set tells a corrupted interval from a clean one (test AUC of a logistic regression
+  trained on the validation windows, per vision corruption);
+- the noise alone on the nominal test frames: NLL (nats per output, with ½ log 2π) and Spearman(|error|, std)
+  per output;
+- per vision corruption, on the intervals it hit: the predicted noise std degraded / nominal (mean over the
+  six outputs, and tz), beside the error ratio on tz.
+
+**Tuning landscape** (``--posterior``): the demo's posterior (``uncertainty/posterior.pt``) re-tuned from the
+fit's default (N, τ) by validation NLL with ``--tune-trials`` Optuna trials, the same objective and samples
+as the demo; prints the best trials with their objective values, so the demo's 15-trial choice can be put
+beside a longer search.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+from scipy.stats import rankdata, spearmanr
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import laplace_toolkit as lt  # noqa: E402
+from examples.vio_mha.data.degrade import CORRUPTIONS, degrade_split  # noqa: E402
+from examples.vio_mha.evaluate import window_batches  # noqa: E402
+from examples.vio_mha.pipeline import Data  # noqa: E402
+from examples.vio_mha.train import eval_loader, fit_noise_map, get_train_config, load_model, sequence_groups  # noqa: E402
+
+FEATURE_SETS = ("h", "v", "hv")
+
+
+class Capture:
+    """Forward hooks that keep the pose head's input h (n, k) and the visual encoder's output v (n, m)."""
+
+    def __init__(self, model):
+        self.h: list[torch.Tensor] = []
+        self.v: list[torch.Tensor] = []
+        model.head.register_forward_hook(lambda _m, i, _o: self.h.append(i[0].flatten(0, -2)))
+        model.visual.register_forward_hook(lambda _m, _i, o: self.v.append(o.flatten(1)))
+
+    def take(self) -> dict[str, torch.Tensor]:
+        h, v = torch.cat(self.h).double(), torch.cat(self.v).double()
+        self.h, self.v = [], []
+        return {"h": h, "v": v, "hv": torch.cat([h, v], 1)}
+
+
+@torch.no_grad()
+def run(model, capture: Capture, batches) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Features of every frame of ``batches`` ((images, imu), targets, …) and the residuals (n, 6)."""
+    residuals = []
+    for (images, imu), y, *_ in batches:
+        residuals.append((model(images, imu)[..., :6] - y).flatten(0, -2))
+    return capture.take(), torch.cat(residuals).double()
+
+
+def auc(labels: torch.Tensor, score: torch.Tensor) -> float:
+    """Area under the ROC curve of ``score`` for boolean ``labels`` (rank form)."""
+    r = torch.from_numpy(rankdata(score.numpy()))
+    p, n = int(labels.sum()), int((~labels).sum())
+    return float((r[labels].sum() - p * (p + 1) / 2) / (p * n))
+
+
+def logistic(x: torch.Tensor, labels: torch.Tensor, penalty: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weights (k,), bias of an L2-penalised logistic regression of ``labels`` (n,) on x (n, k) (L-BFGS)."""
+    w = torch.zeros(x.shape[1], dtype=x.dtype, requires_grad=True)
+    b = torch.zeros((), dtype=x.dtype, requires_grad=True)
+    opt = torch.optim.LBFGS([w, b], max_iter=500, line_search_fn="strong_wolfe")
+    t = labels.to(x.dtype)
+
+    def objective():
+        opt.zero_grad()
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(x @ w + b, t) + 0.5 * penalty * (w ** 2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(objective)
+    return w.detach(), b.detach()
+
+
+def noise_features(args) -> None:
+    data = Data.load(args.data_root, "tiny", progress=False)
+    model = load_model(Path(args.checkpoints) / "mha_nll.pt").eval()
+    capture = Capture(model)
+    val = eval_loader(data.mixed("val"), get_train_config("tiny").val_window)
+    fit_x, fit_r = run(model, capture, val)
+    groups = sequence_groups(val)
+    # per vision corruption: validation windows of that corruption alone, to train the detector
+    detect = {}
+    for cond in CORRUPTIONS:
+        seqs, hits = degrade_split(data.val, cond)
+        x, _ = run(model, capture, (b[:2] for s in seqs.values() for b in window_batches(s, 10, 16)))
+        detect[cond] = (x, torch.cat([hits[n].interval("any") for n in seqs]))
+    test = {"nominal": (data.test, None)}
+    for cond in (*CORRUPTIONS, "vision"):
+        test[cond] = degrade_split(data.test, cond)
+    measured = {}
+    for cond, (seqs, hits) in test.items():
+        x, r = run(model, capture, (b[:2] for s in seqs.values() for b in window_batches(s, 10, 16)))
+        mask = None if hits is None else torch.cat([hits[n].interval("any") for n in seqs])
+        measured[cond] = (x, r, mask)
+    x_nom, r_nom, _ = measured["nominal"]
+    print("noise head refitted from each feature set (mha_nll, means frozen; test sequences)")
+    for name in FEATURE_SETS:
+        mean, std = fit_x[name].mean(0), fit_x[name].std(0).clamp_min(1e-6)
+        w, b, chosen = fit_noise_map((fit_x[name] - mean) / std, fit_r ** 2, groups)
+
+        def log_var(x, name=name, mean=mean, std=std, w=w, b=b):
+            return ((x[name] - mean) / std) @ w + b
+        s = log_var(x_nom)
+        nll = (0.5 * (math.log(2 * math.pi) + s + r_nom ** 2 * torch.exp(-s))).mean().item()
+        rho = [spearmanr(r_nom[:, d].abs(), s[:, d])[0] for d in range(6)]
+        print(f"  {name:<3} ({fit_x[name].shape[1]} features; penalties {' '.join(f'{p:g}' for p in chosen)})")
+        print(f"      nominal: noise NLL {nll:.3f}; Spearman {' '.join(f'{v:+.2f}' for v in rho)}")
+        aucs = []
+        for cond, (xd, labels) in detect.items():
+            mu, sd = xd[name].mean(0), xd[name].std(0).clamp_min(1e-6)
+            wl, bl = logistic((xd[name] - mu) / sd, labels)
+            xt, _, mask = measured[cond]
+            aucs.append(f"{cond} {auc(mask, ((xt[name] - mu) / sd) @ wl + bl):.2f}")
+        print(f"      AUC of detecting the corruption: {', '.join(aucs)}")
+        ratios = []
+        for cond in (*CORRUPTIONS, "vision"):
+            xd, rd, mask = measured[cond]
+            ratio = (log_var(xd)[mask] / 2).exp().mean(0) / (s[mask] / 2).exp().mean(0)
+            err = rd[mask].abs().mean(0) / r_nom[mask].abs().mean(0)
+            ratios.append(f"{cond} {ratio.mean():.3f} (tz {ratio[2]:.2f}, error {err[2]:.2f})")
+        print(f"      noise std degraded / nominal on the hit intervals: {'; '.join(ratios)}")
+
+
+def tuning_landscape(args) -> None:
+    data = Data.load(args.data_root, "tiny", progress=False)
+    model = load_model(Path(args.checkpoints) / "mha_nll.pt")
+    post = lt.load_posterior(args.posterior, model)
+    tuned = (post.scale, post.prior_precision)
+    post.scale, post.prior_precision = args.start_n, args.start_tau
+    t0 = time.perf_counter()
+    result = lt.tune(post, eval_loader(data.val, 10), n_trials=args.tune_trials, objective="nll", n_samples=10,
+                     seed=args.seed, progress=False, method="mc")
+    trials = sorted((t for t in result.study.trials if t.value is not None), key=lambda t: t.value)
+    print(f"tuning landscape: {args.tune_trials} trials ({result.sampler}, seed {args.seed}, "
+          f"{time.perf_counter() - t0:.0f} s); the saved posterior's N = {tuned[0]:.3g}, τ = {tuned[1]:.3g}")
+    print("  trial        N        τ   val NLL")
+    for t in trials[:args.show] + [None] + trials[-3:]:
+        if t is None:
+            print("  ...")
+            continue
+        print(f"  {t.number:>5} {10 ** t.params['log10_scale']:>8.3g} {10 ** t.params['log10_prior']:>8.3g} "
+              f"{t.value:>9.4f}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data-root", default="vio_out/synthetic")
+    p.add_argument("--checkpoints", default="vio_out/checkpoints")
+    p.add_argument("--posterior", help="a saved posterior of mha_nll: run the tuning landscape instead")
+    p.add_argument("--tune-trials", type=int, default=40)
+    p.add_argument("--start-n", type=float, default=312.0, help="the N tuning starts from (the demo's default)")
+    p.add_argument("--start-tau", type=float, default=1.0, help="the τ tuning starts from")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--show", type=int, default=8, help="best trials to print")
+    args = p.parse_args(argv)
+    if args.posterior:
+        tuning_landscape(args)
+    else:
+        noise_features(args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
