@@ -3,18 +3,20 @@
     python benchmarks/bench_vio_noise_head.py --data-root vio_out/synthetic --checkpoints vio_out/checkpoints
     python benchmarks/bench_vio_noise_head.py --posterior vio_out/uncertainty/posterior.pt --tune-trials 40
 
-**Noise-head features.** ``train.fit_noise_head`` refits ``mha_nll``'s six log-variances as a linear map of
-the pose head's input ``h`` (the core LSTM's output). Here the same fit (``train.fit_noise_map``: penalised
-Gaussian NLL, penalty per output by leave-one-sequence-out on the validation windows the training used) is
-made from three feature sets — ``h``; the visual encoder's output ``v`` for the frame pair; both — with the
-means frozen, and judged on the test sequences:
+**Noise-head features.** ``noise_head.fit_noise_head`` refits ``mha_nll``'s six log-variances as a power law
+in the predicted motion, ``s = c₀ + G log(|μ| + ε)`` (row ``motion``, the demo's). Here the same kind of fit
+(``noise_head.fit_noise_map``: penalised Gaussian NLL, penalty per output by leave-one-sequence-out on the
+validation windows the training used) is also made from three other feature sets — the pose head's input
+``h`` (the core LSTM's output; the demo's noise head until this release); the visual encoder's output ``v``
+for the frame pair; both — with the means frozen, and all are judged on the test sequences:
 
 - how well each feature set tells a corrupted interval from a clean one (test AUC of a logistic regression
   trained on the validation windows, per vision corruption);
 - the noise alone on the nominal test frames: NLL (nats per output, with ½ log 2π) and Spearman(|error|, std)
   per output;
 - per vision corruption, on the intervals it hit: the predicted noise std degraded / nominal (mean over the
-  six outputs, and tz), beside the error ratio on tz.
+  six outputs, and tz), beside the error ratio on tz; and first, the root-mean-square error degraded /
+  nominal per output there — what an honest std could rise by.
 
 **Tuning landscape** (``--posterior``): the demo's posterior (``uncertainty/posterior.pt``) re-tuned from the
 fit's default (N, τ) by validation NLL with ``--tune-trials`` Optuna trials, the same objective and samples
@@ -38,10 +40,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import laplace_toolkit as lt  # noqa: E402
 from examples.vio_mha.data.degrade import CORRUPTIONS, degrade_split  # noqa: E402
 from examples.vio_mha.evaluate import window_batches  # noqa: E402
+from examples.vio_mha.noise_head import fit_motion_noise, fit_noise_map, motion_features, sequence_groups  # noqa: E402
 from examples.vio_mha.pipeline import Data  # noqa: E402
-from examples.vio_mha.train import eval_loader, fit_noise_map, get_train_config, load_model, sequence_groups  # noqa: E402
+from examples.vio_mha.train import eval_loader, get_train_config, load_model  # noqa: E402
 
-FEATURE_SETS = ("h", "v", "hv")
+FEATURE_SETS = ("motion", "h", "v", "hv")
 
 
 class Capture:
@@ -53,19 +56,21 @@ class Capture:
         model.head.register_forward_hook(lambda _m, i, _o: self.h.append(i[0].flatten(0, -2)))
         model.visual.register_forward_hook(lambda _m, _i, o: self.v.append(o.flatten(1)))
 
-    def take(self) -> dict[str, torch.Tensor]:
+    def take(self, mu: torch.Tensor) -> dict[str, torch.Tensor]:
         h, v = torch.cat(self.h).double(), torch.cat(self.v).double()
         self.h, self.v = [], []
-        return {"h": h, "v": v, "hv": torch.cat([h, v], 1)}
+        return {"h": h, "v": v, "hv": torch.cat([h, v], 1), "mu": mu}
 
 
 @torch.no_grad()
 def run(model, capture: Capture, batches) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     """Features of every frame of ``batches`` ((images, imu), targets, …) and the residuals (n, 6)."""
-    residuals = []
+    means, residuals = [], []
     for (images, imu), y, *_ in batches:
-        residuals.append((model(images, imu)[..., :6] - y).flatten(0, -2))
-    return capture.take(), torch.cat(residuals).double()
+        mu = model(images, imu)[..., :6]
+        means.append(mu.flatten(0, -2))
+        residuals.append((mu - y).flatten(0, -2))
+    return capture.take(torch.cat(means).double()), torch.cat(residuals).double()
 
 
 def auc(labels: torch.Tensor, score: torch.Tensor) -> float:
@@ -114,24 +119,47 @@ def noise_features(args) -> None:
         mask = None if hits is None else torch.cat([hits[n].interval("any") for n in seqs])
         measured[cond] = (x, r, mask)
     x_nom, r_nom, _ = measured["nominal"]
+    ceiling = []
+    for cond in (*CORRUPTIONS, "vision"):
+        _, rd, mask = measured[cond]
+        rms = (rd[mask] ** 2).mean(0).sqrt() / (r_nom[mask] ** 2).mean(0).sqrt()
+        ceiling.append(f"{cond} {rms.mean():.3f} ({' '.join(f'{x:.2f}' for x in rms)})")
+    print("rms error degraded / nominal on the hit intervals, mean over the outputs (per output) — what an honest "
+          f"std can rise by: {'; '.join(ceiling)}")
     print("noise head refitted from each feature set (mha_nll, means frozen; test sequences)")
     for name in FEATURE_SETS:
-        mean, std = fit_x[name].mean(0), fit_x[name].std(0).clamp_min(1e-6)
-        w, b, chosen = fit_noise_map((fit_x[name] - mean) / std, fit_r ** 2, groups)
+        if name == "motion":  # the demo's fit, as noise_head.fit_noise_head makes it
+            floor, gain, constant, info = fit_motion_noise(fit_x["mu"], fit_r ** 2, groups)
+            chosen = info["penalties"]
 
-        def log_var(x, name=name, mean=mean, std=std, w=w, b=b):
-            return ((x[name] - mean) / std) @ w + b
+            def features(x, floor=floor):
+                return motion_features(x["mu"], floor)
+
+            def log_var(x, gain=gain, constant=constant, features=features):
+                return features(x) @ gain.T + constant
+        else:
+            mean, std = fit_x[name].mean(0), fit_x[name].std(0).clamp_min(1e-6)
+            w, b, chosen = fit_noise_map((fit_x[name] - mean) / std, fit_r ** 2, groups)
+
+            def features(x, name=name):
+                return x[name]
+
+            def log_var(x, name=name, mean=mean, std=std, w=w, b=b):
+                return ((x[name] - mean) / std) @ w + b
         s = log_var(x_nom)
         nll = (0.5 * (math.log(2 * math.pi) + s + r_nom ** 2 * torch.exp(-s))).mean().item()
         rho = [spearmanr(r_nom[:, d].abs(), s[:, d])[0] for d in range(6)]
-        print(f"  {name:<3} ({fit_x[name].shape[1]} features; penalties {' '.join(f'{p:g}' for p in chosen)})")
+        width = features(fit_x).shape[1]
+        extra = f"; floor {info['floor_fraction']:g} × mean|μ|" if name == "motion" else ""
+        print(f"  {name:<6} ({width} features; penalties {' '.join(f'{p:g}' for p in chosen)}{extra})")
         print(f"      nominal: noise NLL {nll:.3f}; Spearman {' '.join(f'{v:+.2f}' for v in rho)}")
         aucs = []
         for cond, (xd, labels) in detect.items():
-            mu, sd = xd[name].mean(0), xd[name].std(0).clamp_min(1e-6)
-            wl, bl = logistic((xd[name] - mu) / sd, labels)
+            fd = features(xd)
+            mu, sd = fd.mean(0), fd.std(0).clamp_min(1e-6)
+            wl, bl = logistic((fd - mu) / sd, labels)
             xt, _, mask = measured[cond]
-            aucs.append(f"{cond} {auc(mask, ((xt[name] - mu) / sd) @ wl + bl):.2f}")
+            aucs.append(f"{cond} {auc(mask, ((features(xt) - mu) / sd) @ wl + bl):.2f}")
         print(f"      AUC of detecting the corruption: {', '.join(aucs)}")
         ratios = []
         for cond in (*CORRUPTIONS, "vision"):

@@ -230,7 +230,8 @@ def test_a_killed_worker_s_trial_is_failed_and_retried_by_the_next(tmp_path):
             study = optuna.load_study(study_name="mortal", storage=url)
         except Exception:  # the study does not exist yet
             continue
-        running = [t for t in study.trials if t.state == optuna.trial.TrialState.RUNNING]
+        # running, and past its suggestions (a trial is RUNNING before it has drawn its parameters)
+        running = [t for t in study.trials if t.state == optuna.trial.TrialState.RUNNING and len(t.params) == 2]
     assert running, "the first worker never started a trial"
     victim.send_signal(signal.SIGKILL)
     victim.wait(timeout=30)

@@ -24,9 +24,10 @@ import laplace_toolkit as lt
 
 from .data.degrade import DEGRADATIONS, degradation_seed, degrade_sequence
 from .data.kitti import load_sequence
-from .data.windows import SequenceTensors, WindowLoader, contiguous_windows, random_windows, sequence_tensors
+from .data.windows import MIX_SEP, SequenceTensors, WindowLoader, contiguous_windows, random_windows, sequence_tensors
 from .distributed import barrier, rank_world, share, stop_all, wrap
 from .models import OdometryNet, build_model, get_preset
+from .noise_head import fit_noise_head
 
 BETA = 1000.0
 
@@ -94,7 +95,6 @@ def split_validation(data: dict[str, SequenceTensors], fraction: float = 0.2
     return train, val
 
 
-MIX_SEP = "|"
 
 
 def mix_degradations(data: dict[str, SequenceTensors], presets=tuple(DEGRADATIONS), seed: int = 0
@@ -229,106 +229,6 @@ def start_from_mean_network(model: OdometryNet, mean_model: OdometryNet, loader,
     model.head.bias[6:] = variance.log() - model.output_offset[6:]
 
 
-@torch.no_grad()
-def _head_inputs(model: OdometryNet, loader, device: str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
-    """The pose head's inputs (n, k) and the squared pose residuals (n, 6) of every frame of ``loader``."""
-    model.eval()
-    captured: list[torch.Tensor] = []
-    hook = model.head.register_forward_hook(lambda _m, inputs, _o: captured.append(inputs[0].flatten(0, -2)))
-    features, squares = [], []
-    try:
-        for (images, imu), y in loader:
-            out = model(images.to(device), imu.to(device))
-            features.append(captured.pop())
-            squares.append(((out[..., :6] - y.to(device)) ** 2).flatten(0, -2))
-    finally:
-        hook.remove()
-    return torch.cat(features).double(), torch.cat(squares).double()
-
-
-def _fit_log_variance(x: torch.Tensor, squares: torch.Tensor, penalty: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """``argmin_{w, b} mean_i ½(s_i + r²_i e^{−s_i}) + ½ penalty ‖w‖²`` with ``s = x w + b``, per output (convex).
-    x (n, k), squares (n, D) → w (k, D), b (D,)."""
-    w = torch.zeros(x.shape[1], squares.shape[1], dtype=x.dtype, requires_grad=True)
-    b = squares.mean(0).clamp_min(1e-30).log().requires_grad_(True)
-    opt = torch.optim.LBFGS([w, b], max_iter=500, tolerance_grad=1e-10, line_search_fn="strong_wolfe")
-
-    def objective():
-        opt.zero_grad()
-        s = x @ w + b
-        loss = (0.5 * (s + squares * torch.exp(-s))).mean(0).sum() + 0.5 * penalty * (w ** 2).sum()
-        loss.backward()
-        return loss
-
-    opt.step(objective)
-    return w.detach(), b.detach()
-
-
-def sequence_groups(loader: WindowLoader) -> torch.Tensor:
-    """(n,) int: the source sequence of every frame of ``loader`` in its order, a sequence's degraded copies
-    ``name|preset`` counted as the sequence."""
-    names = [name.split(MIX_SEP)[0] for group in loader.batches() for name, _, length in group for _ in range(length)]
-    return torch.tensor([sorted(set(names)).index(n) for n in names])
-
-
-def choose_penalties(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor,
-                     penalties=(1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)) -> list[float]:
-    """Per output, the penalty of :func:`_fit_log_variance` with the least held-out NLL
-    ``Σ ½(s + r² e^{−s})`` when each group of ``groups`` (n,) int is left out in turn; with one group
-    (nothing to validate on), the strongest. x (n, k) standardised, squares (n, D) → D penalties."""
-    if len(groups.unique()) < 2:
-        return [float(max(penalties))] * squares.shape[1]
-    scores = []
-    for rho in penalties:
-        held = torch.zeros(squares.shape[1], dtype=x.dtype)
-        for k in groups.unique().tolist():
-            out = groups == k
-            w, b = _fit_log_variance(x[~out], squares[~out], rho)
-            s = x[out] @ w + b
-            held = held + (0.5 * (s + squares[out] * torch.exp(-s))).sum(0)
-        scores.append(held)
-    return [float(penalties[i]) for i in torch.stack(scores).argmin(0).tolist()]
-
-
-def fit_noise_map(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor,
-                  penalties=(1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)) -> tuple[torch.Tensor, torch.Tensor, list[float]]:
-    """The log-variance map ``s = x w + b`` of :func:`_fit_log_variance`, each output d at its penalty
-    ρ_d from :func:`choose_penalties`. x (n, k) standardised, squares (n, D), groups (n,) → w (k, D), b (D,),
-    ρ (D,)."""
-    chosen = choose_penalties(x, squares, groups, penalties)
-    w = torch.empty(x.shape[1], squares.shape[1], dtype=x.dtype)
-    b = torch.empty(squares.shape[1], dtype=x.dtype)
-    for d, rho in enumerate(chosen):
-        wd, bd = _fit_log_variance(x, squares[:, d:d + 1], rho)
-        w[:, d], b[d] = wd[:, 0], bd[0]
-    return w, b, chosen
-
-
-def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=(1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0),
-                   device: str = "cpu") -> list[float]:
-    """Refit a noise-predicting network's log-variance outputs on held-out windows, the means untouched.
-
-    The NLL fits ``e^s`` to the training residuals, which on unseen frames are up to 2× larger or 20× smaller
-    (the demo's checkpoint), and the log-variance rows of the head barely move in the fine-tuning epochs. So
-    after training, per output d, ``s_d = x w_d + b_d`` (x: the head's input, standardised) minimises
-    ``mean ½(s + r² e^{−s}) + ½ρ_d ‖w_d‖²`` over ``loader``'s frames (convex; L-BFGS), with ρ_d from
-    ``penalties`` by leave-one-sequence-out validation (the degraded copies ``name|preset`` of a sequence
-    are left out together), and is written into the head's rows 6–11. Returns ρ (6,).
-    """
-    if not model.predicts_variance:
-        raise ValueError(f"{model.name} predicts no variance to fit")
-    h, squares = _head_inputs(model, loader, device)
-    mean, std = h.mean(0), h.std(0).clamp_min(1e-6)
-    x = (h - mean) / std
-    w, b, chosen = fit_noise_map(x, squares, sequence_groups(loader), penalties)
-    # s = (W_h h + b_h)·scale + offset = x w + b, x = (h − mean) / std
-    scale, offset = model.output_scale[6:].double(), model.output_offset[6:].double()
-    with torch.no_grad():
-        model.head.weight[6:] = ((w / std[:, None]).T / scale[:, None]).to(model.head.weight)
-        model.head.bias[6:] = ((b - (mean / std) @ w - offset) / scale).to(model.head.bias)
-    return chosen
-
-
 def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, SequenceTensors], preset: str = "tiny",
                 config: TrainConfig | None = None, checkpoint: str | Path | None = None, resume: bool = True,
                 device: str = "cpu", progress: bool = True, start_from: OdometryNet | None = None
@@ -341,8 +241,8 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
     network that predicts its variance, the trained mean network it starts from
     (:func:`start_from_mean_network`); it then trains ``config.finetune_epochs`` epochs of the NLL at a
     third of the learning rate. A network that predicts its variance then has its log-variance refitted on
-    the validation windows (:func:`fit_noise_head`, once; the penalties are in
-    ``history["noise_head_penalties"]``).
+    the validation windows (:func:`noise_head.fit_noise_head`, once; what it chose is in
+    ``history["noise_head"]``).
     """
     config = config or get_train_config(preset)
     rank, world = rank_world()
@@ -366,7 +266,7 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
     checkpoint = Path(checkpoint) if checkpoint else None
     if checkpoint and resume and checkpoint.is_file():
         state = torch.load(checkpoint, map_location=device, weights_only=False)
-        model.load_state_dict(state["last"])
+        load_weights(model, state["last"])
         optimiser.load_state_dict(state["optimiser"])
         history, best_state, start = state["history"], state["best"], state["epoch"] + 1
     val_data = eval_loader(val, config.val_window, config.batch_size)
@@ -398,9 +298,9 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
         if stop_all(config.time_budget is not None and history["seconds"] > config.time_budget):
             break
     if best_state is not None:
-        model.load_state_dict(best_state)
-    if model.predicts_variance and not history.get("noise_head_penalties"):
-        history["noise_head_penalties"] = fit_noise_head(model, val_data, device=device)
+        load_weights(model, best_state)
+    if model.predicts_variance and not history.get("noise_head"):  # a checkpoint of 0.x has none: refitted
+        history["noise_head"] = fit_noise_head(model, val_data, device=device)
         if checkpoint and rank == 0 and checkpoint.is_file():
             state = torch.load(checkpoint, map_location=device, weights_only=False)
             state["best"], state["history"] = model.state_dict(), history
@@ -409,9 +309,17 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
     return model, history
 
 
+def load_weights(model: OdometryNet, state: dict) -> None:
+    """``model.load_state_dict(state)``, where a checkpoint written before the noise model's buffers existed
+    (``noise_gain``, ``noise_floor``) keeps their defaults — a gain of zero, the outputs it was saved with."""
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if unexpected or set(missing) - {"noise_gain", "noise_floor"}:
+        raise RuntimeError(f"checkpoint does not fit {model.name}: missing {missing}, unexpected {unexpected}")
+
+
 def load_model(checkpoint: str | Path, device: str = "cpu") -> OdometryNet:
     """The best model of a training checkpoint."""
     state = torch.load(checkpoint, map_location=device, weights_only=False)
     model = build_model(state["kind"], get_preset(state["preset"])).to(device)
-    model.load_state_dict(state["best"] or state["last"])
+    load_weights(model, state["best"] or state["last"])
     return model.eval()

@@ -118,98 +118,45 @@ def _two_sequences():
     return {"00": sequence("00", f=31, seed=1), "01": sequence("01", f=31, seed=2)}
 
 
-def test_noise_head_with_a_huge_penalty_predicts_the_log_mean_square_residual():
-    """Closed form: with ρ → ∞ the weights vanish and s_d is the constant minimising mean ½(s + r² e^{−s}),
-    log mean r²_d; the means are untouched."""
-    from examples.vio_mha.train import fit_noise_head
-
-    torch.manual_seed(0)
-    het = build_model("mha_nll", TINY).eval()
-    loader = eval_loader(_two_sequences(), 10)
-    with torch.no_grad():
-        before = torch.cat([het(i, u) for (i, u), _ in loader])
-    assert fit_noise_head(het, loader, penalties=(1e9,)) == [1e9] * 6
-    with torch.no_grad():
-        after = torch.cat([het(i, u) for (i, u), _ in loader])
-        targets = torch.cat([t for _, t in loader])
-    torch.testing.assert_close(after[..., :6], before[..., :6])
-    expected = ((before[..., :6] - targets) ** 2).reshape(-1, 6).mean(0).log()
-    torch.testing.assert_close(after[..., 6:].reshape(-1, 6), expected.expand(after[..., 6:].reshape(-1, 6).shape),
-                               rtol=0, atol=1e-3)
-    with pytest.raises(ValueError, match="no variance"):
-        fit_noise_head(build_model("mha", TINY), loader)
-
-
-def test_noise_head_is_a_minimum_of_its_penalised_nll():
-    """The refitted head rows minimise mean ½(s + r² e^{−s}) + ½ρ‖w‖² (w: the weights on the standardised head
-    input), evaluated here from the model's outputs: no random nudge of the rows lowers it."""
-    from examples.vio_mha.train import _head_inputs, fit_noise_head
-
-    torch.manual_seed(0)
-    het = build_model("mha_nll", TINY).eval()
-    loader = eval_loader(_two_sequences(), 10)
-    rho = 1e-2
-    fit_noise_head(het, loader, penalties=(rho,))
-    h, _ = _head_inputs(het, loader)
-    std = h.std(0).clamp_min(1e-6)
-    targets = torch.cat([t for _, t in loader]).reshape(-1, 6).double()
-
-    def objective() -> float:
-        with torch.no_grad():
-            out = torch.cat([het(i, u) for (i, u), _ in loader]).reshape(-1, 12).double()
-            s, r2 = out[:, 6:], (out[:, :6] - targets) ** 2
-            w = het.head.weight[6:].double().T * het.output_scale[6:].double() * std[:, None]
-            return float((0.5 * (s + r2 * torch.exp(-s))).mean(0).sum() + 0.5 * rho * (w ** 2).sum())
-
-    best = objective()
-    weight, bias = het.head.weight.data.clone(), het.head.bias.data.clone()
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(5):
-        het.head.weight.data[6:] = weight[6:] + 1e-3 * torch.randn(weight[6:].shape, generator=gen)
-        het.head.bias.data[6:] = bias[6:] + 1e-3 * torch.randn(6, generator=gen)
-        assert objective() >= best - 1e-7
-    het.head.weight.data, het.head.bias.data = weight, bias
-
-
 def test_a_trained_variance_network_gets_its_noise_head_fitted_once_and_saved(tmp_path):
     from examples.vio_mha.train import load_model
 
     data = _two_sequences()
     config = TrainConfig(epochs=1, batch_size=4)
     model, history = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
-    assert len(history["noise_head_penalties"]) == 6
+    assert len(history["noise_head"]["penalties"]) == 6
+    assert model.noise_gain.abs().sum() > 0  # the fit set the motion gain
     loaded = load_model(tmp_path / "m.pt")
-    torch.testing.assert_close(loaded.head.weight, model.head.weight)
+    for name in ("noise_gain", "noise_floor", "head.weight", "head.bias"):
+        torch.testing.assert_close(loaded.get_buffer(name) if name.startswith("noise") else loaded.get_parameter(name),
+                                   model.get_buffer(name) if name.startswith("noise") else model.get_parameter(name))
+    with torch.no_grad():
+        model.noise_gain.mul_(2.0)  # a finished run returns what it saved, not a new fit
     again, _ = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
-    torch.testing.assert_close(again.head.weight, model.head.weight)  # a finished run is not refitted
+    torch.testing.assert_close(again.noise_gain, loaded.noise_gain)
 
 
-def test_leave_one_sequence_out_picks_a_weak_penalty_for_a_real_signal_and_the_strongest_for_none():
-    """Synthetic truth: r ~ N(0, e^{x w}) with a strong w on feature 0 (output 0), and r independent of x
-    (output 1). Held-out NLL favours fitting the signal and shrinking the noise-only weights to zero."""
-    from examples.vio_mha.train import choose_penalties
+def test_a_checkpoint_from_before_the_motion_noise_loads_unchanged_and_is_refitted_on_resume(tmp_path):
+    from examples.vio_mha.train import load_model
 
-    gen = torch.Generator().manual_seed(0)
-    x = torch.randn(3000, 8, generator=gen, dtype=torch.float64)
-    s_true = torch.stack([1.5 * x[:, 0], torch.zeros(3000, dtype=torch.float64)], 1)
-    r = torch.randn(3000, 2, generator=gen, dtype=torch.float64) * (s_true / 2).exp()
-    groups = torch.arange(3000) % 3
-    penalties = (1e-3, 1e-1, 10.0, 1e4)
-    chosen = choose_penalties(x, r ** 2, groups, penalties)
-    assert chosen[0] <= 1e-1 and chosen[1] >= 10.0
-    assert choose_penalties(x, r ** 2, torch.zeros(3000, dtype=torch.long), penalties) == [1e4, 1e4]
-
-
-def test_sequence_groups_count_a_sequence_and_its_degraded_copies_as_one():
-    from examples.vio_mha.train import MIX_SEP, sequence_groups
-
-    base = _two_sequences()
-    mixed = {f"{n}{MIX_SEP}{p}": s for p in ("nominal", "vision") for n, s in base.items()}
-    loader = eval_loader(mixed, 10)
-    groups = sequence_groups(loader)
-    frames = torch.cat([t for _, t in loader]).reshape(-1, 6)
-    assert len(groups) == len(frames) and sorted(groups.unique().tolist()) == [0, 1]
-    # each base sequence contributes the frames of both its copies
-    per_copy = {n: sum(ln for batch in loader.batches() for name, _, ln in batch if name == n) for n in mixed}
-    assert int((groups == 0).sum()) == per_copy[f"00{MIX_SEP}nominal"] + per_copy[f"00{MIX_SEP}vision"]
-    assert int((groups == 1).sum()) == per_copy[f"01{MIX_SEP}nominal"] + per_copy[f"01{MIX_SEP}vision"]
+    data = _two_sequences()
+    config = TrainConfig(epochs=1, batch_size=4)
+    model, history = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
+    state = torch.load(tmp_path / "m.pt", weights_only=False)
+    for key in ("best", "last"):  # as 0.x wrote it: no noise buffers, the penalties under their old name
+        state[key] = {k: v for k, v in state[key].items() if not k.startswith("noise_")}
+    state["history"]["noise_head_penalties"] = state["history"].pop("noise_head")["penalties"]
+    torch.save(state, tmp_path / "old.pt")
+    old = load_model(tmp_path / "old.pt")
+    assert old.noise_gain.abs().sum() == 0  # the old network: its head rows alone
+    images, imu = torch.rand(1, 4, 3, *TINY.image_size) - 0.5, torch.randn(1, 3, 10, 6)
+    with torch.no_grad():
+        expected = old.head(old.core(old.fused_features(images, imu))[0]) * old.output_scale + old.output_offset
+        torch.testing.assert_close(old(images, imu), expected)
+    again, again_history = train_model("mha_nll", data, data, "tiny", config, tmp_path / "old.pt", progress=False)
+    assert "noise_head" in again_history
+    torch.testing.assert_close(again.noise_gain, model.noise_gain)
+    bad = {**state["best"], "extra.weight": torch.zeros(1)}
+    with pytest.raises(RuntimeError, match="does not fit"):
+        from examples.vio_mha.train import load_weights
+        load_weights(build_model("mha_nll", TINY), bad)

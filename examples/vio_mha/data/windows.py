@@ -22,6 +22,7 @@ from ..geometry import relative_poses
 from .kitti import Sequence, load_image
 
 GRAVITY = 9.81
+MIX_SEP = "|"  # a sequence's degraded copies are keyed name|preset
 ACCEL_SCALE = 1.0 / GRAVITY  # network units per m/s²
 GYRO_SCALE = 10.0            # network units per rad/s
 

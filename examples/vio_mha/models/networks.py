@@ -17,7 +17,8 @@ mha_nll    as mha                                        as mha, and a log-varia
 ``mha_nll`` returns (B, T, 12): the six poses, then six log-variances ``s`` of ``N(y; μ, diag(e^s))`` (the
 model of ``lt.HeteroscedasticGaussianLikelihood``), trained with the Gaussian NLL. ``s`` carries the fixed
 offsets ``−log λ`` of the paper's weighting λ = (1, 1, 1, β, β, β), so the head predicts the noise relative
-to the β ratios.
+to the β ratios, plus ``noise_gain · log(|μ| + noise_floor)``: a noise that scales with the predicted
+motion (buffers, zero gain until ``noise_head.fit_noise_head`` sets them after training).
 """
 
 from __future__ import annotations
@@ -116,6 +117,9 @@ class OdometryNet(nn.Module):
             offset = torch.zeros(6)
         self.register_buffer("output_scale", scale, persistent=False)
         self.register_buffer("output_offset", offset, persistent=False)
+        if self.predicts_variance:  # s += gain · log(|μ| + floor), (6, 6) and (6,); set after training
+            self.register_buffer("noise_gain", torch.zeros(6, 6))
+            self.register_buffer("noise_floor", torch.ones(6))
 
     def fused_features(self, images: Tensor, imu: Tensor) -> Tensor:
         """The core LSTM's input (B, T, D) for images (B, T+1, 3, H, W) and IMU (B, T, S, 6)."""
@@ -138,7 +142,11 @@ class OdometryNet(nn.Module):
             raise ValueError(f"imu must be (B, T, S, 6) with B, T = {images.shape[0]}, {images.shape[1] - 1}; "
                              f"got {tuple(imu.shape)}")
         out, _ = self.core(self.fused_features(images, imu))
-        return self.head(self.dropout(out)) * self.output_scale + self.output_offset
+        out = self.head(self.dropout(out)) * self.output_scale + self.output_offset
+        if self.predicts_variance:
+            motion = torch.log(out[..., :6].abs() + self.noise_floor)
+            out = torch.cat([out[..., :6], out[..., 6:] + motion @ self.noise_gain.T], dim=-1)
+        return out
 
     def poses(self, output: Tensor) -> Tensor:
         """The six relative poses (..., 6) of an output (..., 6) or (..., 12)."""

@@ -1,0 +1,160 @@
+"""The noise model of ``mha_nll``, refitted on held-out windows after training, the means untouched.
+
+``mha_nll`` predicts a log-variance per output, ``s = W_s h + b_s + G · log(|μ| + ε)`` (h: the pose head's
+input; μ: the six predicted poses; G (6, 6) ``noise_gain`` and ε (6,) ``noise_floor`` buffers of the
+network). The NLL fine-tuning barely moves ``W_s`` from its start, and what it learns does not carry to
+unseen frames. So after training :func:`fit_noise_head` refits the noise on the validation windows as a
+power law in the predicted motion,
+
+    s_d = b_d + Σ_k G_dk log(|μ_k| + ε_k),     W_s = 0,
+
+an odometer's error growing with the distance and angle it measures. Per output it minimises the penalised
+Gaussian NLL ``mean ½(s + r² e^{−s}) + ½ρ_d ‖w_d‖²`` over the standardised features (convex; L-BFGS), with
+ε = c · mean|μ| and ρ_d chosen by leave-one-sequence-out validation (a sequence's degraded copies
+``name|preset`` are left out together). The head's input h was measured as a feature too
+(``benchmarks/bench_vio_noise_head.py``, docs/vio.md): it generalised worse.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .data.windows import MIX_SEP, WindowLoader
+from .models import OdometryNet
+
+PENALTIES = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+#: ε = c · mean|μ| per output; c chosen among these by held-out NLL
+FLOOR_FRACTIONS = (1e-3, 1e-2, 1e-1)
+
+
+@torch.no_grad()
+def noise_fit_data(model: OdometryNet, loader, device: str = "cpu") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per frame of ``loader``: the pose head's input h (n, k), the predicted poses μ (n, 6) and the squared
+    pose residuals r² (n, 6), float64."""
+    model.eval()
+    captured: list[torch.Tensor] = []
+    hook = model.head.register_forward_hook(lambda _m, inputs, _o: captured.append(inputs[0].flatten(0, -2)))
+    features, means, squares = [], [], []
+    try:
+        for (images, imu), y in loader:
+            mu = model(images.to(device), imu.to(device))[..., :6]
+            features.append(captured.pop())
+            means.append(mu.flatten(0, -2))
+            squares.append(((mu - y.to(device)) ** 2).flatten(0, -2))
+    finally:
+        hook.remove()
+    return torch.cat(features).double(), torch.cat(means).double(), torch.cat(squares).double()
+
+
+def fit_log_variance(x: torch.Tensor, squares: torch.Tensor, penalty: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``argmin_{w, b} mean_i ½(s_i + r²_i e^{−s_i}) + ½ penalty ‖w‖²`` with ``s = x w + b``, per output (convex).
+    x (n, k), squares (n, D) → w (k, D), b (D,)."""
+    w = torch.zeros(x.shape[1], squares.shape[1], dtype=x.dtype, requires_grad=True)
+    b = squares.mean(0).clamp_min(1e-30).log().requires_grad_(True)
+    opt = torch.optim.LBFGS([w, b], max_iter=500, tolerance_grad=1e-10, line_search_fn="strong_wolfe")
+
+    def objective():
+        opt.zero_grad()
+        s = x @ w + b
+        loss = (0.5 * (s + squares * torch.exp(-s))).mean(0).sum() + 0.5 * penalty * (w ** 2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(objective)
+    return w.detach(), b.detach()
+
+
+def sequence_groups(loader: WindowLoader) -> torch.Tensor:
+    """(n,) int: the source sequence of every frame of ``loader`` in its order, a sequence's degraded copies
+    ``name|preset`` counted as the sequence."""
+    names = [name.split(MIX_SEP)[0] for group in loader.batches() for name, _, length in group for _ in range(length)]
+    return torch.tensor([sorted(set(names)).index(n) for n in names])
+
+
+def held_out_nll(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor, penalties=PENALTIES) -> torch.Tensor:
+    """(P, D): per penalty and output, ``Σ ½(s + r² e^{−s})`` over every frame, each group of ``groups`` (n,)
+    predicted by :func:`fit_log_variance` fitted without it. x (n, k) standardised, squares (n, D)."""
+    scores = []
+    for rho in penalties:
+        held = torch.zeros(squares.shape[1], dtype=x.dtype)
+        for k in groups.unique().tolist():
+            out = groups == k
+            w, b = fit_log_variance(x[~out], squares[~out], rho)
+            s = x[out] @ w + b
+            held = held + (0.5 * (s + squares[out] * torch.exp(-s))).sum(0)
+        scores.append(held)
+    return torch.stack(scores)
+
+
+def choose_penalties(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor,
+                     penalties=PENALTIES) -> list[float]:
+    """Per output, the penalty with the least :func:`held_out_nll`; with one group (nothing to validate on),
+    the strongest. x (n, k) standardised, squares (n, D) → D penalties."""
+    if len(groups.unique()) < 2:
+        return [float(max(penalties))] * squares.shape[1]
+    return [float(penalties[i]) for i in held_out_nll(x, squares, groups, penalties).argmin(0).tolist()]
+
+
+def fit_noise_map(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor,
+                  penalties=PENALTIES) -> tuple[torch.Tensor, torch.Tensor, list[float]]:
+    """The log-variance map ``s = x w + b`` of :func:`fit_log_variance`, each output d at its penalty
+    ρ_d from :func:`choose_penalties`. x (n, k) standardised, squares (n, D), groups (n,) → w (k, D), b (D,),
+    ρ (D,)."""
+    chosen = choose_penalties(x, squares, groups, penalties)
+    w = torch.empty(x.shape[1], squares.shape[1], dtype=x.dtype)
+    b = torch.empty(squares.shape[1], dtype=x.dtype)
+    for d, rho in enumerate(chosen):
+        wd, bd = fit_log_variance(x, squares[:, d:d + 1], rho)
+        w[:, d], b[d] = wd[:, 0], bd[0]
+    return w, b, chosen
+
+
+def motion_features(mu: torch.Tensor, floor: torch.Tensor) -> torch.Tensor:
+    """``log(|μ| + ε)``: mu (n, 6), floor ε (6,) → (n, 6)."""
+    return torch.log(mu.abs() + floor)
+
+
+def choose_floor(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor, fractions=FLOOR_FRACTIONS,
+                 penalties=PENALTIES) -> float:
+    """The fraction c of ε = c · mean|μ| whose best penalties give the least :func:`held_out_nll` summed over
+    the outputs; with one group, the largest (the smoothest power law). mu, squares (n, 6)."""
+    if len(groups.unique()) < 2:
+        return float(max(fractions))
+    totals = []
+    for c in fractions:
+        f = motion_features(mu, c * mu.abs().mean(0))
+        x = (f - f.mean(0)) / f.std(0).clamp_min(1e-6)
+        totals.append(float(held_out_nll(x, squares, groups, penalties).min(0).values.sum()))
+    return float(fractions[min(range(len(fractions)), key=totals.__getitem__)])
+
+
+def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor, penalties=PENALTIES,
+                     fractions=FLOOR_FRACTIONS) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+    """The power law ``s = c₀ + G log(|μ| + ε)`` fitted to squared residuals (module docstring).
+    mu, squares (n, 6), groups (n,) → ε (6,), G (6, 6), c₀ (6,), ``{"floor_fraction", "penalties"}``."""
+    c = choose_floor(mu, squares, groups, fractions, penalties)
+    floor = c * mu.abs().mean(0)
+    f = motion_features(mu, floor)
+    mean, std = f.mean(0), f.std(0).clamp_min(1e-6)
+    w, b, chosen = fit_noise_map((f - mean) / std, squares, groups, penalties)
+    gain = (w / std[:, None]).T  # x w + b with x = (f − mean) / std is G f + c₀
+    return floor, gain, b - (mean / std) @ w, {"floor_fraction": c, "penalties": chosen}
+
+
+def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=PENALTIES, fractions=FLOOR_FRACTIONS,
+                   device: str = "cpu") -> dict:
+    """Refit ``model``'s noise on ``loader``'s frames as a power law in its predicted motion
+    (:func:`fit_motion_noise`): sets ``noise_floor`` ε, ``noise_gain`` G and the head's log-variance rows
+    (weights 0, biases from c₀). Returns ``{"floor_fraction": c, "penalties": ρ (6,)}``."""
+    if not model.predicts_variance:
+        raise ValueError(f"{model.name} predicts no variance to fit")
+    _, mu, squares = noise_fit_data(model, loader, device)
+    floor, gain, constant, chosen = fit_motion_noise(mu, squares, sequence_groups(loader), penalties, fractions)
+    # s = b_h·scale + offset + G f, so b_h = (c₀ − offset) / scale
+    scale, offset = model.output_scale[6:].double(), model.output_offset[6:].double()
+    with torch.no_grad():
+        model.noise_floor.copy_(floor.to(model.noise_floor))
+        model.noise_gain.copy_(gain.to(model.noise_gain))
+        model.head.weight[6:] = 0.0
+        model.head.bias[6:] = ((constant - offset) / scale).to(model.head.bias)
+    return chosen

@@ -1,0 +1,135 @@
+"""mha_nll's noise model: a power law in the predicted motion, refitted on held-out windows."""
+
+import math
+
+import pytest
+import torch
+
+from examples.vio_mha.data.windows import MIX_SEP
+from examples.vio_mha.models import TINY, build_model
+from examples.vio_mha.noise_head import (
+    choose_penalties,
+    fit_motion_noise,
+    fit_noise_head,
+    motion_features,
+    noise_fit_data,
+    sequence_groups,
+)
+from examples.vio_mha.train import eval_loader
+
+from .test_train import sequence
+
+
+def _two_sequences():
+    return {"00": sequence("00", f=31, seed=1), "01": sequence("01", f=31, seed=2)}
+
+
+def _outputs(model, loader):
+    with torch.no_grad():
+        return torch.cat([model(i, u) for (i, u), _ in loader]).reshape(-1, 12).double()
+
+
+def test_the_log_variance_adds_gain_times_log_motion_to_the_head_rows():
+    """Closed form of the forward pass: s = head rows + log(|μ| + ε) Gᵀ, the poses untouched."""
+    torch.manual_seed(0)
+    het = build_model("mha_nll", TINY).eval()
+    loader = eval_loader(_two_sequences(), 10)
+    before = _outputs(het, loader)
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        het.noise_gain.copy_(torch.randn(6, 6, generator=gen))
+        het.noise_floor.copy_(torch.rand(6, generator=gen) * 0.1 + 1e-3)
+    after = _outputs(het, loader)
+    torch.testing.assert_close(after[:, :6], before[:, :6])
+    expected = before[:, 6:] + torch.log(before[:, :6].abs() + het.noise_floor.double()) @ het.noise_gain.double().T
+    torch.testing.assert_close(after[:, 6:], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_with_a_huge_penalty_the_noise_is_the_log_mean_square_residual():
+    """Closed form: with ρ → ∞ the gain vanishes and s_d is the constant minimising mean ½(s + r² e^{−s}),
+    log mean r²_d; the means are untouched."""
+    torch.manual_seed(0)
+    het = build_model("mha_nll", TINY).eval()
+    loader = eval_loader(_two_sequences(), 10)
+    before = _outputs(het, loader)
+    chosen = fit_noise_head(het, loader, penalties=(1e9,))
+    assert chosen["penalties"] == [1e9] * 6
+    after = _outputs(het, loader)
+    targets = torch.cat([t for _, t in loader]).reshape(-1, 6).double()
+    torch.testing.assert_close(after[:, :6], before[:, :6])
+    expected = ((before[:, :6] - targets) ** 2).mean(0).log()
+    torch.testing.assert_close(after[:, 6:], expected.expand_as(after[:, 6:]), rtol=0, atol=1e-3)
+    assert het.head.weight[6:].abs().sum() == 0
+    with pytest.raises(ValueError, match="no variance"):
+        fit_noise_head(build_model("mha", TINY), loader)
+
+
+def test_the_fitted_noise_is_a_minimum_of_its_penalised_nll():
+    """The fit minimises mean ½(s + r² e^{−s}) + ½ρ‖w‖², w the gains on the standardised log-motion features,
+    evaluated here from the model's outputs: no random nudge of the gain or the biases lowers it."""
+    torch.manual_seed(0)
+    het = build_model("mha_nll", TINY).eval()
+    loader = eval_loader(_two_sequences(), 10)
+    rho = 1e-2
+    fit_noise_head(het, loader, penalties=(rho,), fractions=(0.1,))
+    targets = torch.cat([t for _, t in loader]).reshape(-1, 6).double()
+    _, mu, _ = noise_fit_data(het, loader)
+    std = motion_features(mu, het.noise_floor.double()).std(0)
+
+    def objective() -> float:
+        out = _outputs(het, loader)
+        s, r2 = out[:, 6:], (out[:, :6] - targets) ** 2
+        w = het.noise_gain.double().T * std[:, None]
+        return float((0.5 * (s + r2 * torch.exp(-s))).mean(0).sum() + 0.5 * rho * (w ** 2).sum())
+
+    best = objective()
+    gain, bias = het.noise_gain.clone(), het.head.bias.data.clone()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        het.noise_gain.copy_(gain + 1e-3 * torch.randn(6, 6, generator=gen))
+        het.head.bias.data[6:] = bias[6:] + 1e-3 * torch.randn(6, generator=gen)
+        assert objective() >= best - 1e-7
+    het.noise_gain.copy_(gain)
+    het.head.bias.data = bias
+
+
+def test_a_noise_proportional_to_the_motion_is_recovered():
+    """Synthetic truth: r = |μ|·0.1·ε with |μ| log-uniform over three decades, independent per output, so
+    log r² = 2 log|μ| + const: the fitted gain is 2 on each output's own motion and 0 across, and the
+    constant is log 0.01 (ε tiny against μ)."""
+    gen = torch.Generator().manual_seed(0)
+    n = 3000
+    mu = 10.0 ** (torch.rand(n, 6, generator=gen, dtype=torch.float64) * 3 - 3)
+    mu = mu * torch.where(torch.rand(n, 6, generator=gen) < 0.5, -1.0, 1.0).double()
+    r = mu.abs() * 0.1 * torch.randn(n, 6, generator=gen, dtype=torch.float64)
+    floor, gain, constant, chosen = fit_motion_noise(mu, r ** 2, torch.arange(n) % 3, fractions=(1e-3,))
+    torch.testing.assert_close(floor, 1e-3 * mu.abs().mean(0))
+    torch.testing.assert_close(gain, 2.0 * torch.eye(6, dtype=torch.float64), rtol=0, atol=0.1)
+    torch.testing.assert_close(constant, torch.full((6,), math.log(0.01), dtype=torch.float64), rtol=0, atol=0.3)
+    assert chosen["floor_fraction"] == 1e-3 and len(chosen["penalties"]) == 6
+
+
+def test_leave_one_sequence_out_picks_a_weak_penalty_for_a_real_signal_and_the_strongest_for_none():
+    """Synthetic truth: r ~ N(0, e^{x w}) with a strong w on feature 0 (output 0), and r independent of x
+    (output 1). Held-out NLL favours fitting the signal and shrinking the noise-only weights to zero."""
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(3000, 8, generator=gen, dtype=torch.float64)
+    s_true = torch.stack([1.5 * x[:, 0], torch.zeros(3000, dtype=torch.float64)], 1)
+    r = torch.randn(3000, 2, generator=gen, dtype=torch.float64) * (s_true / 2).exp()
+    groups = torch.arange(3000) % 3
+    penalties = (1e-3, 1e-1, 10.0, 1e4)
+    chosen = choose_penalties(x, r ** 2, groups, penalties)
+    assert chosen[0] <= 1e-1 and chosen[1] >= 10.0
+    assert choose_penalties(x, r ** 2, torch.zeros(3000, dtype=torch.long), penalties) == [1e4, 1e4]
+
+
+def test_sequence_groups_count_a_sequence_and_its_degraded_copies_as_one():
+    base = _two_sequences()
+    mixed = {f"{n}{MIX_SEP}{p}": s for p in ("nominal", "vision") for n, s in base.items()}
+    loader = eval_loader(mixed, 10)
+    groups = sequence_groups(loader)
+    frames = torch.cat([t for _, t in loader]).reshape(-1, 6)
+    assert len(groups) == len(frames) and sorted(groups.unique().tolist()) == [0, 1]
+    per_copy = {n: sum(ln for batch in loader.batches() for name, _, ln in batch if name == n) for n in mixed}
+    assert int((groups == 0).sum()) == per_copy[f"00{MIX_SEP}nominal"] + per_copy[f"00{MIX_SEP}vision"]
+    assert int((groups == 1).sum()) == per_copy[f"01{MIX_SEP}nominal"] + per_copy[f"01{MIX_SEP}vision"]
