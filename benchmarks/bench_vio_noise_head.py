@@ -126,6 +126,8 @@ def noise_features(args) -> None:
         ceiling.append(f"{cond} {rms.mean():.3f} ({' '.join(f'{x:.2f}' for x in rms)})")
     print("rms error degraded / nominal on the hit intervals, mean over the outputs (per output) — what an honest "
           f"std can rise by: {'; '.join(ceiling)}")
+    rho_mu = [spearmanr(r_nom[:, d].abs(), x_nom["mu"][:, d].abs())[0] for d in range(6)]
+    print(f"nominal test frames: Spearman(|error|, |predicted motion|) {' '.join(f'{v:+.2f}' for v in rho_mu)}")
     print("noise head refitted from each feature set (mha_nll, means frozen; test sequences)")
     for name in FEATURE_SETS:
         if name == "motion":  # the demo's fit, as noise_head.fit_noise_head makes it
