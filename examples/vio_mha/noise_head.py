@@ -95,18 +95,24 @@ def choose_penalties(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tenso
     return [float(penalties[i]) for i in held_out_nll(x, squares, groups, penalties).argmin(0).tolist()]
 
 
+def fit_per_output(x: torch.Tensor, squares: torch.Tensor, penalties: list[float]) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`fit_log_variance` of each output d at its own penalty ``penalties[d]``. x (n, k), squares (n, D) →
+    w (k, D), b (D,)."""
+    w = torch.empty(x.shape[1], squares.shape[1], dtype=x.dtype)
+    b = torch.empty(squares.shape[1], dtype=x.dtype)
+    for d, rho in enumerate(penalties):
+        wd, bd = fit_log_variance(x, squares[:, d:d + 1], rho)
+        w[:, d], b[d] = wd[:, 0], bd[0]
+    return w, b
+
+
 def fit_noise_map(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor,
                   penalties=PENALTIES) -> tuple[torch.Tensor, torch.Tensor, list[float]]:
     """The log-variance map ``s = x w + b`` of :func:`fit_log_variance`, each output d at its penalty
     ρ_d from :func:`choose_penalties`. x (n, k) standardised, squares (n, D), groups (n,) → w (k, D), b (D,),
     ρ (D,)."""
     chosen = choose_penalties(x, squares, groups, penalties)
-    w = torch.empty(x.shape[1], squares.shape[1], dtype=x.dtype)
-    b = torch.empty(squares.shape[1], dtype=x.dtype)
-    for d, rho in enumerate(chosen):
-        wd, bd = fit_log_variance(x, squares[:, d:d + 1], rho)
-        w[:, d], b[d] = wd[:, 0], bd[0]
-    return w, b, chosen
+    return (*fit_per_output(x, squares, chosen), chosen)
 
 
 def motion_features(mu: torch.Tensor, floor: torch.Tensor) -> torch.Tensor:
@@ -114,31 +120,34 @@ def motion_features(mu: torch.Tensor, floor: torch.Tensor) -> torch.Tensor:
     return torch.log(mu.abs() + floor)
 
 
-def choose_floor(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor, fractions=FLOOR_FRACTIONS,
-                 penalties=PENALTIES) -> float:
-    """The fraction c of ε = c · mean|μ| whose best penalties give the least :func:`held_out_nll` summed over
-    the outputs; with one group, the largest (the smoothest power law). mu, squares (n, 6)."""
-    if len(groups.unique()) < 2:
-        return float(max(fractions))
-    totals = []
-    for c in fractions:
-        f = motion_features(mu, c * mu.abs().mean(0))
-        x = (f - f.mean(0)) / f.std(0).clamp_min(1e-6)
-        totals.append(float(held_out_nll(x, squares, groups, penalties).min(0).values.sum()))
-    return float(fractions[min(range(len(fractions)), key=totals.__getitem__)])
+def _standardise(f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    mean, std = f.mean(0), f.std(0).clamp_min(1e-6)
+    return (f - mean) / std, mean, std
 
 
 def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor, penalties=PENALTIES,
                      fractions=FLOOR_FRACTIONS) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
-    """The power law ``s = c₀ + G log(|μ| + ε)`` fitted to squared residuals (module docstring).
+    """The power law ``s = c₀ + G log(|μ| + ε)`` fitted to squared residuals (module docstring): ε = c·mean|μ|
+    with the fraction c whose best penalties give the least :func:`held_out_nll` summed over the outputs, and
+    those penalties; with one group (nothing to validate on), the largest c and penalty.
     mu, squares (n, 6), groups (n,) → ε (6,), G (6, 6), c₀ (6,), ``{"floor_fraction", "penalties"}``."""
-    c = choose_floor(mu, squares, groups, fractions, penalties)
+    if len(groups.unique()) < 2:
+        c, chosen = float(max(fractions)), [float(max(penalties))] * squares.shape[1]
+    else:
+        best = None
+        for fraction in fractions:
+            x, _, _ = _standardise(motion_features(mu, fraction * mu.abs().mean(0)))
+            scores = held_out_nll(x, squares, groups, penalties)  # (P, D)
+            total = float(scores.min(0).values.sum())
+            if best is None or total < best[0]:
+                best = (total, fraction, scores)
+        _, c, scores = best
+        chosen = [float(penalties[i]) for i in scores.argmin(0).tolist()]
     floor = c * mu.abs().mean(0)
-    f = motion_features(mu, floor)
-    mean, std = f.mean(0), f.std(0).clamp_min(1e-6)
-    w, b, chosen = fit_noise_map((f - mean) / std, squares, groups, penalties)
+    x, mean, std = _standardise(motion_features(mu, floor))
+    w, b = fit_per_output(x, squares, chosen)
     gain = (w / std[:, None]).T  # x w + b with x = (f − mean) / std is G f + c₀
-    return floor, gain, b - (mean / std) @ w, {"floor_fraction": c, "penalties": chosen}
+    return floor, gain, b - (mean / std) @ w, {"floor_fraction": float(c), "penalties": chosen}
 
 
 def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=PENALTIES, fractions=FLOOR_FRACTIONS,

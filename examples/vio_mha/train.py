@@ -95,8 +95,6 @@ def split_validation(data: dict[str, SequenceTensors], fraction: float = 0.2
     return train, val
 
 
-
-
 def mix_degradations(data: dict[str, SequenceTensors], presets=tuple(DEGRADATIONS), seed: int = 0
                      ) -> dict[str, SequenceTensors]:
     """Every sequence once per preset, keyed ``name|preset`` (``nominal`` is the data itself)."""
