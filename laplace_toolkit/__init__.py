@@ -2,25 +2,35 @@
 
 from .curvature.blocks import EigendecompositionError
 from .fit import fit_laplace
-from .likelihood import GaussianLikelihood, HeteroscedasticGaussianLikelihood, Likelihood
-from .persistence import load_posterior
-from .posterior import Posterior
-from .predictive import Prediction
+from .gaussian import GaussianLikelihood, HeteroscedasticGaussianLikelihood
+from .likelihood import Likelihood, TrainingResiduals, register_likelihood
+from .options import FisherType, PredictiveMethod, Structure
+from .posterior import Hyperparameters, Posterior, load_posterior
+from .predictive import Prediction, SampledOutputs
 from .splits import region_split
+from .student_t import StudentTLikelihood
 from .tuning import TuneResult, tune
 
 __version__ = "0.1.0"
 
 __all__ = [
     "EigendecompositionError",
+    "FisherType",
     "GaussianLikelihood",
     "HeteroscedasticGaussianLikelihood",
+    "Hyperparameters",
     "Likelihood",
     "Posterior",
     "Prediction",
+    "PredictiveMethod",
+    "SampledOutputs",
+    "Structure",
+    "StudentTLikelihood",
+    "TrainingResiduals",
     "TuneResult",
     "fit_laplace",
     "load_posterior",
     "region_split",
+    "register_likelihood",
     "tune",
 ]

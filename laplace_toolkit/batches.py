@@ -98,6 +98,19 @@ def check_finite(tensors: Iterable[Tensor], what: str, index: int) -> None:
 
 
 @contextmanager
+def parameters_at(model: nn.Module, params: dict[str, Tensor]) -> Iterator[None]:
+    """Run ``model`` with ``params`` ({name: tensor}) in place of its parameters of those names, as
+    ``torch.func.functional_call`` does for one call: the model's own tensors are back on exit, also after an
+    exception, and none is written to. The stand-ins require grad, so autograd reaches them."""
+    from torch.nn.utils.stateless import _reparametrize_module  # functional_call's own context
+
+    own = dict(model.named_parameters())
+    stand_ins = {n: p.detach().to(own[n]).requires_grad_(own[n].requires_grad) for n, p in params.items()}
+    with _reparametrize_module(model, stand_ins):
+        yield
+
+
+@contextmanager
 def eval_mode(model: nn.Module) -> Iterator[None]:
     """Put every module in eval mode and restore each module's own flag on exit."""
     flags = [(m, m.training) for m in model.modules()]

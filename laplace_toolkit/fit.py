@@ -8,8 +8,10 @@ from typing import Iterable
 from torch import nn
 
 from .batches import eval_mode
-from .curvature.estimate import FISHER_TYPES, STRUCTURES, estimate, residual_variance
-from .likelihood import GaussianLikelihood, HeteroscedasticGaussianLikelihood, Likelihood
+from .curvature.estimate import estimate, residual_variance
+from .gaussian import GaussianLikelihood
+from .likelihood import Likelihood, TrainingResiduals, check_likelihood
+from .options import FisherType, Structure
 from .posterior import Posterior
 from .subset import Subset, select_parameters
 
@@ -19,8 +21,8 @@ AUTO_FULL_MAX_PARAMS = 4096
 
 
 def fit_laplace(model: nn.Module, train_loader: Iterable,
-                likelihood: Likelihood | None = None, structure: str = "auto",
-                fisher: str = "auto", subset: Subset = None, mc_samples: int = 1, seed: int = 0,
+                likelihood: Likelihood | None = None, structure: Structure | str = "auto",
+                fisher: FisherType | str = "auto", subset: Subset = None, mc_samples: int = 1, seed: int = 0,
                 progress: bool = True, scale: float | None = None,
                 prior_precision: float = 1.0, noise_scale: float | None = None) -> Posterior:
     """Laplace posterior ``N(θ_MAP, (N·F/σ² + τI)⁻¹)`` of a trained regressor, from one pass over the data
@@ -29,11 +31,13 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     Args:
         model: the trained model (left exactly as it was; run in eval mode during the pass).
         train_loader: yields ``(inputs, targets)``; targets shaped like the output ``[B, ...]``.
-        likelihood: ``GaussianLikelihood`` (its precisions are the fixed ratios between the outputs' noise, the
-            common level learned) or ``HeteroscedasticGaussianLikelihood`` (the model outputs D means and D
-            log-variances). Default: for one output, unit precision; for several, one noise per output, the
-            ratios from the MAP residuals (``GaussianLikelihood(1 / mean squared residual)``, one forward pass
-            over the data before the curvature pass; a one-shot iterator gets unit ratios).
+        likelihood: any :class:`~laplace_toolkit.Likelihood`: ``GaussianLikelihood`` (its precisions are the
+            fixed ratios between the outputs' noise, the common level learned), ``StudentTLikelihood`` (robust
+            regression, the same with heavy tails), ``HeteroscedasticGaussianLikelihood`` (the model outputs D
+            means and D log-variances), or a user's own. Default: for one output, unit precision; for several,
+            one noise per output, the ratios from the MAP residuals (``GaussianLikelihood(1 / mean squared
+            residual)``, one forward pass over the data before the curvature pass; a one-shot iterator gets unit
+            ratios).
         structure: ``"auto"`` (default: ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters,
             ``"kfac"`` above), ``"full"`` (dense ``N·F + τI``), ``"kfac"`` (Kronecker factors for Linear /
             Conv2d, diagonal elsewhere) or ``"diag"`` (the paper's).
@@ -62,27 +66,26 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         model = model.module
     if likelihood is None:
         likelihood = _residual_likelihood(model, train_loader, progress)
-    if not isinstance(likelihood, (GaussianLikelihood, HeteroscedasticGaussianLikelihood)):
-        raise TypeError("likelihood must be a GaussianLikelihood or HeteroscedasticGaussianLikelihood, got "
-                        f"{type(likelihood).__name__}")
-    if structure not in STRUCTURES + ("auto",):
-        raise ValueError(f"structure={structure!r} is not one of {STRUCTURES + ('auto',)}")
-    if fisher not in FISHER_TYPES + ("auto",):
-        raise ValueError(f"fisher={fisher!r} is not one of {FISHER_TYPES + ('auto',)}")
+    likelihood = check_likelihood(likelihood)
+    if structure != "auto":
+        structure = Structure.check(structure, "structure", extra=("auto",))
+    if fisher != "auto":
+        fisher = FisherType.check(fisher, "fisher", extra=("auto",))
     if not isinstance(mc_samples, int) or mc_samples < 1:
         raise ValueError(f"mc_samples must be a positive integer, got {mc_samples!r}")
     names = select_parameters(model, subset)
     if structure == "auto":
         params = dict(model.named_parameters())
-        structure = "full" if sum(params[n].numel() for n in names) <= AUTO_FULL_MAX_PARAMS else "kfac"
+        structure = Structure.FULL if sum(params[n].numel() for n in names) <= AUTO_FULL_MAX_PARAMS \
+            else Structure.KFAC
     if fisher == "auto":  # measured: the exact GGN helps a dense posterior, MC is as good for KFAC and cheaper
-        fisher = "exact" if structure == "full" else "mc"
+        fisher = FisherType.EXACT if structure == Structure.FULL else FisherType.MC
     with eval_mode(model):
         est = estimate(model, train_loader, likelihood, names, structure, fisher, mc_samples, seed,
                        progress)
-    return Posterior(model, est.blocks, likelihood, est.num_samples, est.residual_variance, structure,
-                     fisher, scale=scale, prior_precision=prior_precision, num_rows=est.num_rows,
-                     noise_scale=noise_scale, data_log_likelihood=est.data_log_likelihood)
+    residuals = TrainingResiduals(est.residual_variance, est.num_rows, est.evidence_statistics)
+    return Posterior(model, est.blocks, likelihood, est.num_samples, residuals, structure, fisher, scale=scale,
+                     prior_precision=prior_precision, noise_scale=noise_scale)
 
 
 def _residual_likelihood(model: nn.Module, loader: Iterable, progress: bool) -> GaussianLikelihood:

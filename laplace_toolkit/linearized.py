@@ -9,24 +9,24 @@ depend on (N, τ, σ²), so tuning computes them once and re-contracts them per 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from .batches import Inputs, batch_size, call, map_inputs
+from .batches import Inputs, batch_size, call, map_inputs, parameters_at
 from .curvature.blocks import FullBlock
 from .curvature.output_jacobians import Linearisation, linearise
 from .predictive import Prediction
 
-if TYPE_CHECKING:
-    from .posterior import Posterior
+#: a :class:`~laplace_toolkit.Posterior` (not imported: the posterior module imports this one)
+Posterior = Any
 
 #: per chunk, at most this many elements (output elements × samples × the largest parameter) are held at once
 MAX_CHUNK_ELEMENTS = 2 ** 25
 
 
-def linearise_chunks(posterior: "Posterior", inputs: Inputs, chunk_size: int | None = None) -> list[Linearisation]:
+def linearise_chunks(posterior: Posterior, inputs: Inputs, chunk_size: int | None = None) -> list[Linearisation]:
     """:class:`Linearisation` of ``inputs`` in chunks of ``chunk_size`` samples (default: memory-bounded)."""
     B = batch_size(inputs)
     if chunk_size is None:
@@ -38,18 +38,19 @@ def linearise_chunks(posterior: "Posterior", inputs: Inputs, chunk_size: int | N
         chunk_size = max(1, MAX_CHUNK_ELEMENTS // max(k * widest, 1))
     elif int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
-    return [linearise(posterior.model, posterior.blocks, posterior.names,
-                      map_inputs(lambda t: t[s:s + chunk_size], inputs))
-            for s in range(0, B, int(chunk_size))]
+    with parameters_at(posterior.model, posterior.map_params):  # linearised at θ_MAP, whatever the model holds
+        return [linearise(posterior.model, posterior.blocks, posterior.names,
+                          map_inputs(lambda t: t[s:s + chunk_size], inputs))
+                for s in range(0, B, int(chunk_size))]
 
 
-def linearise_outputs(posterior: "Posterior", one_sample: Inputs) -> int:
+def linearise_outputs(posterior: Posterior, one_sample: Inputs) -> int:
     """Output elements of one sample (a forward pass without gradients)."""
     with torch.no_grad():
         return int(call(posterior.model, one_sample)[0].numel())
 
 
-def glm_variance(posterior: "Posterior", chunks: list[Linearisation], scale: float | None = None,
+def glm_variance(posterior: Posterior, chunks: list[Linearisation], scale: float | None = None,
                  prior_precision: float | None = None, noise_scale: float | None = None) -> Tensor:
     """``diag(J Σ Jᵀ)`` ``[B, *out]`` of the chunks for (N, τ, σ²) (default: the posterior's)."""
     Nc = posterior.curvature_scale(scale, noise_scale)
@@ -57,7 +58,7 @@ def glm_variance(posterior: "Posterior", chunks: list[Linearisation], scale: flo
     return torch.cat([c.variance(Nc, tau) for c in chunks])
 
 
-def predict_glm(posterior: "Posterior", inputs: Inputs, chunk_size: int | None = None) -> Prediction:
+def predict_glm(posterior: Posterior, inputs: Inputs, chunk_size: int | None = None) -> Prediction:
     """The linearised predictive of ``posterior`` at ``inputs`` (a :class:`Prediction`)."""
     chunks = linearise_chunks(posterior, inputs, chunk_size)
     mean = torch.cat([c.mean for c in chunks])

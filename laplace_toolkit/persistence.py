@@ -1,8 +1,10 @@
-"""Saving and loading a :class:`~laplace_toolkit.posterior.Posterior`: plain tensors and lists, loaded with
+"""The saved form of a posterior: plain tensors, numbers, strings and lists, written atomically and read with
 ``torch.load(weights_only=True)`` beside the same model.
 
-Format 2 stores the learned noise level (``noise_scale``) and the MAP residual variance; format 1 files (which
-stored the residual variance as ``noise_variance``) load with the noise level set from those residuals.
+Format 3 names the likelihood (a registered name and its state, :func:`~laplace_toolkit.register_likelihood`)
+and stores the training residuals' summary (:class:`~laplace_toolkit.likelihood.TrainingResiduals`). Older
+files are read too: format 2 (the heteroscedastic log likelihood as ``data_log_likelihood``) and format 1
+(the residual variance as ``noise_variance``, the noise level set from it on load).
 """
 
 from __future__ import annotations
@@ -11,47 +13,57 @@ import os
 import pickle
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from .curvature.blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
-from .likelihood import likelihood_from_state
-from .posterior import Posterior
+from . import gaussian, student_t  # noqa: F401 (registers the built-in likelihoods)
+from .curvature.blocks import DiagonalBlock, FullBlock, KroneckerBlock
+from .likelihood import REGISTRY, Likelihood, TrainingResiduals, likelihood_from_state
 
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
+BLOCKS: dict[str, Any] = {"diag": DiagonalBlock, "kfac": KroneckerBlock, "full": FullBlock}
+REQUIRED = ("names", "shapes", "map_params", "blocks", "likelihood", "num_train", "structure", "fisher", "scale",
+            "prior_precision")
 
 
-def posterior_state(post: Posterior) -> dict:
-    """The saved form of ``post``."""
+def posterior_state(post: Any) -> dict:
+    """The saved form of a :class:`~laplace_toolkit.Posterior`; its likelihood must be registered."""
+    name = getattr(post.likelihood, "name", None)
+    if REGISTRY.get(str(name)) is not type(post.likelihood):
+        raise ValueError(f"the posterior's likelihood {type(post.likelihood).__name__} is not registered, so a "
+                         "saved posterior could not be loaded; give the class a `name` and call "
+                         "laplace_toolkit.register_likelihood on it")
+    res = post.residuals
     return {
         "format_version": FORMAT_VERSION,
         "names": list(post.names),
         "shapes": [list(post.map_params[n].shape) for n in post.names],
         "map_params": {n: post.map_params[n] for n in post.names},
         "blocks": [b.state_dict() for b in post.blocks],
-        "likelihood": post.likelihood.state_dict(),
+        "likelihood": {**post.likelihood.state_dict(), "name": name},
         "num_train": post.num_train,
-        "num_rows": post.num_rows,
-        "residual_variance": post.residual_variance,
-        "noise_scale": post.noise_scale,
-        "data_log_likelihood": post.data_log_likelihood,
-        "structure": post.structure,
-        "fisher": post.fisher,
+        "residual_variance": res.residual_variance,
+        "num_rows": res.rows,
+        "evidence_statistics": res.statistics,
+        "structure": str(post.structure),
+        "fisher": str(post.fisher),
         "scale": post.scale,
         "prior_precision": post.prior_precision,
+        "noise_scale": post.noise_scale,
     }
 
 
-def save_posterior(post: Posterior, path: str | Path) -> None:
-    """Write ``post`` to ``path`` atomically: into a temporary file in the same folder, flushed to disk, then
-    renamed over ``path`` (``os.replace``), so a failed or interrupted save leaves the previous file intact."""
+def save_state(state: dict, path: str | Path) -> None:
+    """``torch.save(state)`` to ``path`` atomically: into a temporary file in the same folder, flushed to disk,
+    then renamed over ``path`` (``os.replace``), so a failed or interrupted save leaves the previous file intact."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(posterior_state(post), f)
+            torch.save(state, f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -61,8 +73,9 @@ def save_posterior(post: Posterior, path: str | Path) -> None:
         raise
 
 
-def _read(path: str | Path) -> dict:
-    """The saved state, or one ``ValueError`` naming ``path`` for anything that is not a readable posterior."""
+def read_state(path: str | Path) -> dict:
+    """The saved state in format 3 (older formats converted), or one ``ValueError`` naming ``path`` for anything
+    that is not a readable posterior."""
     expected = f"a laplace_toolkit posterior (format {', '.join(map(str, READABLE_VERSIONS))})"
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
@@ -78,30 +91,22 @@ def _read(path: str | Path) -> dict:
         newer = isinstance(version, int) and version > FORMAT_VERSION
         raise ValueError(f"{path} is posterior format {version!r}; this laplace_toolkit reads "
                          f"{READABLE_VERSIONS}" + ("; it was written by a newer release" if newer else ""))
-    missing = [k for k in ("names", "shapes", "map_params", "blocks", "likelihood", "num_train", "structure",
-                           "fisher", "scale", "prior_precision") if k not in state]
+    missing = [k for k in REQUIRED if k not in state]
     if missing:
         raise ValueError(f"{path} is an incomplete posterior (missing {missing}); expected {expected}")
+    if version < 3:
+        state = dict(state)
+        if version == 1:
+            state["residual_variance"] = state.pop("noise_variance")
+        logp = state.pop("data_log_likelihood", None)
+        dtype = state["residual_variance"].dtype
+        state["evidence_statistics"] = torch.zeros(0, dtype=dtype) if logp is None else torch.tensor([logp])
     return state
 
 
-def _block(b: dict, mv) -> Block:
-    moved = {k: mv(v) if isinstance(v, Tensor) else v for k, v in b.items()}
-    if b["kind"] == "diag":
-        return DiagonalBlock({n: mv(f) for n, f in b["fisher"].items()})
-    if b["kind"] == "full":
-        return FullBlock.from_state(moved)
-    return KroneckerBlock.from_state(moved)
-
-
-def load_posterior(path: str | Path, model: nn.Module) -> Posterior:
-    """Load a posterior saved by :meth:`Posterior.save` for ``model``.
-
-    Uses ``torch.load(weights_only=True)``. Any file that is not a readable posterior (truncated, something
-    else, a newer format) raises one ``ValueError`` that names the path and what was expected; a file whose
-    parameter names or shapes differ from the model's is refused, naming the first mismatch.
-    """
-    state = _read(path)
+def check_map(path: str | Path, model: nn.Module, state: dict, load_map: bool) -> None:
+    """Refuse a model whose parameters differ from the stored θ_MAP in name, shape or value, naming the largest
+    difference; with ``load_map`` copy the stored θ_MAP into the model instead of refusing a value difference."""
     params = dict(model.named_parameters())
     for name, shape in zip(state["names"], state["shapes"]):
         if name not in params:
@@ -111,13 +116,37 @@ def load_posterior(path: str | Path, model: nn.Module) -> Posterior:
                 f"parameter '{name}' has shape {tuple(params[name].shape)} in the model but "
                 f"{tuple(shape)} in the posterior saved in {path}"
             )
-    device = params[state["names"][0]].device
+    with torch.no_grad():
+        if load_map:
+            for name, value in state["map_params"].items():
+                params[name].copy_(value)
+            return
+        diffs = {n: float((params[n].detach().double().cpu() - v.double()).abs().max())
+                 for n, v in state["map_params"].items()}
+    worst = max(diffs, key=lambda n: diffs[n])
+    if diffs[worst] > 0:
+        raise ValueError(f"the model's weights are not the MAP of the posterior in {path}: parameter '{worst}' "
+                         f"differs by up to {diffs[worst]:.3g} (load the trained weights first, or pass "
+                         "load_map=True to load the posterior's MAP into the model)")
+
+
+def posterior_arguments(path: str | Path, model: nn.Module, load_map: bool = False,
+                        likelihood: Likelihood | None = None) -> dict:
+    """The keyword arguments of :class:`~laplace_toolkit.Posterior` for the posterior saved in ``path`` beside
+    ``model`` (checked by :func:`check_map`); ``likelihood`` replaces the saved one (e.g. one not registered)."""
+    state = read_state(path)
+    check_map(path, model, state, load_map)
+    device = dict(model.named_parameters())[state["names"][0]].device
     mv = lambda t: t.to(device)  # noqa: E731
-    residual = state["residual_variance"] if "residual_variance" in state else state["noise_variance"]
-    return Posterior(
-        model, [_block(b, mv) for b in state["blocks"]], likelihood_from_state(state["likelihood"]),
-        state["num_train"], mv(residual), state["structure"], state["fisher"], scale=state["scale"],
-        prior_precision=state["prior_precision"],
-        map_params={n: mv(t) for n, t in state["map_params"].items()}, num_rows=state.get("num_rows"),
-        noise_scale=state.get("noise_scale"), data_log_likelihood=state.get("data_log_likelihood"),
-    )
+    blocks = []
+    for b in state["blocks"]:
+        moved = {k: mv(v) if isinstance(v, Tensor) else v for k, v in b.items()}
+        blocks.append(BLOCKS[b["kind"]].from_state(moved))
+    residuals = TrainingResiduals(mv(state["residual_variance"]), int(state.get("num_rows") or state["num_train"]),
+                                  mv(state["evidence_statistics"]))
+    return dict(model=model, blocks=blocks,
+                likelihood=likelihood if likelihood is not None else likelihood_from_state(state["likelihood"]),
+                num_train=state["num_train"], residuals=residuals, structure=state["structure"],
+                fisher=state["fisher"], scale=state["scale"], prior_precision=state["prior_precision"],
+                map_params={n: mv(t) for n, t in state["map_params"].items()},
+                noise_scale=state.get("noise_scale"))

@@ -1,15 +1,16 @@
 """The Laplace posterior ``N(θ_MAP, (N·c·F + τ·I)⁻¹)`` over the Bayesian parameters of a model.
 
-``F`` is the Fisher at the likelihood precision the curvature was estimated with (``likelihood.precision``,
-λ_d per output); the noise is a hyperparameter like N and τ: ``noise_variance = σ² / λ_d``, so λ_d fix the
-ratios between outputs (the VIO loss's β) and the scalar ``noise_scale`` σ² their common level. The Fisher
-scales with the likelihood precision, ``c = 1/σ²`` (``1/σ⁴`` for the empirical Fisher), so every
-hyperparameter change is closed-form in the stored curvature.
+``F`` is the Fisher at the likelihood as constructed (σ² = 1); the noise level σ² (``noise_scale``) is a
+hyperparameter like N and τ, and the Fisher scales with it by ``c = likelihood.fisher_scale(σ²)`` (``1/σ²``,
+``1/σ⁴`` for the empirical Fisher of a Gaussian), so every hyperparameter change is closed-form in the stored
+curvature. (N, τ, σ²) are one value, :class:`Hyperparameters`.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, fields
+from dataclasses import replace as _replace
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -17,14 +18,23 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from . import persistence, sampling
 from .batches import Inputs, concat_outputs, eval_mode, split_batch, to_device
 from .curvature.blocks import Block
-from .likelihood import Likelihood
+from .likelihood import Likelihood, TrainingResiduals
 from .linearized import predict_glm
-from .predictive import Prediction, StreamingMoments, moments, sampled_outputs
+from .options import FisherType, PredictiveMethod, Structure
+from .predictive import (
+    Prediction,
+    PredictionAccumulator,
+    SampledOutputs,
+    concat_predictions,
+    sampled_moments,
+    sampled_outputs,
+)
 
 #: the predictive ``Posterior.predict`` uses unless told: chosen by measurement (docs/tuning.md)
-DEFAULT_METHOD = "glm"
+DEFAULT_METHOD = PredictiveMethod.GLM
 
 
 def _positive(name: str, value: float) -> float:
@@ -37,142 +47,134 @@ def _positive(name: str, value: float) -> float:
     return v
 
 
-def _generator(seed: int | torch.Generator) -> torch.Generator:
-    return seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(int(seed))
+@dataclass(frozen=True)
+class Hyperparameters:
+    """``scale`` N (the Fisher's multiplier), ``prior_precision`` τ, ``noise_scale`` σ²: each positive and finite."""
+
+    scale: float
+    prior_precision: float = 1.0
+    noise_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        for f, label in zip(fields(self), ("scale (N)", "prior_precision (tau)", "noise_scale (sigma^2)")):
+            object.__setattr__(self, f.name, _positive(label, getattr(self, f.name)))
+
+    def replace(self, scale: float | None = None, prior_precision: float | None = None,
+                noise_scale: float | None = None) -> "Hyperparameters":
+        """A copy with the given values changed (``None`` keeps a value)."""
+        given = {"scale": scale, "prior_precision": prior_precision, "noise_scale": noise_scale}
+        return _replace(self, **{k: v for k, v in given.items() if v is not None})
 
 
 class Posterior:
     """Gaussian posterior with precision ``N·c·F + τ·I`` around θ_MAP, ``F`` split into blocks.
 
-    Made by :func:`laplace_toolkit.fit_laplace`. ``scale`` (N), ``prior_precision`` (τ) and ``noise_scale``
-    (σ², ``c = 1/σ²``) can be set at any time; everything that depends on them is closed-form in the stored
-    curvature. ``noise_scale`` starts at the maximum-likelihood value of the MAP residuals,
-    ``σ̂² = mean_d λ_d · mean_rows r_d²``, and :func:`laplace_toolkit.tune` learns it with τ.
+    Made by :func:`laplace_toolkit.fit_laplace`. ``hyperparameters`` (or each of ``scale`` N,
+    ``prior_precision`` τ, ``noise_scale`` σ²) can be set at any time; everything that depends on them is
+    closed-form in the stored curvature. σ² starts at the maximum-likelihood value of the MAP residuals
+    (``likelihood.default_noise_scale``) and :func:`laplace_toolkit.tune` learns it with τ. Predictions and
+    samples are at the stored θ_MAP (``map_params``), whatever the model holds.
     """
 
-    def __init__(self, model: nn.Module, blocks: list[Block], likelihood: Likelihood,
-                 num_train: int, residual_variance: Tensor, structure: str, fisher: str,
+    def __init__(self, model: nn.Module, blocks: list[Block], likelihood: Likelihood, num_train: int,
+                 residuals: TrainingResiduals, structure: Structure | str, fisher: FisherType | str,
                  scale: float | None = None, prior_precision: float = 1.0,
-                 map_params: dict[str, Tensor] | None = None, num_rows: int | None = None,
-                 noise_scale: float | None = None, data_log_likelihood: float | None = None):
+                 map_params: dict[str, Tensor] | None = None, noise_scale: float | None = None):
         self.model = model
         self.blocks = blocks
         self.likelihood = likelihood
         self.num_train = int(num_train)
-        self.num_rows = self.num_train if num_rows is None else int(num_rows)  # residual rows (samples × steps)
-        self.residual_variance = residual_variance  # [D]: mean squared MAP residual per output
-        self.data_log_likelihood = data_log_likelihood  # log p(D | θ*) when the model predicts its own noise
-        self.structure, self.fisher = structure, fisher
-        order = [n for n, _ in model.named_parameters()]
+        self.residuals = residuals
+        self.structure = Structure.check(structure, "structure")
+        self.fisher = FisherType.check(fisher, "fisher")
         names = {n for b in blocks for n in b.names}
-        self.names = [n for n in order if n in names]
+        self.names = [n for n, _ in model.named_parameters() if n in names]
         params = dict(model.named_parameters())
         self.map_params = map_params or {n: params[n].detach().clone() for n in self.names}
-        self.scale = self.num_train if scale is None else scale
-        self.prior_precision = prior_precision
-        if not likelihood.learns_noise:
-            noise_scale = 1.0  # the model predicts its noise: no shared level
-        self.noise_scale = self.residual_noise_scale() if noise_scale is None else noise_scale
+        if not likelihood.learns_noise or noise_scale is None:
+            noise_scale = 1.0 if not likelihood.learns_noise else likelihood.default_noise_scale(residuals)
+        self.hyperparameters = Hyperparameters(self.num_train if scale is None else scale, prior_precision,
+                                               noise_scale)
+        self._norm_sq = sum(float((self.map_params[n].double() ** 2).sum()) for n in self.names)  # ‖θ*‖²
 
     # -- hyperparameters -------------------------------------------------------------------------
     @property
     def scale(self) -> float:
         """N, the multiplier of the Fisher (default: the number of training samples)."""
-        return self._scale
+        return self.hyperparameters.scale
 
     @scale.setter
     def scale(self, value: float) -> None:
-        self._scale = _positive("scale (N)", value)
+        self.hyperparameters = self.hyperparameters.replace(scale=value)
 
     @property
     def prior_precision(self) -> float:
         """τ, the prior precision added to the diagonal (default 1)."""
-        return self._prior
+        return self.hyperparameters.prior_precision
 
     @prior_precision.setter
     def prior_precision(self, value: float) -> None:
-        self._prior = _positive("prior_precision (tau)", value)
+        self.hyperparameters = self.hyperparameters.replace(prior_precision=value)
 
     @property
     def noise_scale(self) -> float:
-        """σ², the common noise level: ``noise_variance = σ² / likelihood.precision``."""
-        return self._noise_scale
+        """σ², the common noise level (``noise_variance`` is the likelihood's at σ²)."""
+        return self.hyperparameters.noise_scale
 
     @noise_scale.setter
     def noise_scale(self, value: float) -> None:
-        self._noise_scale = _positive("noise_scale (sigma^2)", value)
+        self.hyperparameters = self.hyperparameters.replace(noise_scale=value)
 
-    def _precision(self) -> Tensor:
-        """λ_d ``[D]`` (float64) of the likelihood the curvature was estimated with."""
-        rv = self.residual_variance.double()
-        return self.likelihood.precision_like(rv).expand_as(rv)
+    @property
+    def residual_variance(self) -> Tensor:
+        """``[D]``: the mean squared residual of the training data's predicted mean at θ_MAP, per output."""
+        return self.residuals.residual_variance
 
     def residual_noise_scale(self) -> float:
-        """The maximum-likelihood σ² of the MAP residuals for fixed ratios λ_d: ``mean_d λ_d σ̂²_d``."""
-        v = float((self._precision() * self.residual_variance.double()).mean())
-        return v if v > 0 and math.isfinite(v) else 1.0
+        """The maximum-likelihood σ² of the MAP residuals (``likelihood.default_noise_scale``)."""
+        return self.likelihood.default_noise_scale(self.residuals)
 
     @property
     def noise_variance(self) -> Tensor:
-        """The likelihood's variance per output ``[D]``: ``σ² / λ_d`` (zero for a heteroscedastic likelihood,
+        """The likelihood's noise variance per output ``[D]`` at σ² (zero for a heteroscedastic likelihood,
         whose noise the model predicts per input: see ``Prediction.total_variance``)."""
         return self.noise_variance_at(self.noise_scale)
 
     def noise_variance_at(self, noise_scale: float) -> Tensor:
-        """``σ² / λ_d`` ``[D]`` for a given noise level σ²."""
-        if not self.likelihood.learns_noise:
-            return torch.zeros_like(self.residual_variance)
-        return (noise_scale / self._precision()).to(self.residual_variance.dtype)
+        """The noise variance per output ``[D]`` for a given noise level σ²."""
+        return self.likelihood.noise_variance(noise_scale, self.residual_variance)
 
     def curvature_scale(self, scale: float | None = None, noise_scale: float | None = None) -> float:
-        """The multiplier of the stored Fisher in the precision: ``N·c``, ``c = 1/σ²`` (``1/σ⁴`` empirical)."""
-        N = self.scale if scale is None else scale
-        s2 = self.noise_scale if noise_scale is None else noise_scale
-        return N * self.likelihood.fisher_scale(s2, self.fisher)
+        """The multiplier of the stored Fisher in the precision: ``N·c(σ²)`` (the posterior's unless given)."""
+        hp = self.hyperparameters.replace(scale=scale, noise_scale=noise_scale)
+        return hp.scale * self.likelihood.fisher_scale(hp.noise_scale, self.fisher)
 
     @property
     def num_params(self) -> int:
         """Number of Bayesian parameters (every selected parameter gets curvature)."""
         return sum(self.map_params[n].numel() for n in self.names)
 
-    # -- curvature and marginals -----------------------------------------------------------------
-    def _merge(self, parts: Iterable[dict[str, Tensor]]) -> dict[str, Tensor]:
-        merged: dict[str, Tensor] = {}
-        for p in parts:
-            merged.update(p)
-        return {n: merged[n] for n in self.names}
-
+    # -- curvature, marginals and the evidence ---------------------------------------------------
     def fisher_diagonal(self) -> dict[str, Tensor]:
-        """{name: diagonal of F} (of ``G ⊗ A`` for Kronecker layers) at the fitting precision λ."""
-        return self._merge(b.fisher_diagonal() for b in self.blocks)
+        """{name: diagonal of F} (of ``G ⊗ A`` for Kronecker layers) at σ² = 1."""
+        return sampling.merge((b.fisher_diagonal() for b in self.blocks), self.names)
 
     def variance(self) -> dict[str, Tensor]:
         """{name: marginal variance}, the exact diagonal of ``(N·c·F + τI)⁻¹``."""
-        return self._merge(b.variance(self.curvature_scale(), self.prior_precision) for b in self.blocks)
+        Nc, tau = self.curvature_scale(), self.prior_precision
+        return sampling.merge((b.variance(Nc, tau) for b in self.blocks), self.names)
 
     def log_det_precision(self, scale: float | None = None, prior_precision: float | None = None,
                           noise_scale: float | None = None) -> Tensor:
         """``log det(N·c·F + τI)`` (for the posterior's N, τ and σ² unless given)."""
         Nc = self.curvature_scale(scale, noise_scale)
-        tau = self.prior_precision if prior_precision is None else prior_precision
+        tau = self.hyperparameters.replace(prior_precision=prior_precision).prior_precision
         return torch.stack([b.log_det_precision(Nc, tau).double() for b in self.blocks]).sum()
 
     def log_likelihood(self, noise_scale: float | None = None) -> float:
-        """``log p(D | θ*)`` of the training data at θ_MAP, from the residuals of the fitting pass:
-        ``R · Σ_d [½ log(λ_d / (2πσ²)) − ½ (λ_d/σ²) σ̂²_d]`` (R residual rows, σ̂² the per-output residual
-        variance); for a heteroscedastic likelihood, ``Σ log N(y; μ(x), e^{s(x)})`` summed in the fitting pass."""
-        if self.data_log_likelihood is not None:
-            return float(self.data_log_likelihood)
-        s2 = self.noise_scale if noise_scale is None else noise_scale
-        lam = self._precision() / s2
-        rv = self.residual_variance.double()
-        return float(self.num_rows * (0.5 * torch.log(lam / (2 * math.pi)) - 0.5 * lam * rv).sum())
-
-    def _map_norm_sq(self) -> float:
-        """``‖θ*‖²`` over the Bayesian parameters (θ* never changes: computed once)."""
-        if getattr(self, "_norm_sq", None) is None:
-            self._norm_sq = sum(float((self.map_params[n].double() ** 2).sum()) for n in self.names)
-        return self._norm_sq
+        """``log p(D | θ*)`` of the training data at θ_MAP and σ² (``likelihood.log_likelihood``)."""
+        return self.likelihood.log_likelihood(self.residuals, self.hyperparameters.replace(
+            noise_scale=noise_scale).noise_scale)
 
     def log_evidence(self, scale: float | None = None, prior_precision: float | None = None,
                      noise_scale: float | None = None) -> float:
@@ -183,33 +185,26 @@ class Posterior:
         the prior ``N(0, τ⁻¹I)`` over the Bayesian parameters and the likelihood tempered by ``N/n`` (n the
         training samples; with N = n it is the standard evidence).
         """
-        N = _positive("scale", self.scale if scale is None else scale)
-        tau = _positive("prior_precision", self.prior_precision if prior_precision is None else prior_precision)
-        s2 = _positive("noise_scale", self.noise_scale if noise_scale is None else noise_scale)
-        sq = self._map_norm_sq()
-        logdet = float(self.log_det_precision(N, tau, s2))
-        return (N / self.num_train) * self.log_likelihood(s2) + 0.5 * self.num_params * math.log(tau) \
-            - 0.5 * tau * sq - 0.5 * logdet
+        hp = self.hyperparameters.replace(scale, prior_precision, noise_scale)
+        logdet = float(self.log_det_precision(hp.scale, hp.prior_precision, hp.noise_scale))
+        return (hp.scale / self.num_train) * self.log_likelihood(hp.noise_scale) \
+            + 0.5 * self.num_params * math.log(hp.prior_precision) - 0.5 * hp.prior_precision * self._norm_sq \
+            - 0.5 * logdet
 
     # -- sampling --------------------------------------------------------------------------------
     def noise(self, n: int, seed: int | torch.Generator = 0) -> list[dict[str, Tensor]]:
         """Standard-normal draws, one dict per block, to be turned into samples by :meth:`deviations`."""
-        if int(n) < 1:
-            raise ValueError(f"the number of samples must be at least 1, got {n}")
-        g = _generator(seed)
-        return [b.noise(int(n), g) for b in self.blocks]
+        return sampling.block_noise(self.blocks, n, seed)
 
     def deviations(self, noise: list[dict[str, Tensor]], scale: float | None = None,
                    prior_precision: float | None = None, noise_scale: float | None = None) -> dict[str, Tensor]:
         """``{name: [n, *shape]}`` deviations from θ_MAP for given noise and (N, τ, σ²)."""
-        Nc = self.curvature_scale(scale, noise_scale)
-        tau = self.prior_precision if prior_precision is None else prior_precision
-        return self._merge(b.scale_noise(z, Nc, tau) for b, z in zip(self.blocks, noise))
+        tau = self.hyperparameters.replace(prior_precision=prior_precision).prior_precision
+        return sampling.deviations(self.blocks, self.names, noise, self.curvature_scale(scale, noise_scale), tau)
 
     def sample_stacked(self, n: int, seed: int | torch.Generator = 0) -> dict[str, Tensor]:
         """``n`` parameter sets as ``{name: [n, *shape]}`` drawn from the posterior."""
-        dev = self.deviations(self.noise(n, seed))  # fresh tensors: θ_MAP is added in place
-        return {k: d.to(self.map_params[k]).add_(self.map_params[k]) for k, d in dev.items()}
+        return sampling.around(self.map_params, self.deviations(self.noise(n, seed)))
 
     def sample(self, n: int, seed: int | torch.Generator = 0) -> Iterator[dict[str, Tensor]]:
         """Iterator over ``n`` parameter sets ``{name: tensor}`` (Bayesian parameters only)."""
@@ -217,46 +212,55 @@ class Posterior:
         for i in range(int(n)):
             yield {k: v[i] for k, v in stacked.items()}
 
+    def sample_chunks(self, n: int, chunk_size: int, seed: int | torch.Generator = 0) -> Iterator[dict[str, Tensor]]:
+        """``n`` parameter sets drawn ``chunk_size`` at a time from one generator: ``{name: [k, *shape]}``."""
+        return sampling.sample_chunks(self.blocks, self.names, self.map_params, n, chunk_size,
+                                      self.curvature_scale(), self.prior_precision, seed)
+
     # -- prediction ------------------------------------------------------------------------------
+    def _chunks(self, inputs: Inputs, n_samples: int, seed: int | torch.Generator,
+                chunk_size: int | None) -> Iterator[Tensor]:
+        """The model's outputs ``[k, B, ...]`` at ``inputs`` under ``n_samples`` parameter sets, ``chunk_size``
+        sets at a time (all at once for None)."""
+        device = self.map_params[self.names[0]].device
+        x = to_device(inputs, device)
+        with eval_mode(self.model):
+            if chunk_size is None:
+                yield sampled_outputs(self.model, x, self.sample_stacked(n_samples, seed))
+                return
+            for params in self.sample_chunks(n_samples, chunk_size, seed):
+                yield sampled_outputs(self.model, x, params)
+
     def predict(self, inputs: Inputs, n_samples: int = 30, seed: int | torch.Generator = 0,
-                chunk_size: int | None = None, method: str | None = None) -> Prediction:
-        """Predictive mean and variance at ``inputs`` (as in a loader's item), shaped like the output.
+                chunk_size: int | None = None, method: PredictiveMethod | str | None = None) -> Prediction:
+        """Predictive mean and variance at ``inputs`` (as in a loader's item), shaped like the target.
 
         ``method="mc"``: Monte-Carlo Bayesian model average over ``n_samples`` parameter sets (the paper's
         T = 30); ``chunk_size`` draws and runs that many parameter sets at a time and averages them as a
         stream, so memory holds ``chunk_size`` sets, not ``n_samples`` (a 60-million-parameter model);
         same seed and chunk size, same result.
-        ``method="glm"``: the linearised predictive, mean ``f(x; θ*)`` and variance ``diag(J Σ Jᵀ)``
+        ``method="glm"``: the linearised predictive at θ_MAP, mean ``f(x; θ*)`` and variance ``diag(J Σ Jᵀ)``
         (no sampling; ``chunk_size`` bounds the samples whose Jacobians are held at once).
         """
-        method = DEFAULT_METHOD if method is None else method
-        if method == "glm":
+        method = PredictiveMethod.check(DEFAULT_METHOD if method is None else method, "method")
+        if method == PredictiveMethod.GLM:
             device = self.map_params[self.names[0]].device
             with eval_mode(self.model):
                 return predict_glm(self, to_device(inputs, device), chunk_size)
-        if method != "mc":
-            raise ValueError(f"method must be 'mc' or 'glm', got {method!r}")
-        if chunk_size is None:
-            return self.predict_with(inputs, self.sample_stacked(n_samples, seed))
-        device = self.map_params[self.names[0]].device
-        acc = StreamingMoments()
-        with eval_mode(self.model):
-            x = to_device(inputs, device)
-            for params in self.sample_chunks(n_samples, chunk_size, seed):
-                acc.add(self.likelihood.mc_view(sampled_outputs(self.model, x, params)))
-        return self.likelihood.mc_prediction(*acc.moments(), self.noise_variance)
+        acc = PredictionAccumulator(self.likelihood, self.noise_variance)
+        for outputs in self._chunks(inputs, n_samples, seed, chunk_size):
+            acc.add(outputs)
+        return acc.prediction()
 
-    def sample_chunks(self, n: int, chunk_size: int, seed: int | torch.Generator = 0) -> Iterator[dict[str, Tensor]]:
-        """``n`` parameter sets drawn ``chunk_size`` at a time from one generator: ``{name: [k, *shape]}``."""
-        if int(chunk_size) < 1:
-            raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
-        g = _generator(seed)
-        done = 0
-        while done < int(n):
-            k = min(int(chunk_size), int(n) - done)
-            dev = self.deviations(self.noise(k, g))
-            yield {name: self.map_params[name] + d.to(self.map_params[name]) for name, d in dev.items()}
-            done += k
+    def sample_outputs(self, inputs: Inputs, n_samples: int = 30, seed: int | torch.Generator = 0,
+                       chunk_size: int | None = None) -> SampledOutputs:
+        """The per-sample predictions at ``inputs`` under ``n_samples`` parameter sets drawn from the posterior
+        (the sets :meth:`predict` with ``method="mc"`` averages): ``mean`` and ``noise_variance``, each
+        ``[n_samples, B, ...]`` shaped like the targets, split by the likelihood (for a heteroscedastic one
+        ``μ`` and ``e^s`` of every sample). The same seed gives the same parameter sets for every batch."""
+        outs = [sampled_moments(self.likelihood, o, self.noise_variance)
+                for o in self._chunks(inputs, n_samples, seed, chunk_size)]
+        return SampledOutputs(torch.cat([o.mean for o in outs]), torch.cat([o.noise_variance for o in outs]))
 
     def predict_with(self, inputs: Inputs, params: dict[str, Tensor], chunk_size: int | None = None,
                      noise_scale: float | None = None) -> Prediction:
@@ -265,22 +269,23 @@ class Posterior:
         device = self.map_params[self.names[0]].device
         with eval_mode(self.model):
             outputs = sampled_outputs(self.model, to_device(inputs, device), params, chunk_size)
-        noise = self.noise_variance_at(self.noise_scale if noise_scale is None else noise_scale)
-        return self.likelihood.mc_prediction(*moments(self.likelihood.mc_view(outputs)), noise)
+        acc = PredictionAccumulator(self.likelihood, self.noise_variance_at(
+            self.hyperparameters.replace(noise_scale=noise_scale).noise_scale))
+        acc.add(outputs)
+        return acc.prediction()
 
     def predict_loader(self, loader: Iterable, n_samples: int = 30, seed: int = 0,
-                       progress: bool = False, method: str | None = None, chunk_size: int | None = None
-                       ) -> tuple[Prediction, Tensor]:
+                       progress: bool = False, method: PredictiveMethod | str | None = None,
+                       chunk_size: int | None = None) -> tuple[Prediction, Tensor]:
         """Predict over a whole loader; returns (prediction, targets), pooled like :func:`concat_outputs`.
 
         ``"mc"``: one set of parameter samples for every batch; with ``chunk_size`` the samples are streamed
         per batch (re-drawn from ``seed``, so every batch sees the same parameter sets) and memory holds
         ``chunk_size`` of them at a time. ``"glm"``: ``chunk_size`` bounds the samples linearised at once.
         """
-        method = DEFAULT_METHOD if method is None else method
-        if method not in ("mc", "glm"):
-            raise ValueError(f"method must be 'mc' or 'glm', got {method!r}")
-        params = self.sample_stacked(n_samples, seed) if method == "mc" and chunk_size is None else None
+        method = PredictiveMethod.check(DEFAULT_METHOD if method is None else method, "method")
+        stacked = method == PredictiveMethod.MC and chunk_size is None
+        params = self.sample_stacked(n_samples, seed) if stacked else None
         preds, targets = [], []
         for i, item in enumerate(tqdm(loader, desc="predict", disable=not progress, leave=False)):
             x, y = split_batch(item, i)
@@ -291,25 +296,33 @@ class Posterior:
             targets.append(y)
         if not preds:
             raise ValueError("the loader yielded no batch")
-        cat = lambda f: concat_outputs([f(p) for p in preds])  # noqa: E731
-        return Prediction(cat(lambda p: p.mean), cat(lambda p: p.variance),
-                          cat(lambda p: p.total_variance)), concat_outputs(targets)
+        return concat_predictions(preds), concat_outputs(targets)
 
     # -- persistence -----------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything needed to rebuild the posterior beside the same model (plain tensors and lists)."""
-        from .persistence import posterior_state
-
-        return posterior_state(self)
+        return persistence.posterior_state(self)
 
     def save(self, path: str | Path) -> None:
         """Write :meth:`state_dict` with ``torch.save``, atomically: a failed save leaves the old file intact
         (see :mod:`laplace_toolkit.persistence`)."""
-        from .persistence import save_posterior
-
-        save_posterior(self, path)
+        persistence.save_state(self.state_dict(), path)
 
     def __repr__(self) -> str:
-        return (f"Posterior(structure={self.structure!r}, fisher={self.fisher!r}, "
-                f"num_params={self.num_params}, scale={self.scale:.4g}, "
+        return (f"Posterior(structure='{self.structure}', fisher='{self.fisher}', num_params={self.num_params}, "
+                f"likelihood={type(self.likelihood).__name__}, scale={self.scale:.4g}, "
                 f"prior_precision={self.prior_precision:.4g}, noise_scale={self.noise_scale:.4g})")
+
+
+def load_posterior(path: str | Path, model: nn.Module, load_map: bool = False,
+                   likelihood: Likelihood | None = None) -> Posterior:
+    """Load a posterior saved by :meth:`Posterior.save` beside ``model``.
+
+    Uses ``torch.load(weights_only=True)``. Any file that is not a readable posterior (truncated, something
+    else, a newer format) raises one ``ValueError`` that names the path and what was expected. The model must
+    hold the posterior's θ_MAP: a parameter name, shape or value that differs is refused, naming the parameter
+    (the one with the largest difference for values), unless ``load_map=True``, which copies the stored θ_MAP
+    into the model's parameters. The likelihood is rebuilt by its registered name
+    (:func:`~laplace_toolkit.register_likelihood`), or ``likelihood`` is used instead.
+    """
+    return Posterior(**persistence.posterior_arguments(path, model, load_map, likelihood))

@@ -8,12 +8,19 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 from torch import Tensor, nn
 from torch.func import functional_call, vmap
 
-from .batches import Inputs, batch_size, call, eval_mode  # noqa: F401 (eval_mode re-exported)
+from .batches import Inputs, batch_size, call, concat_outputs, eval_mode  # noqa: F401 (eval_mode re-exported)
+
+
+class _ReadsSamples(Protocol):
+    """The part of :class:`~laplace_toolkit.likelihood.Likelihood` the Monte-Carlo predictive uses."""
+
+    def sample_moments(self, output: Tensor, noise_variance: Tensor) -> tuple[Tensor, Tensor]: ...
 
 
 @dataclass
@@ -28,6 +35,25 @@ class Prediction:
     def std(self) -> Tensor:
         """``sqrt(total_variance)``."""
         return self.total_variance.sqrt()
+
+
+def concat_predictions(preds: list[Prediction]) -> Prediction:
+    """Per-batch predictions pooled along dimension 0 like :func:`~laplace_toolkit.batches.concat_outputs`."""
+    if len(preds) == 1:
+        return preds[0]
+    return Prediction(concat_outputs([p.mean for p in preds]), concat_outputs([p.variance for p in preds]),
+                      concat_outputs([p.total_variance for p in preds]))
+
+
+@dataclass
+class SampledOutputs:
+    """What a likelihood reads from the outputs under ``T`` posterior parameter sets, each ``[T, B, ...]``
+    shaped like the targets: the predicted ``mean`` and the ``noise_variance`` (for a heteroscedastic
+    likelihood the model's ``e^s``, else the shared noise broadcast)."""
+
+    mean: Tensor
+    noise_variance: Tensor
+
 
 
 #: batches up to this size run all parameter sets at once with ``vmap``; larger ones loop (on a CPU
@@ -98,3 +124,30 @@ class StreamingMoments:
             raise ValueError("no outputs were added")
         var = self.m2 / (self.n - 1) if self.n > 1 else torch.zeros_like(self.mean)
         return self.mean, var
+
+
+def sampled_moments(likelihood: _ReadsSamples, outputs: Tensor, noise_variance: Tensor) -> SampledOutputs:
+    """The likelihood's per-sample mean and noise variance of outputs ``[T, B, ...]``."""
+    return SampledOutputs(*likelihood.sample_moments(outputs, noise_variance))
+
+
+class PredictionAccumulator:
+    """The Monte-Carlo predictive over chunks of sampled outputs ``[k, B, ...]``: ``mean = E_θ[μ]``,
+    ``variance = Var_θ[μ]`` (unbiased), ``total_variance = variance + E_θ[noise]``, without holding every chunk."""
+
+    def __init__(self, likelihood: _ReadsSamples, noise_variance: Tensor) -> None:
+        self.likelihood, self.noise_variance = likelihood, noise_variance
+        self.means = StreamingMoments()
+        self.noise_sum: Tensor | None = None
+
+    def add(self, outputs: Tensor) -> None:
+        s = sampled_moments(self.likelihood, outputs, self.noise_variance)
+        self.means.add(s.mean)
+        total = s.noise_variance.sum(0)
+        self.noise_sum = total if self.noise_sum is None else self.noise_sum + total
+
+    def prediction(self) -> Prediction:
+        """The predictive of everything added so far."""
+        mean, var = self.means.moments()
+        assert self.noise_sum is not None  # moments() raised otherwise
+        return Prediction(mean, var, var + self.noise_sum / self.means.n)

@@ -31,9 +31,10 @@ from scipy import optimize
 from torch import Tensor
 
 from . import metrics
-from .batches import concat_outputs, eval_mode, split_batch, to_device
+from .batches import check_finite, concat_outputs, eval_mode, input_tensors, split_batch, to_device
 from .evidence import maximise_evidence, noise_range
 from .linearized import glm_variance, linearise_chunks
+from .options import PredictiveMethod
 from .posterior import DEFAULT_METHOD, Posterior
 from .predictive import Prediction
 
@@ -115,13 +116,13 @@ class ValidationEvaluator:
         self.batches = []
         for i, item in enumerate(val_loader):
             x, y = split_batch(item, i)
+            check_finite(input_tensors(x), "validation inputs", i)  # before tuning changes anything
+            check_finite([y], "validation targets", i)
             self.batches.append((to_device(x, device), y.to(device)))
         if not self.batches:
             raise ValueError("the validation loader yielded no batch")
         self.targets = concat_outputs([y for _, y in self.batches])
-        if method not in ("mc", "glm"):
-            raise ValueError(f"method must be 'mc' or 'glm', got {method!r}")
-        self.method = method
+        self.method = PredictiveMethod.check(method, "method")
         if method == "glm":  # Jacobians do not depend on (N, τ): computed once, re-contracted per trial
             with eval_mode(posterior.model):
                 self.linearised = [linearise_chunks(posterior, x) for x, _ in self.batches]

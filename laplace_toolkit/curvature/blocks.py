@@ -51,6 +51,11 @@ class DiagonalBlock:
     def state_dict(self) -> dict:
         return {"kind": "diag", "fisher": dict(self.fisher)}
 
+    @classmethod
+    def from_state(cls, s: dict) -> "DiagonalBlock":
+        """Rebuild from :meth:`state_dict`."""
+        return cls(dict(s["fisher"]))
+
 
 class EigendecompositionError(RuntimeError):
     """A Kronecker factor could not be eigendecomposed, even in float64."""

@@ -13,7 +13,7 @@ types differ only in their vectors, ``F = mean_n Σ_k w_k J_nᵀ v_nk v_nkᵀ J_
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterable
 
 import torch
@@ -40,7 +40,7 @@ class Estimate:
     num_samples: int
     residual_variance: Tensor  # [D]: mean squared residual of the predicted mean per output
     num_rows: int = 0          # residual rows behind residual_variance (samples × positions)
-    data_log_likelihood: float | None = None  # Σ log p(y | f(x; θ*)) for a likelihood with its own noise
+    evidence_statistics: Tensor = field(default_factory=lambda: torch.zeros(0))  # [S]: Σ of the likelihood's
 
 
 def _rank_world() -> tuple[int, int]:
@@ -124,12 +124,10 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
             targets = targets.to(output.dtype)
             resid = (likelihood.mean(output.detach()) - targets) ** 2
             resid = resid.reshape(-1, resid.shape[-1]) if resid.dim() > 1 else resid[:, None]
-            # per-output residual sums, then Σ log p(y | f) for a likelihood that predicts its own noise
-            if likelihood.learns_noise:
-                stats = torch.nn.functional.pad(resid.sum(0), (0, 1))
-            else:
-                logp = likelihood.log_prob(output.detach(), targets).sum()
-                stats = torch.cat([resid.sum(0), logp[None]])
+            # per-output residual sums, then the likelihood's own sums for its evidence
+            width = resid.shape[1]
+            stats = torch.cat([resid.sum(0).double(),
+                               likelihood.evidence_statistics(output.detach(), targets).double()])
             if not torch.isfinite(stats).all():  # one check per batch; the culprit is named only when it fails
                 check_finite(input_tensors(inputs), "inputs", index)
                 check_finite([targets], "targets", index)
@@ -137,6 +135,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
                     raise ValueError(f"the model output of batch {index} contains NaN or inf")
             sq_sum = stats if sq_sum is None else sq_sum + stats
             n_elem += resid.shape[0]
+            dtype = resid.dtype
 
             vectors, ws = likelihood.backward_vectors(output.detach(), targets, fisher, mc_samples, generator)
             if structure == "full":
@@ -176,7 +175,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
             if not torch.isfinite(F).all():
                 raise FloatingPointError("the dense Fisher contains NaN or inf")
             return Estimate([FullBlock(names, [shapes[n] for n in names], F)], count, *_residuals(
-                sq_sum, n_elem, likelihood))
+                sq_sum, n_elem, width, dtype))
         blocks: list[Block] = []
         in_kfac: set[str] = set()
         for tap in kfac_taps:
@@ -199,7 +198,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
             raise FloatingPointError(f"the Fisher of parameter '{n}' contains NaN or inf (are the inputs finite?)")
     if rest:
         blocks.insert(0, DiagonalBlock(rest))
-    return Estimate(blocks, count, *_residuals(sq_sum, n_elem, likelihood))
+    return Estimate(blocks, count, *_residuals(sq_sum, n_elem, width, dtype))
 
 
 def residual_variance(model: nn.Module, loader: Iterable, progress: bool = True) -> Tensor:
@@ -234,6 +233,6 @@ def residual_variance(model: nn.Module, loader: Iterable, progress: bool = True)
     return sums / rows
 
 
-def _residuals(sums: Tensor, rows: int, likelihood: Likelihood) -> tuple[Tensor, int, float | None]:
-    """(residual variance [D], rows, the data's log likelihood or None) from the accumulated sums."""
-    return sums[:-1] / rows, rows, None if likelihood.learns_noise else float(sums[-1])
+def _residuals(sums: Tensor, rows: int, width: int, dtype: torch.dtype) -> tuple[Tensor, int, Tensor]:
+    """(residual variance [D] in ``dtype``, rows, the likelihood's evidence statistics [S]) from the float64 sums."""
+    return (sums[:width] / rows).to(dtype), rows, sums[width:]

@@ -1,0 +1,59 @@
+"""The options of the library as ``str`` enums: each member compares equal to its string, so
+``fisher="mc"`` and ``fisher=FisherType.MC`` are the same argument, and each is checked in one place
+(:meth:`Option.check`), with an error that names the argument, the value and the accepted values.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import Sequence, TypeVar
+
+OptionT = TypeVar("OptionT", bound="Option")
+
+
+class Option(str, Enum):
+    """A string option; ``str(member)`` is its value."""
+
+    def __str__(self) -> str:
+        return self.value
+
+    @classmethod
+    def check(cls: type[OptionT], value: object, argument: str, extra: Sequence[str] = ()) -> OptionT:
+        """``value`` as a member of this enum, or a ``ValueError`` naming ``argument``, ``value`` and the accepted
+        values (with ``extra``: the values the caller takes before this check, e.g. ``"auto"``)."""
+        try:
+            return cls(value)
+        except ValueError:
+            accepted = [m.value for m in cls] + list(extra)
+            raise ValueError(f"{argument}={value!r}: {argument} must be one of {accepted}") from None
+
+
+class Structure(Option):
+    """The structure of the Fisher (and so of the posterior precision ``N·c·F + τ·I``)."""
+
+    DIAG = "diag"
+    """One variance per parameter: ``F`` diagonal (the paper's)."""
+    KFAC = "kfac"
+    """``F ≈ G ⊗ A`` per Linear / Conv2d layer (Kronecker factors), diagonal for every other parameter."""
+    FULL = "full"
+    """The dense ``P × P`` Fisher of all Bayesian parameters (small models or a subset)."""
+
+
+class FisherType(Option):
+    """Which Fisher the curvature pass estimates; they differ in the backward vectors of the likelihood."""
+
+    MC = "mc"
+    """Targets sampled from the model's own predictive: an unbiased estimate of the true Fisher."""
+    EMPIRICAL = "empirical"
+    """The data's targets: the outer product of the score of the training loss."""
+    EXACT = "exact"
+    """The true Fisher in closed form, ``Jᵀ Λ J`` (the GGN), one backward vector per output element."""
+
+
+class PredictiveMethod(Option):
+    """How a posterior predicts."""
+
+    GLM = "glm"
+    """The linearised predictive: mean ``f(x; θ*)``, variance ``diag(J Σ Jᵀ)``, no sampling."""
+    MC = "mc"
+    """Monte-Carlo model averaging over parameter sets drawn from the posterior."""
