@@ -4,6 +4,7 @@ docs_dir: docs
 strict: true
 nav:
   - Overview: index.md
+  - Architecture: architecture.md
   - API reference (from the docstrings): reference.md
   - API guide: api.md
   - Curvature: curvature.md

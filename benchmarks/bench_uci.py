@@ -54,15 +54,35 @@ def load(name: str) -> tuple[torch.Tensor, torch.Tensor]:
     return x, y
 
 
-def train(x, y, seed: int, epochs: int = 2000) -> nn.Module:
+def train(x, y, seed: int, epochs: int = 2000, loss=None, extra: list[nn.Parameter] = ()) -> nn.Module:
+    """The MAP network, trained with ``loss(output, y)`` (default: the mean squared error) and Adam; ``extra``
+    parameters (e.g. a noise scale) are trained with it, without weight decay."""
     torch.manual_seed(seed)
     model = nn.Sequential(nn.Linear(x.shape[1], 50), nn.ReLU(), nn.Linear(50, 1))
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3, weight_decay=1e-4)
+    groups = [{"params": list(model.parameters()), "weight_decay": 1e-4}]
+    opt = torch.optim.Adam(groups + ([{"params": list(extra), "weight_decay": 0.0}] if extra else []), lr=3e-3)
+    loss = loss or nn.functional.mse_loss
     for _ in range(epochs):
         opt.zero_grad()
-        nn.functional.mse_loss(model(x), y).backward()
+        loss(model(x), y).backward()
         opt.step()
     return model
+
+
+def split_data(x_all: torch.Tensor, y_all: torch.Tensor, split: int) -> tuple:
+    """Split ``split``'s ``(x, y, x_val, y_val, x_test, y_test, y_std)``: a random 10 % test part, 10 % of the rest
+    for validation, inputs and targets standardised on the training part (``y_std`` its target std)."""
+    g = torch.Generator().manual_seed(split)
+    perm = torch.randperm(len(x_all), generator=g)
+    n_test = len(x_all) // 10
+    test, train_all = perm[:n_test], perm[n_test:]
+    n_val = len(train_all) // 10
+    val, tr = train_all[:n_val], train_all[n_val:]
+    xm, xs = x_all[train_all].mean(0), x_all[train_all].std(0).clamp_min(1e-8)
+    ym, ys = y_all[train_all].mean(0), y_all[train_all].std(0)
+    nx, ny = (lambda t: (t - xm) / xs), (lambda t: (t - ym) / ys)
+    return (nx(x_all[tr]), ny(y_all[tr]), nx(x_all[val]), ny(y_all[val]), nx(x_all[test]), ny(y_all[test]),
+            float(ys))
 
 
 def scores(mean, var, y, y_std) -> tuple[float, float]:
@@ -109,21 +129,11 @@ def main() -> None:
         results: dict[str, list[tuple[float, float]]] = {}
         start = time.perf_counter()
         for split in range(args.splits):
-            g = torch.Generator().manual_seed(split)
-            perm = torch.randperm(len(x_all), generator=g)
-            n_test = len(x_all) // 10
-            test, train_all = perm[:n_test], perm[n_test:]
-            n_val = len(train_all) // 10
-            val, tr = train_all[:n_val], train_all[n_val:]
-            xm, xs = x_all[train_all].mean(0), x_all[train_all].std(0).clamp_min(1e-8)
-            ym, ys = y_all[train_all].mean(0), y_all[train_all].std(0)
-            nx, ny = (lambda t: (t - xm) / xs), (lambda t: (t - ym) / ys)
-            x, y = nx(x_all[tr]), ny(y_all[tr])
-            xv, yv, xt, yt = nx(x_all[val]), ny(y_all[val]), nx(x_all[test]), ny(y_all[test])
+            x, y, xv, yv, xt, yt, ys = split_data(x_all, y_all, split)
             model = train(x, y, split)
-            rows = ours(model, x, y, (xv, yv), xt, yt, float(ys), split)
+            rows = ours(model, x, y, (xv, yv), xt, yt, ys, split)
             if not args.no_peer:
-                rows.update(laplace_torch(model, x, y, xt, yt, float(ys)))
+                rows.update(laplace_torch(model, x, y, xt, yt, ys))
             for k, v in rows.items():
                 results.setdefault(k, []).append(v)
         print(f"\nUCI {name}: {len(x_all)} rows, {args.splits} splits ({time.perf_counter() - start:.0f} s); "

@@ -149,13 +149,19 @@ def test_mc_validation_objective_equals_predict_at_the_same_hyperparameters():
     model, train, val = _mlp_problem()
     post = lt.fit_laplace(model, train, structure="kfac", fisher="exact", progress=False)
     ev = ValidationEvaluator(post, val, n_samples=30, seed=3, method="mc")
-    post.scale, post.prior_precision, post.noise_scale = 55.0, 2.5, 0.07
+    ev_glm = ValidationEvaluator(post, val, method="glm")
+    # the posterior holds other hyperparameters while evaluating: an evaluator that ignored its arguments and
+    # read the posterior's would give the value at (7, 0.3, 0.5), which differs
+    post.scale, post.prior_precision, post.noise_scale = 7.0, 0.3, 0.5
     got = ev.evaluate(55.0, 2.5, "nll", noise_scale=0.07)
+    glm = ev_glm.evaluate(55.0, 2.5, "nll", noise_scale=0.07)
+    elsewhere = ev.evaluate(7.0, 0.3, "nll", noise_scale=0.5), ev_glm.evaluate(7.0, 0.3, "nll", noise_scale=0.5)
+    post.scale, post.prior_precision, post.noise_scale = 55.0, 2.5, 0.07
     pred, y = post.predict_loader(val, n_samples=30, seed=3, method="mc")
     assert got == pytest.approx(float(lt.metrics.gaussian_nll(pred.mean, pred.total_variance, y)), rel=1e-12)
-    glm = ValidationEvaluator(post, val, method="glm").evaluate(55.0, 2.5, "nll", noise_scale=0.07)
     pred, y = post.predict_loader(val, method="glm")
     assert glm == pytest.approx(float(lt.metrics.gaussian_nll(pred.mean, pred.total_variance, y)), rel=1e-12)
+    assert abs(elsewhere[0] - got) > 0.1 and abs(elsewhere[1] - glm) > 0.1
 
 
 def test_learn_noise_false_keeps_the_noise():

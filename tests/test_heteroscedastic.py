@@ -122,11 +122,67 @@ def test_evidence_is_the_dense_brute_force_and_tuning_learns_only_tau():
     assert math.isfinite(r.value) and post.noise_scale == 1.0
 
 
+def _dense_sequence_kfac(model, x):
+    """The expand-KFAC factors of both Linear layers of ``model`` for the exact heteroscedastic Fisher, by plain
+    autograd: ``A = mean_n (1/S) Σ_s ã ãᵀ``, ``G = mean_n Σ_k Σ_s g gᵀ`` with ``g`` the gradient of
+    ``√Λ_k f_k`` (``Λ = [e^{−s}, ½]``) in the layer's output at position ``s``."""
+    first, last = model[0], model[2]
+    factors = {0: [0, 0], 2: [0, 0]}
+    for n in range(x.shape[0]):
+        z1 = first(x[n])                                      # [S, 6]
+        h = torch.tanh(z1)
+        z2 = last(h)                                          # [S, 4]
+        lam = torch.cat([torch.exp(-z2[:, 2:]), torch.full_like(z2[:, 2:], 0.5)], 1).detach()
+        for layer, a, z in ((0, x[n], z1), (2, h.detach(), z2)):
+            at = torch.cat([a, torch.ones(a.shape[0], 1, dtype=a.dtype)], 1)
+            factors[layer][0] = factors[layer][0] + at.T @ at / a.shape[0]
+            for k in range(z2.numel()):
+                s, d = divmod(k, 4)
+                g = torch.autograd.grad(lam[s, d].sqrt() * z2[s, d], z, retain_graph=True)[0]  # [S, out]
+                factors[layer][1] = factors[layer][1] + g.T @ g
+    B = x.shape[0]
+    return {layer: (A / B, G / B) for layer, (A, G) in factors.items()}
+
+
+def _dense_glm_variance(model, post, x):
+    """``diag(J Σ Jᵀ)`` ``[B, S, 4]`` with the dense ``Σ = (N·G⊗A + τI)⁻¹`` of each Kronecker block (the
+    row-major ``[W | b]`` flattening) and dense per-sample Jacobians."""
+    names = post.names
+    J = per_sample_jacobians(model, names, x)            # [B, S·4, P] in the order of names
+    cov = torch.zeros(J.shape[-1], J.shape[-1], dtype=J.dtype)
+    offsets = dict(zip(names, torch.tensor([0] + [post.map_params[n].numel() for n in names]).cumsum(0).tolist()))
+    for b in post.blocks:
+        out, inp = b.weight_shape
+        prec = post.curvature_scale() * torch.kron(b.G, b.A).double() + post.prior_precision * torch.eye(
+            out * (inp + 1), dtype=torch.float64)
+        # [W | b] row-major index i·(in+1)+j → the flat index of W[i, j] or b[i]
+        idx = torch.tensor([offsets[b.weight] + i * inp + j if j < inp else offsets[b.bias] + i
+                            for i in range(out) for j in range(inp + 1)])
+        cov[idx[:, None], idx[None, :]] = torch.linalg.inv(prec)
+    return torch.einsum("bkp,pq,bkq->bk", J, cov, J).reshape(x.shape[0], x.shape[1], 4)
+
+
 def test_kfac_sequence_outputs_save_load_and_bad_targets(tmp_path):
     torch.manual_seed(0)
     model = nn.Sequential(nn.Linear(3, 6), nn.Tanh(), nn.Linear(6, 4))
     x, y = torch.randn(8, 5, 3), torch.randn(8, 5, 2)
     post = lt.fit_laplace(model, [(x, y)], likelihood=HET, structure="kfac", progress=False)
+    # the oracle: the exact Fisher's Kronecker factors and the GLM predictive by brute force, in float64
+    model64, x64 = model.double(), x.double()
+    exact = lt.fit_laplace(model64, [(x64, y.double())], likelihood=HET, structure="kfac", fisher="exact",
+                           progress=False)
+    exact.prior_precision = 0.7
+    dense = _dense_sequence_kfac(model64, x64)
+    for block, layer in zip(exact.blocks, (0, 2)):
+        torch.testing.assert_close(block.A, dense[layer][0])
+        torch.testing.assert_close(block.G, dense[layer][1])
+    var = _dense_glm_variance(model64, exact, x64)
+    with torch.no_grad():
+        s = model64(x64)[..., 2:]
+    pred = exact.predict(x64)
+    torch.testing.assert_close(pred.variance, var[..., :2])
+    torch.testing.assert_close(pred.total_variance, var[..., :2] + torch.exp(s + 0.5 * var[..., 2:]))
+    model.float()
     for method in ("glm", "mc"):
         p = post.predict(x, method=method, n_samples=8)
         assert p.mean.shape == p.variance.shape == p.total_variance.shape == (8, 5, 2)

@@ -17,7 +17,7 @@ def _toy(seed=0):
     x = torch.randn(64, 3, dtype=torch.float64)
     y = torch.stack([torch.sin(x[:, 0]) + x[:, 1], x[:, 2] ** 2], 1) + 0.1 * torch.randn(64, 2, dtype=torch.float64)
     opt = torch.optim.Adam(model.parameters(), lr=0.02)
-    for _ in range(300):
+    for _ in range(150):
         opt.zero_grad()
         ((model(x) - y) ** 2).mean().backward()
         opt.step()
