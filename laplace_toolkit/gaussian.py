@@ -131,9 +131,14 @@ class GaussianLikelihood(SharedNoise):
 
     def log_likelihood(self, residuals: TrainingResiduals, noise_scale: float) -> float:
         """``R · Σ_d [½ log(λ_d / (2πσ²)) − ½ (λ_d/σ²) σ̂²_d]`` (R residual rows, σ̂² the residual variance)."""
-        rv = residuals.residual_variance.double()
-        lam = self.ratios(rv) / noise_scale
-        return float(residuals.rows * (0.5 * torch.log(lam / (2 * math.pi)) - 0.5 * lam * rv).sum())
+        key = residuals.residual_variance
+        if getattr(self, "_sums", (None,))[0] is not key:  # Σ_d log λ_d, Σ_d λ_d σ̂²_d and D, once per fit
+            rv = key.double()
+            lam = self.ratios(rv)
+            self._sums = (key, float(torch.log(lam).sum()), float((lam * rv).sum()), rv.numel())
+        _, log_lam, weighted, D = self._sums
+        return residuals.rows * (0.5 * log_lam - 0.5 * D * math.log(2 * math.pi * noise_scale)
+                                 - 0.5 * weighted / noise_scale)
 
     def default_noise_scale(self, residuals: TrainingResiduals) -> float:
         """The maximum-likelihood σ² for fixed ratios λ_d: ``mean_d λ_d σ̂²_d`` (1 if that is not positive)."""

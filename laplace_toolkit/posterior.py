@@ -9,8 +9,7 @@ curvature. (N, τ, σ²) are one value, :class:`Hyperparameters`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
-from dataclasses import replace as _replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -56,14 +55,18 @@ class Hyperparameters:
     noise_scale: float = 1.0
 
     def __post_init__(self) -> None:
-        for f, label in zip(fields(self), ("scale (N)", "prior_precision (tau)", "noise_scale (sigma^2)")):
-            object.__setattr__(self, f.name, _positive(label, getattr(self, f.name)))
+        object.__setattr__(self, "scale", _positive("scale (N)", self.scale))
+        object.__setattr__(self, "prior_precision", _positive("prior_precision (tau)", self.prior_precision))
+        object.__setattr__(self, "noise_scale", _positive("noise_scale (sigma^2)", self.noise_scale))
 
     def replace(self, scale: float | None = None, prior_precision: float | None = None,
                 noise_scale: float | None = None) -> "Hyperparameters":
         """A copy with the given values changed (``None`` keeps a value)."""
-        given = {"scale": scale, "prior_precision": prior_precision, "noise_scale": noise_scale}
-        return _replace(self, **{k: v for k, v in given.items() if v is not None})
+        if scale is None and prior_precision is None and noise_scale is None:
+            return self
+        return Hyperparameters(self.scale if scale is None else scale,
+                               self.prior_precision if prior_precision is None else prior_precision,
+                               self.noise_scale if noise_scale is None else noise_scale)
 
 
 class Posterior:
@@ -149,6 +152,10 @@ class Posterior:
         hp = self.hyperparameters.replace(scale=scale, noise_scale=noise_scale)
         return hp.scale * self.likelihood.fisher_scale(hp.noise_scale, self.fisher)
 
+    def _log_det(self, hp: Hyperparameters) -> Tensor:
+        Nc = hp.scale * self.likelihood.fisher_scale(hp.noise_scale, self.fisher)
+        return torch.stack([b.log_det_precision(Nc, hp.prior_precision).double() for b in self.blocks]).sum()
+
     @property
     def num_params(self) -> int:
         """Number of Bayesian parameters (every selected parameter gets curvature)."""
@@ -167,9 +174,7 @@ class Posterior:
     def log_det_precision(self, scale: float | None = None, prior_precision: float | None = None,
                           noise_scale: float | None = None) -> Tensor:
         """``log det(N·c·F + τI)`` (for the posterior's N, τ and σ² unless given)."""
-        Nc = self.curvature_scale(scale, noise_scale)
-        tau = self.hyperparameters.replace(prior_precision=prior_precision).prior_precision
-        return torch.stack([b.log_det_precision(Nc, tau).double() for b in self.blocks]).sum()
+        return self._log_det(self.hyperparameters.replace(scale, prior_precision, noise_scale))
 
     def log_likelihood(self, noise_scale: float | None = None) -> float:
         """``log p(D | θ*)`` of the training data at θ_MAP and σ² (``likelihood.log_likelihood``)."""
@@ -186,8 +191,8 @@ class Posterior:
         training samples; with N = n it is the standard evidence).
         """
         hp = self.hyperparameters.replace(scale, prior_precision, noise_scale)
-        logdet = float(self.log_det_precision(hp.scale, hp.prior_precision, hp.noise_scale))
-        return (hp.scale / self.num_train) * self.log_likelihood(hp.noise_scale) \
+        logdet = float(self._log_det(hp))
+        return (hp.scale / self.num_train) * self.likelihood.log_likelihood(self.residuals, hp.noise_scale) \
             + 0.5 * self.num_params * math.log(hp.prior_precision) - 0.5 * hp.prior_precision * self._norm_sq \
             - 0.5 * logdet
 

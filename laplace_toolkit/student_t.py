@@ -50,7 +50,7 @@ class StudentTLikelihood(SharedNoise):
             raise ValueError(f"df must be a number above 2 (a finite noise variance), got {self.df!r}")
         self.df = float(self.df)
         self._precision = fixed_precision(self.precision)
-        self._spline: tuple[int, interpolate.CubicSpline] | None = None
+        self._spline: tuple[Tensor, interpolate.CubicSpline] | None = None
 
     def _log_t(self, r: Tensor, scale2: Tensor) -> Tensor:
         """``log t_ν(r; 0, scale2)`` elementwise."""
@@ -110,12 +110,12 @@ class StudentTLikelihood(SharedNoise):
 
     def _curve(self, residuals: TrainingResiduals) -> interpolate.CubicSpline:
         stats = residuals.statistics
-        if self._spline is None or self._spline[0] != id(stats):
+        if self._spline is None or self._spline[0] is not stats:  # the spline of these statistics, once
             values = stats.detach().double().cpu().numpy()
             if values.shape != NOISE_GRID.shape:
                 raise ValueError(f"a Student-t posterior needs {NOISE_GRID.size} evidence statistics, got "
                                  f"{values.shape}")
-            self._spline = (id(stats), interpolate.CubicSpline(NOISE_GRID, values))
+            self._spline = (stats, interpolate.CubicSpline(NOISE_GRID, values))
         return self._spline[1]
 
     def log_likelihood(self, residuals: TrainingResiduals, noise_scale: float) -> float:
