@@ -7,6 +7,7 @@ nav:
   - API reference (from the docstrings): reference.md
   - API guide: api.md
   - Curvature: curvature.md
+  - Extending (your own layer): extending.md
   - Tuning and the measured defaults: tuning.md
   - Metrics and plots: metrics.md
   - Benchmarks: benchmarks.md

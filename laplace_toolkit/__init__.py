@@ -1,6 +1,7 @@
 """laplace_toolkit: Laplace-approximation posteriors for any trained PyTorch regressor."""
 
 from .curvature.blocks import EigendecompositionError
+from .curvature.layers import LayerRule, LinearRule, register_layer
 from .fit import fit_laplace
 from .likelihood import GaussianLikelihood, HeteroscedasticGaussianLikelihood, Likelihood
 from .persistence import load_posterior
@@ -15,12 +16,15 @@ __all__ = [
     "EigendecompositionError",
     "GaussianLikelihood",
     "HeteroscedasticGaussianLikelihood",
+    "LayerRule",
     "Likelihood",
+    "LinearRule",
     "Posterior",
     "Prediction",
     "TuneResult",
     "fit_laplace",
     "load_posterior",
     "region_split",
+    "register_layer",
     "tune",
 ]

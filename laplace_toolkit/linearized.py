@@ -16,18 +16,18 @@ from torch import Tensor
 
 from .batches import Inputs, batch_size, call, map_inputs
 from .curvature.blocks import FullBlock
+from .curvature.chunks import samples_per_chunk
 from .curvature.output_jacobians import Linearisation, linearise
 from .predictive import Prediction
 
 if TYPE_CHECKING:
     from .posterior import Posterior
 
-#: per chunk, at most this many elements (output elements × samples × the largest parameter) are held at once
-MAX_CHUNK_ELEMENTS = 2 ** 25
-
 
 def linearise_chunks(posterior: "Posterior", inputs: Inputs, chunk_size: int | None = None) -> list[Linearisation]:
-    """:class:`Linearisation` of ``inputs`` in chunks of ``chunk_size`` samples (default: memory-bounded)."""
+    """:class:`Linearisation` of ``inputs`` in chunks of ``chunk_size`` samples (default: memory-bounded by the
+    curvature code's one policy, :mod:`.curvature.chunks`, with output elements × the largest parameter per
+    sample)."""
     B = batch_size(inputs)
     if chunk_size is None:
         # the largest piece per output element: a weight's gradient, or every parameter's for a full block
@@ -35,7 +35,7 @@ def linearise_chunks(posterior: "Posterior", inputs: Inputs, chunk_size: int | N
         widest = posterior.num_params if full else max(posterior.map_params[n].numel() for n in posterior.names)
         one = map_inputs(lambda t: t[:1], inputs)
         k = linearise_outputs(posterior, one)
-        chunk_size = max(1, MAX_CHUNK_ELEMENTS // max(k * widest, 1))
+        chunk_size = samples_per_chunk(k * widest)
     elif int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
     return [linearise(posterior.model, posterior.blocks, posterior.names,

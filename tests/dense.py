@@ -62,3 +62,18 @@ def dense_fisher(model, names, loader, precision, fisher: str, mc_samples: int =
 
 def flat(d: dict, names) -> torch.Tensor:
     return torch.cat([d[n].reshape(-1) for n in names])
+
+
+def backward_vectors(out: torch.Tensor, targets: torch.Tensor, precision, fisher: str, mc_samples: int,
+                     gen: torch.Generator) -> tuple[list[torch.Tensor], list[float]]:
+    """The estimator's backward vectors of a Gaussian likelihood ``Λ`` (each ``out``'s shape) and their weights,
+    drawn for "mc" from ``gen`` as :func:`dense_fisher` draws them."""
+    sqrt = torch.as_tensor(precision, dtype=out.dtype).sqrt().expand(out.shape)
+    if fisher == "exact":  # sqrt(λ_k) e_k for every output element k of a sample
+        K = out[0].numel()
+        eye = torch.eye(K, dtype=out.dtype).reshape(K, 1, *out.shape[1:])
+        return [eye[k].expand(out.shape) * sqrt for k in range(K)], [1.0] * K
+    if fisher == "empirical":
+        return [(out - targets) * sqrt ** 2], [1.0]
+    eps = torch.randn((mc_samples, *out.shape), generator=gen, dtype=out.dtype)
+    return [eps[s] * sqrt for s in range(mc_samples)], [1.0 / mc_samples] * mc_samples

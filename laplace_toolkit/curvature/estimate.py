@@ -22,14 +22,13 @@ from tqdm.auto import tqdm
 
 from ..batches import batch_size, call, check_finite, input_tensors, split_batch, to_device
 from ..likelihood import Likelihood
-from . import fallback, kernels
-from .blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
+from .accumulators import ACCUMULATORS, FULL_MAX_PARAMS
+from .blocks import Block
 from .taps import attach
 
 FISHER_TYPES = ("mc", "empirical", "exact")
 STRUCTURES = ("diag", "kfac", "full")
-#: the largest Bayesian parameter count ``structure="full"`` accepts (a dense float32 P×P Fisher of 256 MB)
-FULL_MAX_PARAMS = 8192
+__all__ = ["FISHER_TYPES", "FULL_MAX_PARAMS", "STRUCTURES", "Estimate", "estimate", "residual_variance"]
 
 
 @dataclass
@@ -50,32 +49,35 @@ def _rank_world() -> tuple[int, int]:
     return 0, 1
 
 
-def _all_reduce_statistics(diag: dict[str, Tensor], factors: dict[int, kernels.KroneckerSums], kfac_taps: list,
-                           count: int, n_elem: int, sq_sum: Tensor | None) -> tuple[int, int, Tensor]:
-    """Sum the sufficient statistics of every rank's shard in place (one all-reduce per tensor):
-    diagonal sums, Kronecker factor sums, sample and residual-row counts and residual sums."""
+def _batch_statistics(likelihood: Likelihood, output: Tensor, targets: Tensor, index: int,
+                      inputs) -> tuple[Tensor, int]:
+    """Per-output residual sums and Σ log p(y | f) (0 for a likelihood that predicts its own noise) ``[D + 1]``,
+    and the residual rows, of one batch; a non-finite batch is refused naming its culprit."""
+    resid = (likelihood.mean(output) - targets) ** 2
+    resid = resid.reshape(-1, resid.shape[-1]) if resid.dim() > 1 else resid[:, None]
+    if likelihood.learns_noise:
+        stats = torch.nn.functional.pad(resid.sum(0), (0, 1))
+    else:
+        stats = torch.cat([resid.sum(0), likelihood.log_prob(output, targets).sum()[None]])
+    if not torch.isfinite(stats).all():  # one check per batch; the culprit is named only when it fails
+        check_finite(input_tensors(inputs), "inputs", index)
+        check_finite([targets], "targets", index)
+        if not torch.isfinite(output).all():
+            raise ValueError(f"the model output of batch {index} contains NaN or inf")
+    return stats, resid.shape[0]
+
+
+def _all_reduce_counts(count: int, n_elem: int, sq_sum: Tensor | None) -> tuple[int, int, Tensor]:
+    """Sum the sample and residual-row counts and the residual sums over ranks (refusing an empty shard)."""
     import torch.distributed as dist
 
     counts = torch.tensor([float(count), float(n_elem)], dtype=torch.float64)
     dist.all_reduce(counts)
     if int(counts[0]) == 0:
         raise ValueError("the training loaders of all ranks yielded no batch")
-    if count == 0:
+    if count == 0 or sq_sum is None:
         raise ValueError(f"rank {dist.get_rank()}'s shard of the training loader yielded no batch; "
                          "every rank needs at least one")
-    for t in diag.values():
-        dist.all_reduce(t)
-    for tap in kfac_taps:
-        if id(tap) not in factors:
-            raise ValueError(f"layer '{tap.label}' was not used on rank {dist.get_rank()}; under torch.distributed "
-                             "every rank must run every Kronecker-factored layer")
-        sums = factors[id(tap)]
-        for t in (sums.aa, sums.G) + ((sums.a_sum,) if sums.a_sum is not None else ()):
-            dist.all_reduce(t)
-        rows = torch.tensor([sums.rows], dtype=torch.float64, device=sums.aa.device)
-        dist.all_reduce(rows)
-        sums.rows = float(rows)
-    assert sq_sum is not None  # this rank saw a batch
     dist.all_reduce(sq_sum)
     return int(counts[0]), int(counts[1]), sq_sum
 
@@ -83,36 +85,21 @@ def _all_reduce_statistics(diag: dict[str, Tensor], factors: dict[int, kernels.K
 def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: list[str],
              structure: str = "diag", fisher: str = "mc", mc_samples: int = 1, seed: int = 0,
              progress: bool = True) -> Estimate:
-    """Run the passes and return the curvature of the parameters ``names`` (model in eval mode)."""
-    params = dict(model.named_parameters())
-    device = params[names[0]].device
-    shapes = {n: params[n].shape for n in names}
+    """Run the passes and return the curvature of the parameters ``names`` (model in eval mode), accumulated by
+    the structure's accumulator (:data:`.accumulators.ACCUMULATORS`)."""
+    device = dict(model.named_parameters())[names[0]].device
     rank, world = _rank_world()
-    if structure == "full":
-        total = sum(shapes[n].numel() for n in names)
-        if total > FULL_MAX_PARAMS:
-            raise ValueError(
-                f"structure='full' holds a dense {total}×{total} Fisher; it accepts at most {FULL_MAX_PARAMS} "
-                f"Bayesian parameters. Use structure='kfac' (or 'diag'), or choose fewer parameters with "
-                f"subset= (for example the last layer)")
-        full_F = torch.zeros(total, total, dtype=params[names[0]].dtype, device=device)
     # MC draws seeded per rank (rank 0 keeps the single-process stream): shards see independent draws
     generator = torch.Generator().manual_seed(seed + 1_000_003 * rank)
-    diag = {n: torch.zeros_like(params[n], dtype=params[n].dtype).detach() for n in names}
-    factors: dict[int, kernels.KroneckerSums] = {}
-    count = 0
+    count, n_elem = 0, 0
     sq_sum: Tensor | None = None
-    n_elem = 0
-    bypassed_ever: set[str] = set()
     with attach(model, set(names)) as taps:
-        kfac_taps = [t for t in taps.taps if structure == "kfac" and t.kfac and "weight" in t.names]
-        leftover = [n for n in names if n not in taps.covered]
+        acc = ACCUMULATORS[structure](model, names, taps)
         bar = tqdm(loader, desc=f"Fisher ({structure}, {fisher})", disable=not progress,
                    unit="batch", leave=False)
         for index, item in enumerate(bar):
             inputs, targets = split_batch(item, index)
             inputs, targets = to_device(inputs, device), targets.to(device)
-            B = batch_size(inputs)
             output = taps.forward(model, inputs)
             expected = likelihood.target_shape(output)
             if targets.shape != expected:
@@ -122,83 +109,20 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
                     f"{tuple(expected)}"
                 )
             targets = targets.to(output.dtype)
-            resid = (likelihood.mean(output.detach()) - targets) ** 2
-            resid = resid.reshape(-1, resid.shape[-1]) if resid.dim() > 1 else resid[:, None]
-            # per-output residual sums, then Σ log p(y | f) for a likelihood that predicts its own noise
-            if likelihood.learns_noise:
-                stats = torch.nn.functional.pad(resid.sum(0), (0, 1))
-            else:
-                logp = likelihood.log_prob(output.detach(), targets).sum()
-                stats = torch.cat([resid.sum(0), logp[None]])
-            if not torch.isfinite(stats).all():  # one check per batch; the culprit is named only when it fails
-                check_finite(input_tensors(inputs), "inputs", index)
-                check_finite([targets], "targets", index)
-                if not torch.isfinite(output).all():
-                    raise ValueError(f"the model output of batch {index} contains NaN or inf")
+            stats, rows = _batch_statistics(likelihood, output.detach(), targets, index, inputs)
             sq_sum = stats if sq_sum is None else sq_sum + stats
-            n_elem += resid.shape[0]
-
+            n_elem += rows
             vectors, ws = likelihood.backward_vectors(output.detach(), targets, fisher, mc_samples, generator)
-            if structure == "full":
-                wt = torch.tensor(ws, dtype=vectors.dtype, device=device)
-                del output
-                g = fallback.per_sample_gradients(model, names, inputs, vectors)  # [K, B, P]
-                g = (g * wt.sqrt().view(-1, 1, 1)).reshape(-1, g.shape[-1])
-                full_F.addmm_(g.T, g)
-                count += B
-                continue
-            taps.backward(output, vectors)
-            for tap in taps.taps:
-                if not tap.inputs:
-                    continue  # the op was not used in this forward: no curvature
-                if tap in kfac_taps:
-                    factors[id(tap)] = kernels.add_kronecker_factors(tap, ws, factors.get(id(tap)))
-                else:
-                    kernels.add_squared_gradients(tap, ws, diag)
-            del output
-            bypassed = [n for n in taps.bypassed_names() if n not in leftover]
-            bypassed_ever.update(bypassed)
-            fallback_names = leftover + bypassed
-            if fallback_names:
-                wt = torch.tensor(ws, dtype=vectors.dtype, device=device)
-                sq = fallback.squared_gradients(model, fallback_names, inputs, vectors, wt)
-                for n, s in sq.items():
-                    diag[n] += s
-            count += B
+            acc.add_taps(taps, output, vectors, ws)
+            del output  # the forward graph, before the fallback's own passes
+            acc.add_rest(taps, inputs, vectors, ws)
+            count += batch_size(inputs)
         if world > 1:
-            if structure == "full":
-                torch.distributed.all_reduce(full_F)
-            count, n_elem, sq_sum = _all_reduce_statistics(diag, factors, kfac_taps, count, n_elem, sq_sum)
+            count, n_elem, sq_sum = _all_reduce_counts(count, n_elem, sq_sum)
+            acc.all_reduce()
         if count == 0 or sq_sum is None:
             raise ValueError("the training loader yielded no batch")
-        if structure == "full":
-            F = full_F / count
-            if not torch.isfinite(F).all():
-                raise FloatingPointError("the dense Fisher contains NaN or inf")
-            return Estimate([FullBlock(names, [shapes[n] for n in names], F)], count, *_residuals(
-                sq_sum, n_elem, likelihood))
-        blocks: list[Block] = []
-        in_kfac: set[str] = set()
-        for tap in kfac_taps:
-            if id(tap) not in factors:
-                continue
-            A, G = factors[id(tap)].factors()
-            if not (torch.isfinite(A).all() and torch.isfinite(G).all()):
-                raise FloatingPointError(f"the Kronecker factors of layer '{tap.label}' contain NaN or inf "
-                                         "(are the inputs finite?)")
-            w = tap.names["weight"]
-            if bypassed_ever & set(tap.names.values()):
-                raise ValueError(f"layer '{tap.label}' ran both through its tapped forward and PyTorch's (e.g. "
-                                 "self- and cross-attention in one model); use structure='diag' or 'full' for it")
-            blocks.append(KroneckerBlock(tap.label, w, tap.names.get("bias"), shapes[w],
-                                         A / count, G / count))
-            in_kfac.update(tap.names.values())
-    rest = {n: diag[n].div_(count) for n in names if n not in in_kfac}
-    for n, f in rest.items():
-        if not torch.isfinite(f).all():
-            raise FloatingPointError(f"the Fisher of parameter '{n}' contains NaN or inf (are the inputs finite?)")
-    if rest:
-        blocks.insert(0, DiagonalBlock(rest))
+        blocks = acc.blocks(count)
     return Estimate(blocks, count, *_residuals(sq_sum, n_elem, likelihood))
 
 

@@ -14,9 +14,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, vjp, vmap
 
 from ..batches import Inputs, call, map_inputs
-
-#: elements of per-sample gradients materialised at once
-CHUNK_ELEMENTS = 1 << 25
+from .chunks import sample_chunks
 
 
 def _slice(inputs: Inputs, c: slice) -> Inputs:
@@ -63,10 +61,8 @@ def squared_gradients(model: nn.Module, names: list[str], inputs: Inputs, vector
     params = {n: named[n].detach() for n in names}
     size = sum(p.numel() for p in params.values()) * vectors.shape[0]
     B = vectors.shape[1]
-    step = max(1, CHUNK_ELEMENTS // max(size, 1))
     total = {n: torch.zeros_like(p) for n, p in params.items()}
-    for start in range(0, B, step):
-        c = slice(start, min(B, start + step))
+    for c in sample_chunks(B, size):
         x, v = _slice(inputs, c), vectors[:, c]
         try:
             with warnings.catch_warnings():

@@ -1,8 +1,9 @@
-"""Per-sample squared-gradient kernels and Kronecker factors, from what a :class:`Tap` recorded.
+"""The diagonal's squared gradients and the Kronecker factors, from what a :class:`Tap` recorded.
 
 Notation: ``a`` is a tap's input ``[B, S, in]``, ``gs`` the output gradients ``[K, B, S, out]`` of the K
-backward vectors with weights ``ws`` (K numbers). The per-sample weight gradient of a linear op is
-``G_n = Σ_s g_ns a_nsᵀ``; the diagonal kernel returns ``Σ_k w_k Σ_n G_n ⊙ G_n``.
+backward vectors with weights ``ws`` (K numbers). The diagonal asks the tap's layer rule
+(:mod:`.layers`); the Kronecker factors of a linear map ``y_s = W a_s + b`` follow from ``a`` and ``gs``
+whatever the layer, by the expand convention.
 """
 
 from __future__ import annotations
@@ -10,86 +11,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
-import torch
 from torch import Tensor
 
 from .taps import Tap
 
-#: elements of per-sample gradients materialised at once when positions share a weight
-CHUNK_ELEMENTS = 1 << 24
-
-
-def _chunks(batch: int, per_sample: int):
-    step = max(1, CHUNK_ELEMENTS // max(per_sample, 1))
-    for start in range(0, batch, step):
-        yield slice(start, min(batch, start + step))
-
-
-def linear_squared(a: Tensor, gs: Tensor, ws: Sequence[float], W: Tensor, b: Tensor | None) -> None:
-    """Add the weight ``[out, in]`` and bias ``[out]`` sums of squared per-sample gradients to ``W``, ``b``."""
-    if a.shape[1] == 1:  # no weight sharing: Σ_n g_n² a_n²ᵀ is one matrix product, added in place
-        g = gs[:, :, 0]
-        if len(ws) == 1:
-            g2, alpha = g[0] ** 2, ws[0]
-        else:
-            uniform = all(w == ws[0] for w in ws)
-            g2 = (g ** 2).sum(0) if uniform else torch.tensordot(g.new_tensor(ws), g ** 2, dims=1)
-            alpha = ws[0] if uniform else 1.0
-        W.addmm_(g2.T, a[:, 0] ** 2, alpha=alpha)
-        if b is not None:
-            b.add_(g2.sum(0), alpha=alpha)
-        return
-    for c in _chunks(a.shape[0], W.numel()):
-        for g, w in zip(gs, ws):
-            per = torch.einsum("bso,bsi->boi", g[c], a[c])
-            W += w * (per ** 2).sum(0)
-            if b is not None:
-                b += w * (g[c].sum(1) ** 2).sum(0)
-
-
-def elementwise_squared(u: Tensor, gs: Tensor, ws: Sequence[float]) -> tuple[Tensor, Tensor]:
-    """Scale ``[C]`` and shift ``[C]`` sums for ``y = u ⊙ γ + β`` (norm layers): ``G_n = Σ_s g_ns ⊙ u_ns``."""
-    gamma = u.new_zeros(u.shape[-1])
-    beta = u.new_zeros(u.shape[-1])
-    for g, w in zip(gs, ws):
-        gamma += w * ((g * u).sum(1) ** 2).sum(0)
-        beta += w * (g.sum(1) ** 2).sum(0)
-    return gamma, beta
-
-
-def embedding_squared(idx: Tensor, gs: Tensor, ws: Sequence[float], num_embeddings: int,
-                      padding_idx: int | None) -> Tensor:
-    """``[V, D]`` sums; a sample's gradient of row r sums ``g`` over its positions with index r."""
-    B, S = idx.shape
-    keys = (torch.arange(B, device=idx.device)[:, None] * num_embeddings + idx).reshape(-1)
-    uniq, inv = torch.unique(keys, return_inverse=True)
-    rows = uniq % num_embeddings
-    out = gs.new_zeros(num_embeddings, gs.shape[-1])
-    for g, w in zip(gs, ws):
-        summed = g.new_zeros(uniq.numel(), g.shape[-1]).index_add_(0, inv, g.reshape(B * S, -1))
-        out.index_add_(0, rows, w * summed ** 2)
-    if padding_idx is not None:
-        out[padding_idx] = 0
-    return out
-
 
 def add_squared_gradients(tap: Tap, ws: Sequence[float], acc: dict[str, Tensor]) -> None:
-    """Add the sums of squared per-sample gradients of the tap's parameters to ``acc`` (in place)."""
-    a, gs = tap.input(), tap.output_grads()
-    if tap.kind == "linear":
-        W = acc[tap.names["weight"]].view(gs.shape[-1], a.shape[-1]) if "weight" in tap.names else \
-            a.new_zeros(gs.shape[-1], a.shape[-1])
-        linear_squared(a, gs, ws, W, acc.get(tap.names.get("bias", "")))
-        return
-    if tap.kind == "norm":
-        gamma, beta = elementwise_squared(a, gs, ws)
-        parts = {"weight": gamma, "bias": beta}
-    elif tap.kind == "embedding":
-        parts = {"weight": embedding_squared(a, gs, ws, tap.num_embeddings, tap.padding_idx)}
-    else:  # pragma: no cover - a tap of unknown kind is a programming error
-        raise AssertionError(tap.kind)
-    for role, name in tap.names.items():
-        acc[name] += parts[role].reshape(acc[name].shape)
+    """Add the sums of squared per-sample gradients of the tap's parameters to ``acc`` (in place), through
+    its rule's :meth:`~.layers.LayerRule.add_squared_gradients`."""
+    tap.rule.add_squared_gradients(tap.module, tap.input(), tap.output_grads(), ws,
+                                   {role: acc[name] for role, name in tap.names.items()})
 
 
 @dataclass

@@ -7,8 +7,8 @@ Each block's share of ``J Σ Jᵀ`` is then a small contraction (notation of :mo
 
 - Kronecker block (``Σ = (Q_G⊗Q_A)(N·λ_G λ_Aᵀ + τ)⁻¹(Q_G⊗Q_A)ᵀ``): ``Σ_ij (Q_Gᵀ M Q_A)²_ij / (N·λ_Gi λ_Aj + τ)``,
   ``M = Σ_s g_s ãᵀ_s``; with one position, ``M`` is an outer product and this is ``g̃² (1/D) ã²ᵀ``;
-- diagonal block: ``Σ_p σ²_p (∂_p e_kᵀ f)²`` from the closed-form per-sample gradients of each tap, and from
-  ``torch.func`` for the parameters no tap covers;
+- diagonal block: ``Σ_p σ²_p (∂_p e_kᵀ f)²`` from each tap's layer rule (:meth:`~.layers.LayerRule.jacobian_piece`),
+  and from ``torch.func`` for the parameters no tap covers;
 - full block: ``Σ_i (J Q)²_i / (N·λ_i + τ)`` with per-sample gradients from ``torch.func``.
 
 Everything that does not depend on (N, τ, σ²) — the layers' inputs and output gradients, rotated into the
@@ -28,10 +28,8 @@ from torch import Tensor, nn
 from ..batches import Inputs, batch_size
 from . import fallback
 from .blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
+from .layers.linear import squared_weighted_sum
 from .taps import Tap, attach
-
-#: per-sample weight gradients ``[K, b, out, in]`` materialised at once for weights shared over positions
-CHUNK_ELEMENTS = 1 << 23
 
 Piece = Callable[[float, float], Tensor]  # (N·c, τ) -> [K, B] share of J Σ Jᵀ
 
@@ -56,70 +54,20 @@ def _with_bias(a: Tensor, has_bias: bool) -> Tensor:
     return torch.cat([a, a.new_ones(*a.shape[:-1], 1)], -1) if has_bias else a
 
 
-def _per_sample_weight_grads(a: Tensor, g: Tensor) -> Tensor:
-    """``M = Σ_s g_s a_sᵀ``: ``[K, B, out, in]`` from ``a`` ``[B, S, in]`` and ``g`` ``[K, B, S, out]`` (one
-    batched matrix product per sample and vector)."""
-    return (g.permute(1, 0, 3, 2) @ a[:, None]).transpose(0, 1)
-
-
-def _squared_weighted_sum(a: Tensor, g: Tensor, W: Tensor) -> Tensor:
-    """``Σ_ij (Σ_s g_s a_sᵀ)²_ij W_ij`` → ``[K, B]``, in chunks of samples that bound the memory."""
-    K, B, S, out = g.shape
-    step = max(1, CHUNK_ELEMENTS // max(K * out * a.shape[-1], 1))
-    w = W.reshape(-1)
-    parts = [(_per_sample_weight_grads(a[c], g[:, c]) ** 2).flatten(2) @ w
-             for c in (slice(i, i + step) for i in range(0, B, step))]
-    return torch.cat(parts, 1)
-
-
 def _kronecker_piece(block: KroneckerBlock, tap: Tap) -> Piece:
     a = _with_bias(tap.input(), block.bias is not None).to(block.Q_A) @ block.Q_A  # rotated once: [B, S, in]
     g = tap.output_grads().to(block.Q_A) @ block.Q_G                                # [K, B, S, out]
     if a.shape[1] == 1:  # M is an outer product: Σ_ij g̃²_i ã²_j / D_ij
         ga2, aa2 = g[:, :, 0] ** 2, a[:, 0] ** 2
         return lambda Nc, tau: torch.einsum("kbo,oi,bi->kb", ga2, 1.0 / block._eig_precision(Nc, tau), aa2)
-    return lambda Nc, tau: _squared_weighted_sum(a, g, 1.0 / block._eig_precision(Nc, tau))
+    return lambda Nc, tau: squared_weighted_sum(a, g, 1.0 / block._eig_precision(Nc, tau))
 
 
 def _diagonal_tap_piece(block: DiagonalBlock, tap: Tap) -> Piece:
-    """Squared closed-form per-sample gradients of one tap's parameters, weighted by the block's variances."""
-    a, g = tap.input(), tap.output_grads()
+    """The tap's rule's share of ``diag(J Σ Jᵀ)``, weighted by the block's variances ``1 / (N·c·F + τ)``."""
+    piece = tap.rule.jacobian_piece(tap.module, tap.input(), tap.output_grads(), tuple(tap.names))
     names = tap.names
-    if tap.kind == "linear":
-        w, b = names.get("weight"), names.get("bias")
-        if a.shape[1] == 1:
-            g2, a2 = g[:, :, 0] ** 2, a[:, 0] ** 2
-
-            def linear_piece(Nc: float, tau: float) -> Tensor:
-                out = g2.new_zeros(g2.shape[:2])
-                if w is not None:
-                    var_w = 1.0 / (Nc * block.fisher[w].reshape(g.shape[-1], a.shape[-1]) + tau)
-                    out = out + torch.einsum("kbo,oi,bi->kb", g2, var_w, a2)
-                if b is not None:
-                    out = out + g2 @ (1.0 / (Nc * block.fisher[b] + tau))
-                return out
-            return linear_piece
-        gb2 = g.sum(2) ** 2 if b is not None else None
-
-        def shared_piece(Nc: float, tau: float) -> Tensor:
-            out = g.new_zeros(g.shape[:2])
-            if w is not None:
-                var_w = 1.0 / (Nc * block.fisher[w].reshape(g.shape[-1], a.shape[-1]) + tau)
-                out = out + _squared_weighted_sum(a, g, var_w)
-            if gb2 is not None and b is not None:
-                out = out + gb2 @ (1.0 / (Nc * block.fisher[b] + tau))
-            return out
-        return shared_piece
-    if tap.kind == "norm":
-        sq = {"weight": (g * a).sum(2) ** 2, "bias": g.sum(2) ** 2}  # [K, B, C]
-
-        def norm_piece(Nc: float, tau: float) -> Tensor:
-            out = g.new_zeros(g.shape[:2])
-            for role, name in names.items():
-                out = out + sq[role] @ (1.0 / (Nc * block.fisher[name].reshape(-1) + tau))
-            return out
-        return norm_piece
-    raise NotImplementedError(tap.kind)
+    return lambda Nc, tau: piece({role: 1.0 / (Nc * block.fisher[n] + tau) for role, n in names.items()})
 
 
 def _gradient_piece(block: DiagonalBlock | FullBlock, names: list[str], grads: Tensor) -> Piece:
@@ -151,8 +99,6 @@ def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: I
                     continue
                 if not tap.inputs:  # the op was not used: its parameters do not move the output
                     covered.update(tap.names.values())
-                    continue
-                if tap.kind == "embedding":
                     continue
                 block = owner[next(iter(tap.names.values()))]
                 if isinstance(block, KroneckerBlock) and block.weight == tap.names.get("weight"):

@@ -19,24 +19,23 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..batches import Inputs, call
-from .attention import attention_forward, unrollable_attention
-from .recurrent import RECURRENT_TYPES, recurrent_forward
+from .layers import LayerRule, LinearRule, UnrolledRule, rule_for
 
-NORM_TYPES = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.LayerNorm)
+_LINEAR = LinearRule()  # the rule of the linear maps inside an unrolled layer
 
 
 class Tap:
-    """One parameterised op. ``kind``: "linear" (also unfolded Conv2d), "norm" or "embedding".
+    """One parameterised op, covered by ``rule`` (a :class:`~.layers.LayerRule`) for ``module``.
 
-    ``names`` maps the op's roles ("weight", "bias") to full parameter names; ``kfac`` tells whether the
-    op may take Kronecker factors (linear maps: ``nn.Linear``, ``nn.Conv2d``, the weights of unrolled
-    ``nn.LSTM`` / ``nn.GRU`` and the projections of ``nn.MultiheadAttention``).
+    ``names`` maps the rule's roles ("weight", "bias") to full parameter names; ``kfac`` tells whether the
+    op may take Kronecker factors (the rule is ``kronecker`` and the weight is among ``names``).
     """
 
-    def __init__(self, kind: str, names: dict[str, str], label: str, kfac: bool = False,
-                 num_embeddings: int = 0, padding_idx: int | None = None):
-        self.kind, self.names, self.label, self.kfac = kind, names, label, kfac
-        self.num_embeddings, self.padding_idx = num_embeddings, padding_idx
+    def __init__(self, names: dict[str, str], label: str, rule: LayerRule, module: nn.Module,
+                 anchor: Tensor | None = None):
+        self.names, self.label, self.rule, self.module = names, label, rule, module
+        self.kfac = rule.kronecker and "weight" in names
+        self.anchor = anchor                 # a parameter upstream of the output (in-place fallback)
         self.inputs: list[Tensor] = []       # one [B, S_call, in] per call
         self.outputs: list[Tensor] = []      # the raw outputs, for anchoring the backward pass
         self.versions: list[int] = []
@@ -44,7 +43,6 @@ class Tap:
         self.muted = False  # set while a batched backward fills ``batched`` directly
         self.batched: dict[int, Tensor] | None = None  # call index -> [K, B, S, out]
         self.grads: list[dict[int, Tensor]] = []  # per backward vector: call index -> [B, S_call, out]
-        self.anchor: Tensor | None = None    # a parameter upstream of the output (in-place fallback)
         self.bypassed = False  # the op ran through a forward no tap sees (its parameters need the fallback)
 
     def clear(self) -> None:
@@ -160,160 +158,96 @@ class TapSet:
             self.new_vector()
             torch.autograd.grad(output, anchors, vectors[k], retain_graph=True, allow_unused=True)
 
-    def linear(self, tap: Tap | None, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-        """``F.linear`` that records into ``tap`` when recording (used inside recurrent layers)."""
+    def linear(self, inner: dict[str, Tap], key: str, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        """``F.linear`` that records into ``inner[key]`` when recording (the linear maps of unrolled layers)."""
         out = F.linear(x, weight, bias)
+        tap = inner.get(key)
         if tap is not None and self.recording:
             tap.record(x.reshape(x.shape[0], -1, x.shape[-1]), out,
                        lambda g: g.reshape(g.shape[0], -1, g.shape[-1]))
         return out
 
-
-def _unrollable(m: nn.Module) -> bool:
-    """Recurrent layers whose forward can be swapped for the unrolled one of ``recurrent.py``."""
-    return (type(m) in RECURRENT_TYPES and "forward" not in m.__dict__
-            and getattr(m, "proj_size", 0) == 0)
-
-
-def _padding_ok(m: nn.Conv2d) -> bool:
-    return m.groups == 1 and m.padding_mode == "zeros" and not isinstance(m.padding, str)
+    def add(self, tap: Tap) -> Tap:
+        self.taps.append(tap)
+        self.covered.update(tap.names.values())
+        return tap
 
 
-def _conv_record(m: nn.Conv2d) -> Callable[[Tap, Tensor, Tensor], None]:
-    def rec(tap: Tap, x: Tensor, out: Tensor) -> None:
-        if x.dim() == 3:
-            raise ValueError(f"{tap.label}: unbatched Conv2d input is not supported")
-        padding = m.padding if not isinstance(m.padding, str) else 0  # a string padding is refused by _padding_ok
-        a = F.unfold(x, m.kernel_size, m.dilation, padding, m.stride).transpose(1, 2)
-        tap.record(a, out, lambda g: g.flatten(2).transpose(1, 2))
-    return rec
+def _selected(module: nn.Module, paths: dict[str, str | None], prefix: str, selected: set[str]) -> dict[str, str]:
+    """``{role: full name}`` of the parameters at ``paths`` (relative to ``module``) that are Bayesian."""
+    names = {}
+    for role, path in paths.items():
+        if path is None or prefix + path not in selected:
+            continue
+        owner, _, attr = path.rpartition(".")
+        if isinstance(getattr(module.get_submodule(owner), attr, None), nn.Parameter):
+            names[role] = prefix + path
+    return names
 
 
-def _norm_input(m: nn.Module, x: Tensor) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
-    """Normalised input ``x̂`` as [B, S, C] and the map of an output gradient to the same layout."""
-    if isinstance(m, nn.LayerNorm):
-        k = len(m.normalized_shape)
-        xhat = F.layer_norm(x, m.normalized_shape, eps=m.eps)
-        flat = lambda t: t.reshape(t.shape[0], -1, *t.shape[t.dim() - k:]).flatten(2)  # noqa: E731
-        return flat(xhat), flat
-    shape = [1, -1] + [1] * (x.dim() - 2)
-    assert isinstance(m, nn.modules.batchnorm._BatchNorm)
-    if m.track_running_stats and not m.training and m.running_mean is not None and m.running_var is not None:
-        mean, var = m.running_mean.view(shape), m.running_var.view(shape)
-    else:  # batch statistics: samples interact; the diagonal treats the statistics as constants
-        dims = [0] + list(range(2, x.dim()))
-        mean, var = x.mean(dims, keepdim=True), x.var(dims, unbiased=False, keepdim=True)
-    xhat = (x - mean) / torch.sqrt(var + m.eps)
-    chan_last = lambda t: t.reshape(t.shape[0], t.shape[1], -1).transpose(1, 2)  # noqa: E731
-    return chan_last(xhat), chan_last
+def _anchor(model: nn.Module, names: dict[str, str]) -> Tensor:
+    """The weight (else the first parameter) of a tap: upstream of its output, for the in-place fallback."""
+    return model.get_parameter(names.get("weight") or next(iter(names.values())))
 
 
-def _make_module_tap(name: str, m: nn.Module, selected: set[str]) -> tuple[Tap, Callable] | None:
-    """A tap and its forward hook for a module with a fast kernel, or None."""
-    pname = lambda p: f"{name}.{p}" if name else p  # noqa: E731
-    names = {r: pname(r) for r, p in m.named_parameters(recurse=False) if pname(r) in selected}
-    if not names:
-        return None
-    t = type(m)
-    if t is nn.Linear:
-        tap = Tap("linear", names, name, kfac=True)
-
-        def hook(mod, args, out):
-            x = args[0]
-            tap.record(x.reshape(x.shape[0], -1, x.shape[-1]) if x.dim() > 1 else x[:, None, None],
-                       out, lambda g: g.reshape(g.shape[0], -1, g.shape[-1]))
-    elif isinstance(m, nn.Conv2d) and t is nn.Conv2d and _padding_ok(m):
-        tap = Tap("linear", names, name, kfac=True)
-        rec = _conv_record(m)
-
-        def hook(mod, args, out):
-            rec(tap, args[0], out)
-    elif t in NORM_TYPES and getattr(m, "elementwise_affine", getattr(m, "affine", True)):
-        tap = Tap("norm", names, name)
-
-        def hook(mod, args, out):
-            xhat, to_bsc = _norm_input(mod, args[0])
-            tap.record(xhat, out, to_bsc)
-    elif t is nn.Embedding and m.max_norm is None:
-        tap = Tap("embedding", names, name, num_embeddings=m.num_embeddings,
-                  padding_idx=m.padding_idx)
-
-        def hook(mod, args, out):
-            idx = args[0]
-            tap.record(idx.reshape(idx.shape[0], -1), out,
-                       lambda g: g.reshape(g.shape[0], -1, g.shape[-1]))
-    else:
-        return None
-    anchor = m.weight if "weight" in names else m.bias
-    tap.anchor = anchor if isinstance(anchor, Tensor) else None
-    return tap, hook
-
-
-def _projection_tap(label: str, mod: nn.Module, stem: str, prefix: str, selected: set[str],
-                    taps: TapSet) -> Tap | None:
-    """A Kronecker-capable linear tap for ``mod``'s ``{stem}weight`` / ``{stem}bias`` if any is selected."""
-    names = {role: prefix + stem + role for role in ("weight", "bias")
-             if getattr(mod, stem + role, None) is not None and prefix + stem + role in selected}
-    if not names:
-        return None
-    tap = Tap("linear", names, label, kfac="weight" in names)
-    tap.anchor = getattr(mod, stem + ("weight" if "weight" in names else "bias"))
-    taps.taps.append(tap)
-    taps.covered.update(names.values())
-    return tap
+def _remover(m: nn.Module) -> Callable[[], None]:
+    def remove() -> None:
+        del m.forward
+    return remove
 
 
 @contextmanager
 def attach(model: nn.Module, selected: set[str]) -> Iterator[TapSet]:
-    """Install taps on every module of ``model`` that has a fast kernel; remove them on exit.
+    """Install a tap on every module of ``model`` whose rule (:func:`~.layers.rule_for`) covers it; remove
+    them on exit.
 
-    Recurrent layers (``nn.LSTM``, ``nn.GRU``) get an equivalent unrolled forward for the duration, so
-    that their weights are seen as ordinary linear ops. The model's parameters are never touched.
+    A hook rule records through a forward hook; an unrolled rule (``nn.LSTM``, ``nn.GRU``,
+    ``nn.MultiheadAttention``) gets its equivalent forward for the duration, one linear tap per map. The
+    model's parameters are never touched.
     """
     taps = TapSet()
-    handles, overridden = [], []
+    undo: list[Callable[[], None]] = []
     try:
         for name, m in model.named_modules():
-            made = _make_module_tap(name, m, selected)
-            if made is not None:
-                tap, hook = made
-
-                def guarded(mod, args, out, _hook=hook):
-                    if taps.recording:
-                        _hook(mod, args, out)
-
-                handles.append(m.register_forward_hook(guarded))
-                taps.taps.append(tap)
-                taps.covered.update(tap.names.values())
-            elif _unrollable(m):
+            rule = rule_for(m)
+            if rule is None:
+                continue
+            prefix = f"{name}." if name else ""
+            if isinstance(rule, UnrolledRule):
                 inner = {}
-                for pn, p in m.named_parameters(recurse=False):
-                    full = f"{name}.{pn}" if name else pn
-                    if full in selected and pn.startswith("weight_"):
-                        role_b = pn.replace("weight_", "bias_")
-                        names = {"weight": full}
-                        bfull = f"{name}.{role_b}" if name else role_b
-                        if bfull in selected:
-                            names["bias"] = bfull
-                        tap = Tap("linear", names, f"{name}.{pn}", kfac=True)
-                        tap.anchor = p
-                        inner[pn] = tap
-                        taps.taps.append(tap)
-                        taps.covered.update(names.values())
-                m.forward = recurrent_forward(m, taps, inner)  # instance attribute, removed below
-                overridden.append(m)
-            elif unrollable_attention(m):
-                prefix = f"{name}." if name else ""
-                tap_in = _projection_tap(f"{prefix}in_proj", m, "in_proj_", prefix, selected, taps)
-                tap_out = _projection_tap(f"{prefix}out_proj", m.out_proj, "", f"{prefix}out_proj.", selected, taps)
-                if tap_in is not None or tap_out is not None:
-                    m.forward = attention_forward(m, taps, tap_in, tap_out, nn.MultiheadAttention.forward.__get__(m))
-                    overridden.append(m)
+                for key, (w, b) in rule.linear_maps(m).items():
+                    names = _selected(m, {"weight": w, "bias": b}, prefix, selected)
+                    if names:
+                        inner[key] = taps.add(Tap(names, prefix + key, _LINEAR, m, _anchor(model, names)))
+                if not inner and not rule.replace_unselected:
+                    continue
+
+                def bypass(_inner: dict[str, Tap] = inner) -> None:
+                    if taps.recording:
+                        for t in _inner.values():
+                            t.bypassed = True
+
+                def linear(key: str, x: Tensor, weight: Tensor, bias: Tensor | None,
+                           _inner: dict[str, Tap] = inner) -> Tensor:
+                    return taps.linear(_inner, key, x, weight, bias)
+
+                m.forward = rule.unrolled_forward(m, linear, bypass)  # instance attribute, removed on exit
+                undo.append(_remover(m))
+                continue
+            names = _selected(m, {r: r for r in rule.roles}, prefix, selected)
+            if not names:
+                continue
+            tap = taps.add(Tap(names, name, rule, m, _anchor(model, names)))
+
+            def hook(mod: nn.Module, args: tuple, out: Tensor, _tap: Tap = tap, _rule: LayerRule = rule) -> None:
+                if taps.recording:
+                    a, to_positions = _rule.record(mod, args, out)
+                    _tap.record(a, out, to_positions)
+
+            undo.append(m.register_forward_hook(hook).remove)
         yield taps
     finally:
-        for h in handles:
-            h.remove()
-        for m in overridden:
-            del m.forward
+        for u in undo:
+            u()
         taps.recording = False
         taps.clear()

@@ -9,15 +9,12 @@ layer is ``vmap``-friendly. Used only while curvature is being estimated.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 import torch
 from torch import Tensor, nn
 
-if TYPE_CHECKING:
-    from .taps import Tap, TapSet
-
-RECURRENT_TYPES = (nn.LSTM, nn.GRU)
+from .base import LinearOp, UnrolledRule
 
 
 def _cell_lstm(gates: Tensor, state: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
@@ -26,8 +23,9 @@ def _cell_lstm(gates: Tensor, state: tuple[Tensor, Tensor]) -> tuple[Tensor, Ten
     return torch.sigmoid(o) * torch.tanh(c), c
 
 
-def recurrent_forward(m: nn.LSTM | nn.GRU, taps: "TapSet", inner: dict[str, "Tap"]) -> Callable:
-    """A forward with the signature of ``m.forward`` that records the weights' linear ops in ``inner``."""
+def recurrent_forward(m: nn.LSTM | nn.GRU, linear: LinearOp) -> Callable:
+    """A forward with the signature of ``m.forward`` whose linear ops go through ``linear`` (key: the weight's
+    name, ``"weight_ih_l0"``)."""
     is_lstm = isinstance(m, nn.LSTM)
     dirs = 2 if m.bidirectional else 1
 
@@ -58,13 +56,12 @@ def recurrent_forward(m: nn.LSTM | nn.GRU, taps: "TapSet", inner: dict[str, "Tap
                 b_ih = getattr(m, "bias_ih" + sfx) if m.bias else None
                 b_hh = getattr(m, "bias_hh" + sfx) if m.bias else None
                 seq = layer_in.flip(1) if d else layer_in
-                gi = taps.linear(inner.get("weight_ih" + sfx), seq, w_ih, b_ih)  # [B, T, G·H]
-                tap_hh = inner.get("weight_hh" + sfx)
+                gi = linear("weight_ih" + sfx, seq, w_ih, b_ih)  # [B, T, G·H]
                 h: Tensor = hx[0][k] if is_lstm else hx[k]
                 c: Tensor = hx[1][k] if is_lstm else h
                 hs = []
                 for t in range(T):
-                    gh = taps.linear(tap_hh, h, w_hh, b_hh)
+                    gh = linear("weight_hh" + sfx, h, w_hh, b_hh)
                     if is_lstm:
                         h, c = _cell_lstm(gi[:, t] + gh, (h, c))
                     else:
@@ -91,3 +88,22 @@ def recurrent_forward(m: nn.LSTM | nn.GRU, taps: "TapSet", inner: dict[str, "Tap
         return out, hn
 
     return forward
+
+
+class RecurrentRule(UnrolledRule):
+    """``nn.LSTM`` / ``nn.GRU`` (no ``proj_size``): every ``weight_ih_l*`` / ``weight_hh_l*`` with its bias is a
+    linear map, recorded once per time step; the unrolled forward replaces PyTorch's fused one even when
+    none of the layer's parameters is Bayesian, since ``torch.func`` cannot batch the fused kernel."""
+
+    replace_unselected = True
+
+    def accepts(self, module: nn.Module) -> bool:
+        return "forward" not in module.__dict__ and getattr(module, "proj_size", 0) == 0
+
+    def linear_maps(self, module: nn.Module) -> dict[str, tuple[str, str | None]]:
+        return {n: (n, n.replace("weight_", "bias_") if getattr(module, "bias", False) else None)
+                for n, _ in module.named_parameters(recurse=False) if n.startswith("weight_")}
+
+    def unrolled_forward(self, module: nn.Module, linear: LinearOp, bypass: Callable[[], None]) -> Callable:
+        assert isinstance(module, (nn.LSTM, nn.GRU))
+        return recurrent_forward(module, linear)

@@ -4,7 +4,7 @@ PyTorch's attention calls ``F.linear`` on its packed ``in_proj_weight`` ``[3E, E
 ``[E, E]`` internally, out of reach of module hooks. For *self*-attention (query, key and value the same tensor,
 the common case in sequence regressors) the in-projection is one linear map ``[q, k, v] = x W_inᵀ + b_in`` shared
 over the T positions, and the out-projection another; this forward records both through
-:meth:`~laplace_toolkit.curvature.taps.TapSet.linear`, so the diagonal, KFAC (expand convention over positions)
+the tapped ``linear`` op, so the diagonal, KFAC (expand convention over positions)
 and the linearised predictive treat them like any ``nn.Linear``. It computes the same function as PyTorch's
 (eval mode: no dropout). Cross-attention, ``bias_k`` / ``bias_v``, ``add_zero_attn`` and separate ``kdim`` /
 ``vdim`` keep PyTorch's forward (their parameters go through the ``torch.func`` fallback). Used only while
@@ -14,19 +14,12 @@ curvature or a linearised prediction is computed.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import torch
 from torch import Tensor, nn
 
-if TYPE_CHECKING:
-    from .taps import Tap, TapSet
-
-
-def unrollable_attention(m: nn.Module) -> bool:
-    """Attention layers whose forward :func:`attention_forward` reproduces."""
-    return (type(m) is nn.MultiheadAttention and "forward" not in m.__dict__ and m._qkv_same_embed_dim
-            and m.bias_k is None and m.bias_v is None and not m.add_zero_attn and m.in_proj_weight is not None)
+from .base import LinearOp, UnrolledRule
 
 
 def _merged_mask(attn_mask: Tensor | None, key_padding_mask: Tensor | None, B: int, H: int, T: int, S: int,
@@ -47,24 +40,23 @@ def _merged_mask(attn_mask: Tensor | None, key_padding_mask: Tensor | None, B: i
     return out
 
 
-def attention_forward(m: nn.MultiheadAttention, taps: "TapSet", tap_in: "Tap | None",
-                      tap_out: "Tap | None", fallback: Callable) -> Callable:
-    """A forward with the signature of ``m.forward`` that records the in- and out-projections."""
+def attention_forward(m: nn.MultiheadAttention, linear: LinearOp, bypass: Callable[[], None]) -> Callable:
+    """A forward with the signature of ``m.forward`` whose projections go through ``linear`` (keys
+    ``"in_proj"``, ``"out_proj"``); cross-attention calls ``bypass()`` and PyTorch's forward."""
+    fallback = nn.MultiheadAttention.forward.__get__(m)
 
     def forward(query: Tensor, key: Tensor, value: Tensor, key_padding_mask: Tensor | None = None,
                 need_weights: bool = True, attn_mask: Tensor | None = None, average_attn_weights: bool = True,
                 is_causal: bool = False):
         if not (query is key and key is value) or query.dim() != 3:
-            for tap in (tap_in, tap_out):
-                if tap is not None and taps.recording:
-                    tap.bypassed = True  # cross-attention: PyTorch's forward, the torch.func fallback
+            bypass()  # cross-attention: PyTorch's forward, the torch.func fallback
             return fallback(query, key, value, key_padding_mask=key_padding_mask, need_weights=need_weights,
                             attn_mask=attn_mask, average_attn_weights=average_attn_weights, is_causal=is_causal)
         x = query if m.batch_first else query.transpose(0, 1)  # [B, T, E]
         B, T, E = x.shape
         H = m.num_heads
         d = E // H
-        qkv = taps.linear(tap_in, x, m.in_proj_weight, m.in_proj_bias)  # [B, T, 3E]
+        qkv = linear("in_proj", x, m.in_proj_weight, m.in_proj_bias)  # [B, T, 3E]
         q, k, v = (t.reshape(B, T, H, d).transpose(1, 2) for t in qkv.chunk(3, -1))  # [B, H, T, d]
         if is_causal and attn_mask is None:
             attn_mask = torch.ones(T, T, dtype=torch.bool, device=x.device).triu(1)
@@ -74,7 +66,7 @@ def attention_forward(m: nn.MultiheadAttention, taps: "TapSet", tap_in: "Tap | N
             scores = scores + mask
         weights = torch.softmax(scores, -1)  # [B, H, T, T]
         ctx = (weights @ v).transpose(1, 2).reshape(B, T, E)
-        out = taps.linear(tap_out, ctx, m.out_proj.weight, m.out_proj.bias)
+        out = linear("out_proj", ctx, m.out_proj.weight, m.out_proj.bias)
         out = out if m.batch_first else out.transpose(0, 1)
         if not need_weights:
             return out, None
@@ -82,3 +74,21 @@ def attention_forward(m: nn.MultiheadAttention, taps: "TapSet", tap_in: "Tap | N
 
     return forward
 
+
+
+class AttentionRule(UnrolledRule):
+    """``nn.MultiheadAttention`` with one embedding size for query, key and value and no ``bias_k`` / ``bias_v``
+    / ``add_zero_attn``: the packed in-projection and the out-projection are linear maps over the positions."""
+
+    def accepts(self, module: nn.Module) -> bool:
+        m = module
+        assert isinstance(m, nn.MultiheadAttention)
+        return ("forward" not in m.__dict__ and m._qkv_same_embed_dim and m.bias_k is None and m.bias_v is None
+                and not m.add_zero_attn and m.in_proj_weight is not None)
+
+    def linear_maps(self, module: nn.Module) -> dict[str, tuple[str, str | None]]:
+        return {"in_proj": ("in_proj_weight", "in_proj_bias"), "out_proj": ("out_proj.weight", "out_proj.bias")}
+
+    def unrolled_forward(self, module: nn.Module, linear: LinearOp, bypass: Callable[[], None]) -> Callable:
+        assert isinstance(module, nn.MultiheadAttention)
+        return attention_forward(module, linear, bypass)

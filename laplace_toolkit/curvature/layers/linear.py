@@ -1,0 +1,115 @@
+"""``nn.Linear`` and ``nn.Conv2d`` (its unfolded patches): ``y_s = W a_s + b`` at every position s.
+
+The per-sample weight gradient is ``ĝ_W = Σ_s g_s a_sᵀ`` ``[out, in]`` and the bias's ``ĝ_b = Σ_s g_s``. With
+one position it is an outer product, so ``Σ_n ĝ_W²`` is one matrix product ``(g²)ᵀ a²`` and the GLM piece
+``Σ_ij σ²_ij g²_i a²_j`` is one contraction; with shared positions the per-sample gradients are formed in
+chunks (:mod:`..chunks`).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..chunks import sample_chunks
+from .base import JacobianPiece, LayerRule, ToPositions
+
+
+def _rows(t: Tensor) -> Tensor:
+    """``[B, ..., d]`` → ``[B, S, d]`` (every leading dimension after the batch is a position)."""
+    return t.reshape(t.shape[0], -1, t.shape[-1])
+
+
+def weight_gradients(a: Tensor, g: Tensor) -> Tensor:
+    """``ĝ_W = Σ_s g_s a_sᵀ``: ``[K, B, out, in]`` from ``a`` ``[B, S, in]`` and ``g`` ``[K, B, S, out]``."""
+    return (g.permute(1, 0, 3, 2) @ a[:, None]).transpose(0, 1)
+
+
+def squared_weighted_sum(a: Tensor, g: Tensor, W: Tensor) -> Tensor:
+    """``Σ_ij (Σ_s g_s a_sᵀ)²_ij W_ij`` → ``[K, B]`` for ``W`` ``[out, in]``, in memory-bounded chunks."""
+    K, B, _, out = g.shape
+    w = W.reshape(-1)
+    return torch.cat([(weight_gradients(a[c], g[:, c]) ** 2).flatten(2) @ w
+                      for c in sample_chunks(B, K * out * a.shape[-1])], 1)
+
+
+def linear_squared(a: Tensor, gs: Tensor, ws: Sequence[float], W: Tensor, b: Tensor | None) -> None:
+    """Add the weight ``[out, in]`` and bias ``[out]`` sums ``Σ_k w_k Σ_n ĝ²`` to ``W``, ``b`` (in place)."""
+    if a.shape[1] == 1:  # no weight sharing: Σ_n g_n² a_n²ᵀ is one matrix product, added in place
+        g = gs[:, :, 0]
+        if len(ws) == 1:
+            g2, alpha = g[0] ** 2, ws[0]
+        else:
+            uniform = all(w == ws[0] for w in ws)
+            g2 = (g ** 2).sum(0) if uniform else torch.tensordot(g.new_tensor(ws), g ** 2, dims=1)
+            alpha = ws[0] if uniform else 1.0
+        W.addmm_(g2.T, a[:, 0] ** 2, alpha=alpha)
+        if b is not None:
+            b.add_(g2.sum(0), alpha=alpha)
+        return
+    for c in sample_chunks(a.shape[0], W.numel()):
+        for g, w in zip(gs, ws):
+            per = torch.einsum("bso,bsi->boi", g[c], a[c])
+            W += w * (per ** 2).sum(0)
+            if b is not None:
+                b += w * (g[c].sum(1) ** 2).sum(0)
+
+
+class LinearRule(LayerRule):
+    """``y = x Wᵀ + b`` over any leading dimensions (``nn.Linear``): records ``x`` as ``[B, S, in]``.
+
+    Subclass it and override :meth:`record` for any layer that is this linear map of some recorded input
+    (everything else, the Kronecker factors included, then follows).
+    """
+
+    kronecker = True
+
+    def record(self, module: nn.Module, args: tuple, output: Tensor) -> tuple[Tensor, ToPositions]:
+        x = args[0]
+        return (_rows(x) if x.dim() > 1 else x[:, None, None]), _rows
+
+    def per_sample_gradients(self, module: nn.Module, a: Tensor, g: Tensor) -> dict[str, Tensor]:
+        return {"weight": weight_gradients(a, g), "bias": g.sum(2)}
+
+    def add_squared_gradients(self, module: nn.Module, a: Tensor, gs: Tensor, ws: Sequence[float],
+                              sums: dict[str, Tensor]) -> None:
+        W = sums["weight"].view(gs.shape[-1], a.shape[-1]) if "weight" in sums else \
+            a.new_zeros(gs.shape[-1], a.shape[-1])
+        linear_squared(a, gs, ws, W, sums.get("bias"))
+
+    def jacobian_piece(self, module: nn.Module, a: Tensor, g: Tensor, roles: Sequence[str]) -> JacobianPiece:
+        out_dim, in_dim = g.shape[-1], a.shape[-1]
+        with_w, with_b = "weight" in roles, "bias" in roles
+        single = a.shape[1] == 1  # ĝ_W an outer product: Σ_ij σ²_ij g²_i a²_j, one contraction
+        g2 = g[:, :, 0] ** 2 if single else g.sum(2) ** 2  # [K, B, out]: the bias's ĝ²
+        a2 = a[:, 0] ** 2 if single else a
+
+        def piece(variances: dict[str, Tensor]) -> Tensor:
+            out = g.new_zeros(g.shape[:2])
+            if with_w:
+                var_w = variances["weight"].reshape(out_dim, in_dim)
+                out = out + (torch.einsum("kbo,oi,bi->kb", g2, var_w, a2) if single
+                             else squared_weighted_sum(a, g, var_w))
+            if with_b:
+                out = out + g2 @ variances["bias"]
+            return out
+        return piece
+
+
+class Conv2dRule(LinearRule):
+    """``nn.Conv2d`` with zero padding and one group: a linear map of the unfolded patches ``[B, H'W', c·kh·kw]``."""
+
+    def accepts(self, module: nn.Module) -> bool:
+        assert isinstance(module, nn.Conv2d)
+        return module.groups == 1 and module.padding_mode == "zeros" and not isinstance(module.padding, str)
+
+    def record(self, module: nn.Module, args: tuple, output: Tensor) -> tuple[Tensor, ToPositions]:
+        assert isinstance(module, nn.Conv2d) and not isinstance(module.padding, str)  # see accepts
+        x = args[0]
+        if x.dim() == 3:
+            raise ValueError(f"{type(module).__name__}: unbatched Conv2d input is not supported")
+        a = F.unfold(x, module.kernel_size, module.dilation, module.padding, module.stride).transpose(1, 2)
+        return a, lambda g: g.flatten(2).transpose(1, 2)

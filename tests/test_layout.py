@@ -1,0 +1,58 @@
+"""The curvature package's layout: no import circle (TYPE_CHECKING and function-level imports included) and
+no module over 350 lines."""
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "laplace_toolkit"
+SCOPE = "laplace_toolkit.curvature"
+
+
+def _modules() -> dict[str, Path]:
+    mods = {}
+    for p in PACKAGE.rglob("*.py"):
+        parts = p.relative_to(PACKAGE.parent).with_suffix("").parts
+        mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+    return mods
+
+
+def _imports(name: str, path: Path, mods: dict[str, Path]) -> set[str]:
+    """The package modules ``name`` imports, resolving relative imports and ``from pkg import module``."""
+    pkg = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            base = pkg
+            for _ in range(max(node.level - 1, 0)):
+                base = base.rpartition(".")[0]
+            mod = (f"{base}.{node.module}" if node.module else base) if node.level else node.module or ""
+            for alias in node.names:
+                out.add(f"{mod}.{alias.name}" if f"{mod}.{alias.name}" in mods else mod)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+    return {m for m in out if m in mods and m != name and not name.startswith(m + ".")}
+
+
+def test_the_curvature_package_has_no_import_circle():
+    mods = _modules()
+    graph = {m: _imports(m, p, mods) for m, p in mods.items() if m.startswith(SCOPE)}
+    graph = {m: {t for t in ts if t in graph} for m, ts in graph.items()}
+
+    def reaches(start: str, goal: str) -> bool:
+        seen, todo = set(), list(graph[start])
+        while todo:
+            m = todo.pop()
+            if m == goal:
+                return True
+            if m not in seen:
+                seen.add(m)
+                todo.extend(graph[m])
+        return False
+
+    circles = sorted(m for m in graph if reaches(m, m))
+    assert len(graph) > 10 and not circles, circles
+
+
+def test_no_curvature_module_is_over_350_lines():
+    sizes = {str(p): len(p.read_text().splitlines()) for m, p in _modules().items() if m.startswith(SCOPE)}
+    assert sizes and all(n <= 350 for n in sizes.values()), {p: n for p, n in sizes.items() if n > 350}
