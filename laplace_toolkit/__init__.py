@@ -1,6 +1,7 @@
 """laplace_toolkit: Laplace-approximation posteriors for any trained PyTorch regressor."""
 
 from .curvature.blocks import EigendecompositionError
+from .curvature.layers import LayerRule, LinearRule, register_layer
 from .fit import fit_laplace
 from .gaussian import GaussianLikelihood, HeteroscedasticGaussianLikelihood
 from .likelihood import Likelihood, TrainingResiduals, register_likelihood
@@ -19,7 +20,9 @@ __all__ = [
     "GaussianLikelihood",
     "HeteroscedasticGaussianLikelihood",
     "Hyperparameters",
+    "LayerRule",
     "Likelihood",
+    "LinearRule",
     "Posterior",
     "Prediction",
     "PredictiveMethod",
@@ -32,5 +35,6 @@ __all__ = [
     "load_posterior",
     "region_split",
     "register_likelihood",
+    "register_layer",
     "tune",
 ]
