@@ -1,7 +1,7 @@
 """Could the VIO noise head see a failing camera, and does the tuned (N, τ) matter? Two checks on a demo's output.
 
     python benchmarks/bench_vio_noise_head.py --data-root vio_out/synthetic --checkpoints vio_out/checkpoints
-    python benchmarks/bench_vio_noise_head.py --posterior vio_out/uncertainty/posterior.pt --tune-trials 40
+    python benchmarks/bench_vio_noise_head.py --posterior vio_out/uncertainty/main/posterior.pt --tune-trials 40
 
 **Noise-head features.** ``noise_head.fit_noise_head`` refits ``mha_nll``'s six log-variances as a power law
 in the predicted motion, ``s = c₀ + G log(|μ| + ε)`` (row ``motion``, the demo's). Here the same kind of fit
@@ -18,7 +18,7 @@ for the frame pair; both — with the means frozen, and all are judged on the te
   six outputs, and tz), beside the error ratio on tz; and first, the root-mean-square error degraded /
   nominal per output there — what an honest std could rise by.
 
-**Tuning landscape** (``--posterior``): the demo's posterior (``uncertainty/posterior.pt``) re-tuned from the
+**Tuning landscape** (``--posterior``): the demo's posterior (``uncertainty/main/posterior.pt``) re-tuned from the
 fit's default (N, τ) by validation NLL with ``--tune-trials`` Optuna trials, the same objective and samples
 as the demo; prints the best trials with their objective values, so the demo's 15-trial choice can be put
 beside a longer search.
@@ -130,7 +130,7 @@ def noise_features(args) -> None:
     print(f"nominal test frames: Spearman(|error|, |predicted motion|) {' '.join(f'{v:+.2f}' for v in rho_mu)}")
     print("noise head refitted from each feature set (mha_nll, means frozen; test sequences)")
     for name in FEATURE_SETS:
-        if name == "motion":  # the demo's fit, as noise_head.fit_noise_head makes it
+        if name == "motion":  # the motion power law alone (fit_noise_head adds the sensor features since)
             floor, gain, constant, info = fit_motion_noise(fit_x["mu"], fit_r ** 2, groups)
             chosen = info["penalties"]
 

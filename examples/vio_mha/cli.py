@@ -1,4 +1,4 @@
-"""The pipeline sub-commands: generate, train, evaluate, uncertainty, demo."""
+"""The pipeline sub-commands: generate, train, evaluate, uncertainty, sweep, demo."""
 
 from __future__ import annotations
 
@@ -59,7 +59,8 @@ def cmd_train(args) -> int:
         print(f"DistributedDataParallel over {world} processes")
     data = _data(args)
     run_train(data, Path(args.out), args.preset, args.models, args.device, not args.no_resume, not args.quiet,
-              epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, time_budget=args.time_budget)
+              nominal=args.nominal, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
+              time_budget=args.time_budget)
     print(f"checkpoints in {args.out}")
     return 0
 
@@ -93,16 +94,36 @@ def cmd_uncertainty(args) -> int:
 
     data = _data(args)
     model = load_model(args.checkpoint, args.device)
-    config = _uncertainty_config(args, args.config or ("main" if model.predicts_variance else "paper"))
+    config = _uncertainty_config(args, args.config or ("main" if model.predicts_variance else "constant_noise"))
     report = run_uncertainty(data, model, Path(args.out), config, not args.quiet)
     print(uncertainty_markdown(report))
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from .sweep import load_runs, parse_sets, run_sweep, sweep_markdown
+
+    sets = parse_sets(args.set)
+    if sets and not args.corruption:
+        raise SystemExit("error: --set needs --corruption NAME (the corruption whose fields it replaces)")
+    data = _data(args)
+    checkpoints = Path(args.checkpoints)
+    posteriors = Path(args.uncertainty) if args.uncertainty else checkpoints.parent / "uncertainty"
+    runs = load_runs(checkpoints, posteriors, args.configs, args.device)
+    report = run_sweep(data, runs, Path(args.out), args.corruption, sets, samples=args.samples,
+                       progress=not args.quiet)
+    print(sweep_markdown(report))
     return 0
 
 
 def cmd_demo(args) -> int:
     from dataclasses import replace
 
+    import laplace_toolkit as lt
+
     from .pipeline import Data, run_evaluate, run_train, run_uncertainty, write_report
+    from .sweep import DEMO_SWEEP_SAMPLES, QUICK_SWEEP, run_sweep
+    from .train import load_model
 
     needed = {"mha_nll", "mha"}
     if not needed & set(args.models):
@@ -112,38 +133,50 @@ def cmd_demo(args) -> int:
     t = time.perf_counter()
     frames = dict(QUICK_FRAMES if args.quick else DEFAULT_FRAMES)
     root = Path(args.data_root) if args.data_root else out / ("synthetic_quick" if args.quick else "synthetic")
-    print(f"[1/4] synthetic world → {root}")
+    print(f"[1/5] synthetic world → {root}")
     generate(root, SyntheticConfig(frames=frames, image_size=get_preset(args.preset).image_size, seed=args.seed),
              progress=not args.quiet)
     data = Data.load(root, args.preset, args.imu, progress=not args.quiet)
     timings["generate + load"] = time.perf_counter() - t
     t = time.perf_counter()
-    print(f"[2/4] training {', '.join(args.models)}")
+    paper = "mha" in args.models  # the paper's experiment: mha trained on nominal data only
+    print(f"[2/5] training {', '.join(args.models)}" + (", and mha on nominal data only" if paper else ""))
     epochs = args.epochs or (QUICK_EPOCHS if args.quick else None)
     histories = run_train(data, out / "checkpoints", args.preset, args.models, args.device, True, not args.quiet,
                           epochs=epochs)
+    if paper:
+        histories.update(run_train(data, out / "checkpoints", args.preset, ("mha",), args.device, True,
+                                   not args.quiet, nominal=True, epochs=epochs))
     timings["train"] = time.perf_counter() - t
     from .pipeline import load_models
 
     models = load_models(out / "checkpoints", args.models, args.device)
     t = time.perf_counter()
-    print("[3/4] evaluating under", ", ".join(DEGRADATIONS))
+    print("[3/5] evaluating under", ", ".join(DEGRADATIONS))
     ev = run_evaluate(data, models, out, tuple(DEGRADATIONS), args.device)
     timings["evaluate"] = time.perf_counter() - t
     t = time.perf_counter()
-    # the main configuration in uncertainty/, the paper's beside it in uncertainty/paper/
-    runs = [(n, m) for n, m in (("main", "mha_nll"), ("paper", "mha")) if m in models]
-    folders = {name: "uncertainty" if i == 0 else f"uncertainty/{name}" for i, (name, _) in enumerate(runs)}
-    print("[4/4] Laplace posteriors (" + ", ".join(f"{n}: {m}" for n, m in runs) + "): fit, tune, sample")
-    reports = {}
-    for name, kind in runs:
-        config = _uncertainty_config(args, name)
-        if args.quick:
-            config = replace(config, trials=4, samples=8, tune_samples=4)
-        reports[name] = run_uncertainty(data, models[kind], out / folders[name], config, not args.quiet)
+    # every configuration in uncertainty/<name>/: the main one and the paper's experiment
+    configs = [_uncertainty_config(args, n) for n in ("main", "paper")]
+    configs = [c for c in configs if (out / "checkpoints" / f"{c.checkpoint}.pt").is_file()]
+    if args.quick:
+        configs = [replace(c, trials=4, samples=8, tune_samples=4) for c in configs]
+    folders = {c.name: f"uncertainty/{c.name}" for c in configs}
+    print("[4/5] Laplace posteriors (" + ", ".join(f"{c.name}: {c.checkpoint}" for c in configs)
+          + "): fit, tune, sample")
+    reports, runs = {}, []
+    for config in configs:
+        model = load_model(out / "checkpoints" / f"{config.checkpoint}.pt", args.device)
+        reports[config.name] = run_uncertainty(data, model, out / folders[config.name], config, not args.quiet)
+        runs.append((config, model, lt.load_posterior(out / folders[config.name] / "posterior.pt", model)))
     timings["uncertainty"] = time.perf_counter() - t
+    t = time.perf_counter()
+    print("[5/5] severity sweep (reduced: " + ", ".join(f"{k} {v}" for k, v in QUICK_SWEEP.items()) + ")")
+    sweep = run_sweep(data, runs, out / "sweep", severities=QUICK_SWEEP, samples=DEMO_SWEEP_SAMPLES,
+                      progress=not args.quiet)
+    timings["sweep"] = time.perf_counter() - t
     timings["total"] = sum(timings.values())
-    path = write_report(out, ev, reports, timings, histories, args.preset, folders)
+    path = write_report(out, ev, reports, timings, histories, args.preset, folders, sweep)
     (out / "timings.json").write_text(json.dumps(timings, indent=1))
     print(f"report: {path} ({timings['total']:.0f} s)")
     return 0
@@ -180,6 +213,8 @@ def add_pipeline_commands(sub) -> None:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--time-budget", type=float, help="seconds per model")
     p.add_argument("--no-resume", action="store_true", help="start afresh even if a checkpoint exists")
+    p.add_argument("--nominal", action="store_true",
+                   help="train on nominal data only (checkpoints <out>/<model>_nominal.pt; the paper's experiment)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="t_rel / r_rel table under the degradation presets, trajectory figures")
@@ -193,10 +228,25 @@ def add_pipeline_commands(sub) -> None:
     _common(p)
     p.set_defaults(out="vio_out/uncertainty")
     p.add_argument("--checkpoint", default="vio_out/checkpoints/mha_nll.pt")
-    p.add_argument("--config", choices=["main", "paper"],
-                   help="the configuration the flags start from (default: main for mha_nll, paper otherwise)")
+    p.add_argument("--config", choices=["main", "paper", "constant_noise"],
+                   help="the configuration the flags start from (default: main for mha_nll, constant_noise "
+                        "otherwise; paper: the paper's experiment, for mha_nominal.pt)")
     _uncertainty_args(p)
     p.set_defaults(func=cmd_uncertainty)
+
+    p = sub.add_parser("sweep", help="the saved posteriors under every corruption at several severities (no refit)")
+    _common(p)
+    p.set_defaults(out="vio_out/sweep")
+    p.add_argument("--checkpoints", default="vio_out/checkpoints")
+    p.add_argument("--uncertainty", help="folder of the uncertainty step's <config>/posterior.pt and "
+                                         "uncertainty.json (default: CHECKPOINTS/../uncertainty)")
+    p.add_argument("--configs", default="main,paper", type=lambda t: [x for x in t.split(",") if x],
+                   help="comma-separated configurations to evaluate (default main,paper)")
+    p.add_argument("--corruption", help="one corruption of data/degrade.py's SWEEP (default: all)")
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                   help="with --corruption: evaluate it with this Degradation field set (repeatable)")
+    p.add_argument("--samples", type=int, help="posterior samples per prediction (default: the configuration's)")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("demo", help="everything on the synthetic world with the tiny preset; writes report.md")
     _common(p)

@@ -1,16 +1,20 @@
 """The showcase's Laplace step: fit a posterior, tune it blind, sample it under each corruption, report.
 
-Two configurations run side by side (docs/vio.md explains the difference):
+Configurations (docs/vio.md explains them):
 
-- ``main``: ``mha_nll`` (the MHA network that predicts its own log-variance) with the heteroscedastic
-  likelihood, a diagonal MC-Fisher posterior over every parameter, N and τ tuned as the paper does
-  (validation NLL in Optuna, nominal held-out windows);
-- ``paper``: the paper's recipe, ``mha`` with the diagonal MC Fisher over every parameter, N and τ tuned by
-  validation NLL in Optuna — on *nominal* held-out windows, so no test corruption is seen when tuning.
+- ``main``: ``mha_nll`` (the MHA network that predicts its own log-variance, trained with the corruptions
+  mixed in) with the heteroscedastic likelihood, a diagonal MC-Fisher posterior over every parameter fitted
+  on the mixed training windows, N and τ tuned by validation NLL in Optuna on nominal held-out windows; the
+  predictive variance is epistemic + the network's noise for the frame;
+- ``paper``: the paper's experiment as the paper ran it — ``mha`` trained on nominal data only (checkpoint
+  ``mha_nominal.pt``), the diagonal Laplace over every parameter fitted on the nominal training windows, the
+  MC predictive with the epistemic variance alone, N and τ tuned on nominal held-out windows by the NLL of
+  that epistemic variance;
+- ``constant_noise``: ``mha`` (corruptions mixed in) with one learned noise per output added to the
+  epistemic variance (not in the demo; ``uncertainty --config constant_noise``).
 
-Both are fitted on the training windows as the networks were trained (each window from one degradation
-preset, drawn at random) and evaluated on the test sequences, nominal and under each vision corruption, on
-the intervals that corruption hit.
+All are tuned blind to the test corruptions and evaluated on the test sequences, nominal and under each vision
+corruption, on the intervals that corruption hit (``uncertainty.summarise``).
 """
 
 from __future__ import annotations
@@ -23,11 +27,13 @@ from pathlib import Path
 import torch
 
 import laplace_toolkit as lt
+from laplace_toolkit import metrics
 
-from .data.degrade import degrade_split
+from .data.degrade import Degradation, degrade_split, degrade_with
+from .evaluate import window_batches
 from .plots import plot_calibration, plot_error_boxes, plot_uncertain_trajectory
 from .train import eval_loader, mixed_eval_loader
-from .uncertainty import SequenceUncertainty, sampled_outputs, summarise
+from .uncertainty import SequenceUncertainty, fit_noise_correlation, sampled_outputs, summarise
 
 POSE_LABELS = ("tx", "ty", "tz", "rx (pitch)", "ry (yaw)", "rz (roll)")
 CONDITIONS = ("nominal", "occlusion", "noise_blur", "missing_images", "vision")
@@ -40,12 +46,20 @@ class UncertaintyConfig:
     ``objective``: ``"evidence"`` tunes τ (and σ² for a constant noise) by the marginal likelihood, no
     validation data; ``"evidence+nll"`` adds the log likelihood of nominal held-out windows (MC predictive,
     ``tune_samples`` samples); ``"nll"`` / ``"crps"`` / ``"calibration"`` tune N and τ in Optuna on them
-    (``trials`` trials of ``tune_samples`` posterior samples). ``conditions``: nominal and the corruptions
-    the report is taken under; ``degraded`` the one the summary and figures compare with nominal.
+    (``trials`` trials of ``tune_samples`` posterior samples), ``"epistemic_nll"`` likewise by the Gaussian
+    NLL of the epistemic variance alone. ``noise``: ``"model"`` adds the noise (the network's own or the
+    likelihood's constant) to the epistemic variance, ``"none"`` reports the epistemic variance alone.
+    ``checkpoint``: the training checkpoint's name (``CKPT/<checkpoint>.pt``); ``training``: the windows the
+    posterior is fitted on, ``"mixed"`` (each from one degradation preset, as the network was trained) or
+    ``"nominal"``. ``conditions``: nominal and the corruptions the report is taken under; ``degraded`` the
+    one the summary and figures compare with nominal.
     """
 
     name: str = "main"
     model: str = "mha_nll"
+    checkpoint: str = "mha_nll"
+    training: str = "mixed"
+    noise: str = "model"
     structure: str = "diag"
     fisher: str = "mc"
     objective: str = "nll"
@@ -60,8 +74,10 @@ class UncertaintyConfig:
 
 
 MAIN = UncertaintyConfig()
-PAPER = UncertaintyConfig(name="paper", model="mha")
-CONFIGURATIONS = {c.name: c for c in (MAIN, PAPER)}
+PAPER = UncertaintyConfig(name="paper", model="mha", checkpoint="mha_nominal", training="nominal", noise="none",
+                          objective="epistemic_nll")
+CONSTANT_NOISE = UncertaintyConfig(name="constant_noise", model="mha", checkpoint="mha")
+CONFIGURATIONS = {c.name: c for c in (MAIN, PAPER, CONSTANT_NOISE)}
 
 
 def _likelihood(model) -> lt.Likelihood | None:
@@ -69,56 +85,120 @@ def _likelihood(model) -> lt.Likelihood | None:
     return lt.HeteroscedasticGaussianLikelihood() if getattr(model, "predicts_variance", False) else None
 
 
+def epistemic_nll(prediction: lt.Prediction, targets: torch.Tensor) -> float:
+    """Validation objective of an epistemic-only predictive: the Gaussian NLL with the epistemic variance."""
+    return float(metrics.gaussian_nll(prediction.mean, prediction.variance.clamp_min(1e-30), targets))
+
+
 def fit_and_tune(data, model, config: UncertaintyConfig, progress: bool = True) -> tuple[lt.Posterior, dict]:
-    """The posterior of ``model`` (fitted on the mixed training windows) and its tuning, blind to the test
-    corruptions; returns (posterior, timings and hyperparameters)."""
+    """The posterior of ``model`` (fitted on the ``config.training`` training windows) and its tuning, blind
+    to the test corruptions; returns (posterior, timings and hyperparameters)."""
     t0 = time.perf_counter()
-    post = lt.fit_laplace(model, mixed_eval_loader(data.mixed("train"), config.window, seed=config.seed),
-                          likelihood=_likelihood(model), structure=config.structure, fisher=config.fisher,
-                          subset=config.subset, seed=config.seed, progress=progress)
+    fit_data = (mixed_eval_loader(data.mixed("train"), config.window, seed=config.seed) if config.training == "mixed"
+                else eval_loader(data.train, config.window))
+    post = lt.fit_laplace(model, fit_data, likelihood=_likelihood(model), structure=config.structure,
+                          fisher=config.fisher, subset=config.subset, seed=config.seed, progress=progress)
     fit_s = time.perf_counter() - t0
     default = {"N": post.scale, "prior_precision": post.prior_precision, "noise_scale": post.noise_scale}
     t0 = time.perf_counter()
+    val = eval_loader(data.val, config.window)
     if config.objective == "evidence":
         lt.tune(post, progress=progress)
     elif config.objective == "evidence+nll":
-        lt.tune(post, eval_loader(data.val, config.window), objective="evidence+nll", n_samples=config.tune_samples,
-                seed=config.seed, progress=progress, method="mc")
+        lt.tune(post, val, objective="evidence+nll", n_samples=config.tune_samples, seed=config.seed,
+                progress=progress, method="mc")
     else:
-        lt.tune(post, eval_loader(data.val, config.window), n_trials=config.trials, objective=config.objective,
-                n_samples=config.tune_samples, seed=config.seed, progress=progress, method="mc")
+        objective = epistemic_nll if config.objective == "epistemic_nll" else config.objective
+        lt.tune(post, val, n_trials=config.trials, objective=objective, n_samples=config.tune_samples,
+                seed=config.seed, progress=progress, method="mc")
     tuned = {"N": post.scale, "prior_precision": post.prior_precision, "noise_scale": post.noise_scale}
     return post, {"fit_seconds": fit_s, "tune_seconds": time.perf_counter() - t0, "default": default,
                   "tuned": tuned}
 
 
-def sample_conditions(data, model, post: lt.Posterior, config: UncertaintyConfig
-                      ) -> dict[str, list[SequenceUncertainty]]:
-    """Per condition, every test sequence's :class:`SequenceUncertainty` (hits: the condition's intervals)."""
+def constant_noise(post: lt.Posterior, config: UncertaintyConfig) -> torch.Tensor:
+    """The constant noise variance (6,) added to the epistemic one (zeros for ``noise="none"``)."""
     noise = post.noise_variance.detach().cpu().float()
+    return torch.zeros_like(noise) if config.noise == "none" else noise
+
+
+@torch.no_grad()
+def noise_correlation(model, post: lt.Posterior, data, config: UncertaintyConfig) -> torch.Tensor:
+    """The noise's AR(1) coefficient across frames per output (6,), :func:`uncertainty.fit_noise_correlation`
+    of the MAP residuals standardised by the noise, on the nominal validation sequences (zeros when the
+    configuration adds no noise)."""
+    if config.noise == "none":
+        return torch.zeros(6, dtype=torch.float64)
+    model.eval()
+    noise, z = constant_noise(post, config), []
+    for seq in data.val.values():
+        out = torch.cat([model(i, u).flatten(0, 1) for (i, u), _, _ in window_batches(seq, config.window, 16)])
+        var = out[:, 6:].exp() if out.shape[-1] == 12 else noise.expand(len(out), 6)
+        z.append((out[:, :6] - seq.targets) / var.sqrt())
+    return fit_noise_correlation(z)
+
+
+def condition_items(post: lt.Posterior, model, config: UncertaintyConfig, test: dict, hits: dict[str, torch.Tensor],
+                    condition: str, correlation: torch.Tensor | None = None,
+                    samples: int | None = None) -> list[SequenceUncertainty]:
+    """Every sequence of ``test`` (already degraded) as a :class:`SequenceUncertainty` with its hit intervals
+    ``hits[name]`` (F−1,); ``samples`` posterior samples (default ``config.samples``)."""
+    noise = constant_noise(post, config)
+    items = []
+    for name, seq in test.items():
+        out = sampled_outputs(post, model, seq, samples or config.samples, config.window, config.seed)
+        if config.noise == "none":
+            out = out[..., :6]
+        items.append(SequenceUncertainty(name, condition, out, seq.targets, noise, hits[name], config.seed,
+                                         correlation))
+    return items
+
+
+def sample_conditions(data, model, post: lt.Posterior, config: UncertaintyConfig,
+                      correlation: torch.Tensor | None = None) -> dict[str, list[SequenceUncertainty]]:
+    """Per condition, every test sequence's :class:`SequenceUncertainty` (hits: the intervals the condition's
+    corruption touched, ``Hits.interval("any")``; nominal: all)."""
     out = {}
     for condition in config.conditions:
-        test, hits = degrade_split(data.test, condition)
-        out[condition] = [SequenceUncertainty(name, condition, sampled_outputs(post, model, seq, config.samples,
-                                                                               config.window, config.seed),
-                                              seq.targets, noise, hits[name].interval("any") if condition != "nominal"
-                                              else torch.ones(seq.frames - 1, dtype=torch.bool))
-                          for name, seq in test.items()]
+        if condition == "nominal":
+            test, hits = data.test, {n: torch.ones(s.frames - 1, dtype=torch.bool) for n, s in data.test.items()}
+        else:
+            test, found = degrade_split(data.test, condition)
+            hits = {n: h.interval("any") for n, h in found.items()}
+        out[condition] = condition_items(post, model, config, test, hits, condition, correlation)
+    return out
+
+
+def degraded_items(data, model, post: lt.Posterior, config: UncertaintyConfig, degradation: Degradation,
+                   seed_name: str, correlation: torch.Tensor | None = None, samples: int | None = None
+                   ) -> list[SequenceUncertainty]:
+    """:func:`condition_items` of the test sequences under ``degradation`` (seeded as ``seed_name``)."""
+    test, found = degrade_with(data.test, degradation, seed_name)
+    return condition_items(post, model, config, test, {n: h.interval("any") for n, h in found.items()}, seed_name,
+                           correlation, samples)
+
+
+def summaries(per: dict[str, list[SequenceUncertainty]]) -> dict[str, dict]:
+    """:func:`uncertainty.summarise` of every condition; a corrupted one against nominal on its hit intervals
+    (with ``nominal_on_hits``: nominal's own measures on those intervals)."""
+    nominal = per["nominal"]
+    out = {"nominal": summarise(nominal)}
+    for condition, items in per.items():
+        if condition != "nominal":
+            out[condition] = summarise(items, nominal)
+            out[condition]["nominal_on_hits"] = summarise(nominal, on=[u.hits for u in items], paths=False)
     return out
 
 
 def run_uncertainty(data, model, out: Path, config: UncertaintyConfig | None = None, progress: bool = True) -> dict:
-    """Fit, tune and sample one configuration; figures and ``uncertainty.json`` under ``out``."""
+    """Fit, tune and sample one configuration; figures, ``uncertainty.json`` and ``posterior.pt`` under
+    ``out``. The report's ``noise_correlation`` is the AR(1) coefficient its sampled paths use."""
     config = config or UncertaintyConfig()
     out.mkdir(parents=True, exist_ok=True)
     post, info = fit_and_tune(data, model, config, progress)
-    per = sample_conditions(data, model, post, config)
-    nominal = per["nominal"]
-    summary = {"nominal": summarise(nominal)}
-    for condition, items in per.items():
-        if condition != "nominal":
-            summary[condition] = summarise(items, nominal)
-            summary[condition]["nominal_on_hits"] = summarise(nominal, on=[u.hits for u in items])
+    correlation = noise_correlation(model, post, data, config)
+    per = sample_conditions(data, model, post, config, correlation)
+    summary = summaries(per)
     degraded = config.degraded if config.degraded in per else list(per)[-1]
     for cond in ("nominal", degraded):
         for u in per[cond]:
@@ -129,14 +209,16 @@ def run_uncertainty(data, model, out: Path, config: UncertaintyConfig | None = N
               for cond in ("nominal", degraded)}
     hit = torch.cat([u.hits for u in per[degraded]]).numpy()
     dims = {"z-translation (m)": 2, "pitch rx (rad)": 3}
-    _save(plot_error_boxes(pooled["nominal"], tuple(a[hit] for a in pooled[degraded]), dims),
+    _save(plot_error_boxes(pooled["nominal"], tuple(a[hit] for a in pooled[degraded]), dims,
+                           labels=("nominal (all intervals)", f"{degraded} (hit intervals)")),
           out / "uncertainty_vs_error.png")
+    nominal = per["nominal"]
     mean, var = torch.cat([u.mean for u in nominal]), torch.cat([u.variance for u in nominal])
     tgt = torch.cat([u.targets for u in nominal])
     _save(plot_calibration(mean, var, tgt, title=f"{config.name}: calibration, nominal test sequences"),
           out / "calibration.png")
     report = {"config": asdict(config), "num_params": post.num_params, "likelihood": type(post.likelihood).__name__,
-              **info, "summary": summary, "labels": list(POSE_LABELS)}
+              **info, "noise_correlation": correlation.tolist(), "summary": summary, "labels": list(POSE_LABELS)}
     (out / "uncertainty.json").write_text(json.dumps(report, indent=1))
     post.save(out / "posterior.pt")
     return report
@@ -150,26 +232,43 @@ def _save(fig, path: Path) -> None:
     plt.close(fig)
 
 
+def _fmt(values, digits: int = 2) -> str:
+    return " ".join(f"{v:.{digits}f}" for v in values)
+
+
 def uncertainty_markdown(report: dict) -> str:
-    """One configuration's section of the report: its posterior and, per condition on the hit intervals,
-    the std ratio to nominal, Spearman, NLL, miscalibration and end-of-path std."""
+    """One configuration's section of the report: its posterior and, per condition on the hit intervals, the
+    RMS error and std ratios to nominal on the same intervals, the epistemic std ratio, the RMS z-score,
+    Spearman, NLL, miscalibration, and over each whole test path the ±2σ band coverage and the end-of-path
+    std against the end-of-path error."""
     c, s = report["config"], report["summary"]
     structure = {"diag": "Diagonal", "kfac": "KFAC", "full": "Full"}.get(c["structure"], c["structure"])
     tuned = report["tuned"]
     how = {"evidence": "τ by the evidence (no validation data)",
            "evidence+nll": "τ by the evidence plus the log likelihood of nominal held-out windows"}.get(
         c["objective"], f"N and τ by validation {c['objective']} on nominal held-out windows in {c['trials']} trials")
-    lines = [f"**{c['name']}** — `{c['model']}`, {report['likelihood']}, {structure} Laplace ({c['fisher']} "
-             f"Fisher) over {report['num_params']:,} parameters; {how}: N = {tuned['N']:.3g}, τ = "
-             f"{tuned['prior_precision']:.3g} (fit {report['fit_seconds']:.1f} s, tuning "
-             f"{report['tune_seconds']:.1f} s).",
-             "", "| condition | hit intervals | std ratio to nominal (per output) | mean ratio | Spearman (per output) "
-             "| NLL | miscal. area | end-of-path std (m) |", "|---|---|---|---|---|---|---|---|"]
+    variance = "epistemic variance only" if c.get("noise") == "none" else "epistemic + noise variance"
+    lines = [f"**{c['name']}** — `{c['model']}` (checkpoint `{c.get('checkpoint', c['model'])}`, posterior fitted on "
+             f"{c.get('training', 'mixed')} training windows), {report['likelihood']}, {structure} Laplace "
+             f"({c['fisher']} Fisher) over {report['num_params']:,} parameters, MC predictive with the {variance}; "
+             f"{how}: N = {tuned['N']:.3g}, τ = {tuned['prior_precision']:.3g} (fit {report['fit_seconds']:.1f} s, "
+             f"tuning {report['tune_seconds']:.1f} s). Noise correlation across frames (AR(1), sampled paths): "
+             f"{_fmt(report.get('noise_correlation', [0.0] * 6))}.", "",
+             "Per output (tx ty tz pitch yaw roll), on the intervals the condition hit; ratios are RMS degraded / "
+             "RMS nominal on the same intervals, z = sqrt(mean e²/var):", "",
+             "| condition | hit intervals | error ratio | std ratio | epistemic std ratio | z_rms "
+             "| Spearman(\\|e\\|, std) | NLL | miscal. |", "|---|---|---|---|---|---|---|---|---|"]
     for cond, m in s.items():
-        ratio = " ".join(f"{r:.2f}" for r in m.get("std_ratio", [1.0] * 6))
-        mean_ratio = f"**{m['mean_std_ratio']:.2f}×**" if "mean_std_ratio" in m else "–"
-        lines.append(f"| {cond} | {m['intervals']} | {ratio} | {mean_ratio} | "
-                     + " ".join(f"{r:.2f}" for r in m["spearman"])
-                     + f" | {m['nll']:.2f} | {m['miscalibration']:.3f} | {m['end_position_std']:.2f} |")
+        dash = "–"
+        lines.append(f"| {cond} | {m['intervals']} | {_fmt(m['error_ratio']) if 'error_ratio' in m else dash} | "
+                     f"{_fmt(m['std_ratio']) if 'std_ratio' in m else dash} | "
+                     f"{_fmt(m['epistemic_std_ratio']) if 'epistemic_std_ratio' in m else dash} | {_fmt(m['z_rms'])} | "
+                     f"{_fmt(m['spearman'])} | {m['nll']:.2f} | {m['miscalibration']:.3f} |")
+    lines += ["", "Whole test paths (sampled trajectories, noise correlated across frames): ground truth inside the "
+              "±2σ x-z ellipse, and the end-of-path position std against the end-of-path error (mean over sequences):",
+              "", "| condition | band coverage per sequence | end-of-path std (m) | end-of-path error (m) |",
+              "|---|---|---|---|"]
+    for cond, m in s.items():
+        cover = " ".join(f"{k}: {100 * v:.0f} %" for k, v in m["band_coverage"].items())
+        lines.append(f"| {cond} | {cover} | {m['end_position_std']:.2f} | {m['end_position_error']:.2f} |")
     return "\n".join(lines)
-

@@ -1,14 +1,17 @@
 """The noise model of ``mha_nll``, refitted on held-out windows after training, the means untouched.
 
-``mha_nll`` predicts a log-variance per output, ``s = W_s h + b_s + G · log(|μ| + ε)`` (h: the pose head's
-input; μ: the six predicted poses; G (6, 6) ``noise_gain`` and ε (6,) ``noise_floor`` buffers of the
-network). The NLL fine-tuning barely moves ``W_s`` from its start, and what it learns does not carry to
-unseen frames. So after training :func:`fit_noise_head` refits the noise on the validation windows as a
-power law in the predicted motion,
+``mha_nll`` predicts a log-variance per output, ``s = W_s h + b_s + G · log(|μ| + ε) + H · c`` (h: the pose
+head's input; μ: the six predicted poses; c: ``models.networks.sensor_features`` of the images, what the
+camera delivered — a repeated frame, the frames a delivered one catches up, the frame-difference energy;
+G (6, 6) ``noise_gain``, ε (6,) ``noise_floor`` and H (6, 3) ``sensor_gain`` buffers of the network). The
+NLL fine-tuning barely moves ``W_s`` from its start, and what it learns does not carry to unseen frames. So
+after training :func:`fit_noise_head` refits the noise on the validation windows (with the corruptions
+mixed in) as a power law in the predicted motion and a log-linear map of the sensor features,
 
-    s_d = b_d + Σ_k G_dk log(|μ_k| + ε_k),     W_s = 0,
+    s_d = b_d + Σ_k G_dk log(|μ_k| + ε_k) + Σ_j H_dj c_j,     W_s = 0,
 
-an odometer's error growing with the distance and angle it measures. Per output it minimises the penalised
+an odometer's error growing with the distance and angle it measures, and with what the sensors failed to
+deliver. Per output it minimises the penalised
 Gaussian NLL ``mean ½(s + r² e^{−s}) + ½ρ_d ‖w_d‖²`` over the standardised features (convex; L-BFGS), with
 ε = c · mean|μ| and ρ_d chosen by leave-one-sequence-out validation (a sequence's degraded copies
 ``name|preset`` are left out together). The head's input h was measured as a feature too
@@ -21,10 +24,13 @@ import torch
 
 from .data.windows import MIX_SEP, WindowLoader
 from .models import OdometryNet
+from .models.networks import sensor_features
 
 PENALTIES = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 #: ε = c · mean|μ| per output; c chosen among these by held-out NLL
 FLOOR_FRACTIONS = (1e-3, 1e-2, 1e-1)
+#: what the refit reads (``history["noise_head"]["inputs"]``; a checkpoint fitted on less is refitted)
+NOISE_INPUTS = "motion+sensors"
 
 
 @torch.no_grad()
@@ -44,6 +50,11 @@ def noise_fit_data(model: OdometryNet, loader, device: str = "cpu") -> tuple[tor
     finally:
         hook.remove()
     return torch.cat(features).double(), torch.cat(means).double(), torch.cat(squares).double()
+
+
+def sensor_fit_data(loader) -> torch.Tensor:
+    """Per frame of ``loader``, in its order: :func:`models.networks.sensor_features` (n, 3), float64."""
+    return torch.cat([sensor_features(images).flatten(0, -2) for (images, _), _ in loader]).double()
 
 
 def fit_log_variance(x: torch.Tensor, squares: torch.Tensor, penalty: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -126,17 +137,24 @@ def _standardise(f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
 
 
 def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor, penalties=PENALTIES,
-                     fractions=FLOOR_FRACTIONS) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
-    """The power law ``s = c₀ + G log(|μ| + ε)`` fitted to squared residuals (module docstring): ε = c·mean|μ|
-    with the fraction c whose best penalties give the least :func:`held_out_nll` summed over the outputs, and
-    those penalties; with one group (nothing to validate on), the largest c and penalty.
-    mu, squares (n, 6), groups (n,) → ε (6,), G (6, 6), c₀ (6,), ``{"floor_fraction", "penalties"}``."""
+                     fractions=FLOOR_FRACTIONS, sensors: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+    """The power law ``s = c₀ + G [log(|μ| + ε), sensors]`` fitted to squared residuals (module docstring):
+    ε = c·mean|μ| with the fraction c whose best penalties give the least :func:`held_out_nll` summed over
+    the outputs, and those penalties; with one group (nothing to validate on), the largest c and penalty.
+    mu, squares (n, 6), groups (n,), sensors (n, k) or None → ε (6,), G (6, 6 + k), c₀ (6,),
+    ``{"floor_fraction", "penalties"}``."""
+
+    def features(floor: torch.Tensor) -> torch.Tensor:
+        f = motion_features(mu, floor)
+        return f if sensors is None else torch.cat([f, sensors.to(f)], 1)
+
     if len(groups.unique()) < 2:
         c, chosen = float(max(fractions)), [float(max(penalties))] * squares.shape[1]
     else:
         best = None
         for fraction in fractions:
-            x, _, _ = _standardise(motion_features(mu, fraction * mu.abs().mean(0)))
+            x, _, _ = _standardise(features(fraction * mu.abs().mean(0)))
             scores = held_out_nll(x, squares, groups, penalties)  # (P, D)
             total = float(scores.min(0).values.sum())
             if best is None or total < best[0]:
@@ -144,7 +162,7 @@ def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tens
         _, c, scores = best
         chosen = [float(penalties[i]) for i in scores.argmin(0).tolist()]
     floor = c * mu.abs().mean(0)
-    x, mean, std = _standardise(motion_features(mu, floor))
+    x, mean, std = _standardise(features(floor))
     w, b = fit_per_output(x, squares, chosen)
     gain = (w / std[:, None]).T  # x w + b with x = (f − mean) / std is G f + c₀
     return floor, gain, b - (mean / std) @ w, {"floor_fraction": float(c), "penalties": chosen}
@@ -152,18 +170,21 @@ def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tens
 
 def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=PENALTIES, fractions=FLOOR_FRACTIONS,
                    device: str = "cpu") -> dict:
-    """Refit ``model``'s noise on ``loader``'s frames as a power law in its predicted motion
-    (:func:`fit_motion_noise`): sets ``noise_floor`` ε, ``noise_gain`` G and the head's log-variance rows
-    (weights 0, biases from c₀). Returns ``{"floor_fraction": c, "penalties": ρ (6,)}``."""
+    """Refit ``model``'s noise on ``loader``'s frames as a power law in its predicted motion and a log-linear
+    map of the sensor features (:func:`fit_motion_noise`): sets ``noise_floor`` ε, ``noise_gain`` G,
+    ``sensor_gain`` H and the head's log-variance rows (weights 0, biases from c₀). Returns
+    ``{"floor_fraction": c, "penalties": ρ (6,), "inputs": NOISE_INPUTS}``."""
     if not model.predicts_variance:
         raise ValueError(f"{model.name} predicts no variance to fit")
     _, mu, squares = noise_fit_data(model, loader, device)
-    floor, gain, constant, chosen = fit_motion_noise(mu, squares, sequence_groups(loader), penalties, fractions)
+    floor, gain, constant, chosen = fit_motion_noise(mu, squares, sequence_groups(loader), penalties, fractions,
+                                                     sensor_fit_data(loader))
     # s = b_h·scale + offset + G f, so b_h = (c₀ − offset) / scale
     scale, offset = model.output_scale[6:].double(), model.output_offset[6:].double()
     with torch.no_grad():
         model.noise_floor.copy_(floor.to(model.noise_floor))
-        model.noise_gain.copy_(gain.to(model.noise_gain))
+        model.noise_gain.copy_(gain[:, :6].to(model.noise_gain))
+        model.sensor_gain.copy_(gain[:, 6:].to(model.sensor_gain))
         model.head.weight[6:] = 0.0
         model.head.bias[6:] = ((constant - offset) / scale).to(model.head.bias)
-    return chosen
+    return {**chosen, "inputs": NOISE_INPUTS}

@@ -17,7 +17,11 @@ from .laplace_step import UncertaintyConfig, run_uncertainty, uncertainty_markdo
 from .models import MODEL_NAMES, get_preset
 from .models.networks import NLL_SUFFIX
 from .plots import plot_training, plot_trajectories
+from .sweep import sweep_markdown
 from .train import get_train_config, load_model, load_split, mix_degradations, split_validation, train_model
+
+#: the checkpoint suffix of a network trained on nominal data only
+NOMINAL_SUFFIX = "_nominal"
 
 __all__ = ["Data", "UncertaintyConfig", "load_models", "run_evaluate", "run_train", "run_uncertainty",
            "uncertainty_markdown", "write_report"]
@@ -68,21 +72,25 @@ def save_figure(fig, path: Path) -> Path:
 
 
 def run_train(data: Data, out: Path, preset: str = "tiny", models=MODEL_NAMES, device: str = "cpu",
-              resume: bool = True, progress: bool = True, **overrides) -> dict[str, dict]:
-    """Train every network in ``models``; checkpoints ``out/<kind>.pt``; returns the histories."""
+              resume: bool = True, progress: bool = True, nominal: bool = False, **overrides) -> dict[str, dict]:
+    """Train every network in ``models`` with the corruptions mixed in (checkpoints ``out/<kind>.pt``), or
+    with ``nominal`` on nominal data only (``out/<kind>_nominal.pt``); returns the histories by checkpoint
+    name."""
     histories = {}
     config = get_train_config(preset, **overrides)
     trained = {}
+    train, val = (data.train, data.val) if nominal else (data.mixed("train"), data.mixed("val"))
+    suffix = NOMINAL_SUFFIX if nominal else ""
     for kind in models:  # mha_nll starts from the trained mha when both are asked for
         t0 = time.perf_counter()
         start = trained.get(kind.removesuffix(NLL_SUFFIX)) if kind.endswith(NLL_SUFFIX) else None
-        trained[kind], history = train_model(kind, data.mixed("train"), data.mixed("val"), preset, config,
-                                             out / f"{kind}.pt", resume, device, progress, start_from=start)
-        histories[kind] = history
+        trained[kind], history = train_model(kind, train, val, preset, config, out / f"{kind}{suffix}.pt", resume,
+                                             device, progress, start_from=start)
+        histories[kind + suffix] = history
         if progress and rank_world()[0] == 0:
-            print(f"  {kind:<7} {len(history['train'])} epochs, best validation loss {history['best_val']:.4f} "
-                  f"(epoch {history['best_epoch'] + 1}), {time.perf_counter() - t0:.0f} s")
-    if rank_world()[0] == 0:
+            print(f"  {kind + suffix:<11} {len(history['train'])} epochs, best validation loss "
+                  f"{history['best_val']:.4f} (epoch {history['best_epoch'] + 1}), {time.perf_counter() - t0:.0f} s")
+    if rank_world()[0] == 0 and not nominal:
         save_figure(plot_training(histories), out / "training.png")
     return histories
 
@@ -107,23 +115,25 @@ def run_evaluate(data: Data, models: dict, out: Path, degradations=tuple(DEGRADA
 
 
 def write_report(out: Path, ev: Evaluation, unc: dict[str, dict], timings: dict, histories: dict, preset: str,
-                 folders: dict[str, str] | None = None) -> Path:
+                 folders: dict[str, str] | None = None, sweep: dict | None = None) -> Path:
     """``report.md`` embedding the table and every figure. ``unc``: the Laplace reports by configuration
-    name, the first the main one; ``folders``: where each one's figures are, relative to ``out``."""
+    name, the first the main one; ``folders``: where each one's figures are, relative to ``out``; ``sweep``:
+    the severity sweep's report (figures in ``out/sweep``)."""
     folders = folders or {name: f"uncertainty/{name}" for name in unc}
     lines = ["# MHA-VIO on the synthetic KITTI-format world", "",
              f"Preset `{preset}`; test sequences {', '.join(ev.ground_truth)}. t_rel in %, r_rel in °/100 m "
              "(KITTI devkit, segments of 100–800 m). Degradations of `examples/vio_mha/data/degrade.py` (the "
              "paper states the 200×200 occlusion; the other figures are this project's, see docs/vio.md); "
-             "every network is trained and model-selected with them mixed in.", "",
+             "every network of the table is trained and model-selected with them mixed in.", "",
              table_markdown(ev), "", gaps_note(ev), "",
              "Training: " + ", ".join(f"{k} {len(h['train'])} epochs (best val {h['best_val']:.3f})"
                                       for k, h in histories.items()) + ".", "",
              "![training](checkpoints/training.png)", "", "## Trajectories (Fig. 2)", ""]
     lines += [f"![trajectories {n}](trajectories_{n}.png)" for n in ev.ground_truth]
     lines += ["", "## Laplace uncertainty (Fig. 4, Fig. 5)", "",
-              "Per condition, on the test intervals its corruption hit (nominal: all); the std is the predictive "
-              "one, sqrt(epistemic + noise); tuning never sees a corrupted window.", ""]
+              "Per condition, on the test intervals its corruption hit (nominal: all), against the same intervals "
+              "undegraded; N and τ are tuned on nominal held-out windows, so tuning never sees a corrupted window.",
+              ""]
     for name, report in unc.items():
         folder = folders[name]
         degraded = report["config"]["degraded"]
@@ -133,6 +143,14 @@ def write_report(out: Path, ev: Evaluation, unc: dict[str, dict], timings: dict,
                          f"![±2σ {n} {degraded}]({folder}/uncertainty_{n}_{degraded}.png)")
         lines += ["", f"![uncertainty vs error]({folder}/uncertainty_vs_error.png)",
                   f"![calibration]({folder}/calibration.png)", ""]
+    if sweep is not None:
+        lines += ["## Severity sweep", "",
+                  f"The saved posteriors (no refit) under each corruption at several severities, "
+                  f"{sweep['samples'] or 'the configuration’s'} posterior samples per prediction; one point per "
+                  "corruption × severity × output (`sweep/sweep.json`). On the diagonal the std widens exactly as "
+                  "much as the error grows.", "", "![sweep](sweep/sweep.png)", ""]
+        lines += [f"![Fig. 5 {k}](sweep/{v['file']})" for k, v in sweep["fig5"].items()]
+        lines += ["", sweep_markdown(sweep), ""]
     lines += ["## Timings", "", "| step | seconds |", "|---|---|"] + [f"| {k} | {v:.0f} |" for k, v in timings.items()]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")

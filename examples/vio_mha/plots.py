@@ -7,6 +7,8 @@ the paper.
 
 from __future__ import annotations
 
+import json
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -64,7 +66,11 @@ def _band(x: np.ndarray, z: np.ndarray, cov_xz: np.ndarray, k: float = 2.0) -> n
 
 def plot_uncertain_trajectory(samples: np.ndarray, ground_truth: np.ndarray, title: str, k: float = 2.0,
                               ax=None) -> Figure:
-    """Mean of sampled trajectories (S, F, 4, 4) with a shaded ±kσ region, against ground truth (Fig. 4)."""
+    """Mean of sampled trajectories (S, F, 4, 4) with a shaded ±kσ region, against ground truth (Fig. 4).
+
+    The band is drawn ±kσ across the mean path (σ² = nᵀ Σ n, Σ the sampled x-z covariance, n the normal);
+    ``SequenceUncertainty.band_coverage`` counts a frame inside when its ground truth lies in the ±kσ
+    ellipse of Σ."""
     fig = None
     if ax is None:
         fig, ax = plt.subplots(figsize=(5.5, 5.0))
@@ -75,7 +81,7 @@ def plot_uncertain_trajectory(samples: np.ndarray, ground_truth: np.ndarray, tit
     ax.add_patch(Polygon(_band(mean[:, 0], mean[:, 1], cov, k), closed=True, facecolor="0.6", alpha=0.45,
                          edgecolor="none", label=f"±{k:g}σ"))
     ax.plot(*_xz(ground_truth), color=GT_COLOUR, lw=2.2, label="ground truth")
-    ax.plot(mean[:, 0], mean[:, 1], color=MODEL_COLOURS["mha"], lw=1.4, label="MHA (posterior mean)")
+    ax.plot(mean[:, 0], mean[:, 1], color=MODEL_COLOURS["mha"], lw=1.4, label=f"mean of {len(p)} sampled paths")
     ax.set_title(title)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
@@ -89,11 +95,11 @@ def plot_uncertain_trajectory(samples: np.ndarray, ground_truth: np.ndarray, tit
 
 
 def plot_error_boxes(nominal: tuple[np.ndarray, np.ndarray], degraded: tuple[np.ndarray, np.ndarray],
-                     dims: dict[str, int], bins: int = 5) -> Figure:
+                     dims: dict[str, int], bins: int = 5, labels: tuple[str, str] = ("nominal", "degraded")) -> Figure:
     """Box plots of predicted std per error bin, nominal (green) vs degraded (blue) (Fig. 5).
 
-    ``nominal``, ``degraded``: (errors (n, 6), stds (n, 6)); ``dims``: {label: output index}. Bins are
-    quantiles of the pooled errors of each output.
+    ``nominal``, ``degraded``: (errors (n, 6), stds (n, 6)); ``dims``: {label: output index}; ``labels``: the
+    legend's names of the two. Bins are quantiles of the pooled errors of each output.
     """
     fig, axes = plt.subplots(1, len(dims), figsize=(5.5 * len(dims), 4.2), squeeze=False)
     for ax, (label, d) in zip(axes[0], dims.items()):
@@ -116,8 +122,52 @@ def plot_error_boxes(nominal: tuple[np.ndarray, np.ndarray], degraded: tuple[np.
         ax.set_xlabel(f"absolute error of {label}")
         ax.set_ylabel(f"predicted std of {label}")
         ax.grid(alpha=0.3, axis="y")
-        ax.legend(handles=[Patch(color=NOMINAL_COLOUR, alpha=0.6, label="nominal"),
-                           Patch(color=DEGRADED_COLOUR, alpha=0.6, label="degraded")], fontsize=8, loc="upper left")
+        ax.legend(handles=[Patch(color=NOMINAL_COLOUR, alpha=0.6, label=labels[0]),
+                           Patch(color=DEGRADED_COLOUR, alpha=0.6, label=labels[1])], fontsize=8, loc="upper left")
+    fig.tight_layout()
+    return fig
+
+
+SWEEP_COLOURS = {"occlusion": "tab:blue", "noise_blur": "tab:orange", "missing_images": "tab:red",
+                 "gyro_bias": "tab:purple", "accel_noise": "tab:brown", "missing_imu": "tab:olive"}
+
+
+def plot_sweep(cells: list[dict], min_intervals: int = 100) -> Figure:
+    """The severity sweep: per configuration a panel of std ratio against error ratio (log-log), one point per
+    corruption × severity × output (larger: harsher; hollow: fewer than ``min_intervals`` hit intervals),
+    the diagonal (a std that widens exactly as the error grows) and the ±0.75× tracking line. ``cells``:
+    the ``sweep.json`` cells; for an epistemic-only configuration the std ratio is the epistemic one."""
+    configs = list(dict.fromkeys(c["configuration"] for c in cells))
+    fig, axes = plt.subplots(1, len(configs), figsize=(5.6 * len(configs), 5.0), squeeze=False)
+    for ax, conf in zip(axes[0], configs):
+        mine = [c for c in cells if c["configuration"] == conf]
+        ranks: dict[str, list] = {}
+        for c in mine:
+            ranks.setdefault(c["corruption"], [])
+            key = json.dumps(c["severity"], sort_keys=True)
+            if key not in ranks[c["corruption"]]:
+                ranks[c["corruption"]].append(key)
+        values = [v for c in mine for v in (c["error_ratio"], c["std_ratio"]) if v > 0 and np.isfinite(v)]
+        lo, hi = min(values + [0.9]) / 1.05, max(values + [1.1]) * 1.05
+        ax.plot([lo, hi], [lo, hi], color="k", lw=1, label="std ratio = error ratio")
+        ax.plot([lo, hi], [0.75 * lo, 0.75 * hi], color="k", lw=0.8, ls=":", label="0.75 × error ratio")
+        for name, keys in ranks.items():
+            for rank, key in enumerate(keys):
+                pts = [c for c in mine if c["corruption"] == name and json.dumps(c["severity"], sort_keys=True) == key]
+                few = pts[0]["intervals"] < min_intervals
+                colour = SWEEP_COLOURS.get(name, "0.4")
+                ax.scatter([c["error_ratio"] for c in pts], [c["std_ratio"] for c in pts], s=18 + 22 * rank,
+                           facecolors="none" if few else colour, edgecolors=colour, alpha=0.8,
+                           label=name if rank == 0 else None)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlim(lo, hi)
+        ax.set_ylim(lo, hi)
+        ax.set_xlabel("RMS error ratio, hit intervals degraded / undegraded")
+        ax.set_ylabel("RMS std ratio (same intervals)")
+        ax.set_title(f"{conf}: does the std widen as the error grows?")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     return fig
 
@@ -147,4 +197,5 @@ def plot_training(histories: dict[str, dict]) -> Figure:
     return fig
 
 
-__all__ = ["plot_calibration", "plot_error_boxes", "plot_training", "plot_trajectories", "plot_uncertain_trajectory"]
+__all__ = ["plot_calibration", "plot_error_boxes", "plot_sweep", "plot_training", "plot_trajectories",
+           "plot_uncertain_trajectory"]

@@ -27,7 +27,7 @@ from .data.kitti import load_sequence
 from .data.windows import MIX_SEP, SequenceTensors, WindowLoader, contiguous_windows, random_windows, sequence_tensors
 from .distributed import barrier, rank_world, share, stop_all, wrap
 from .models import OdometryNet, build_model, get_preset
-from .noise_head import fit_noise_head
+from .noise_head import NOISE_INPUTS, fit_noise_head
 
 BETA = 1000.0
 
@@ -297,7 +297,7 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
             break
     if best_state is not None:
         load_weights(model, best_state)
-    if model.predicts_variance and not history.get("noise_head"):  # a checkpoint of 0.x has none: refitted
+    if model.predicts_variance and history.get("noise_head", {}).get("inputs") != NOISE_INPUTS:  # older: refitted
         history["noise_head"] = fit_noise_head(model, val_data, device=device)
         if checkpoint and rank == 0 and checkpoint.is_file():
             state = torch.load(checkpoint, map_location=device, weights_only=False)
@@ -309,9 +309,10 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
 
 def load_weights(model: OdometryNet, state: dict) -> None:
     """``model.load_state_dict(state)``, where a checkpoint written before the noise model's buffers existed
-    (``noise_gain``, ``noise_floor``) keeps their defaults — a gain of zero, the outputs it was saved with."""
+    (``noise_gain``, ``noise_floor``, ``sensor_gain``) keeps their defaults — a gain of zero, the outputs it
+    was saved with."""
     missing, unexpected = model.load_state_dict(state, strict=False)
-    if unexpected or set(missing) - {"noise_gain", "noise_floor"}:
+    if unexpected or set(missing) - {"noise_gain", "noise_floor", "sensor_gain"}:
         raise RuntimeError(f"checkpoint does not fit {model.name}: missing {missing}, unexpected {unexpected}")
 
 

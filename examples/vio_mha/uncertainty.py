@@ -1,12 +1,19 @@
 """Laplace uncertainty for a trained odometry network, through the library's public API only.
 
 A posterior's S parameter samples (``functional_call``) give, per relative pose, the epistemic variance of
-the predicted mean; the noise is the model's own ``e^s`` (``mha_nll``) or the learned constant noise. The
-predictive std is ``sqrt(epistemic + noise)``. Sampled trajectories compose, per parameter sample, the
-sampled relative poses ``μ_θ + sqrt(noise_θ)·ε``, which gives a position spread along the path.
+the predicted mean; the noise is the model's own ``e^s`` (``mha_nll``) or the learned constant noise, or none
+(an epistemic-only configuration). The predictive variance is ``epistemic + noise``. Sampled trajectories
+compose, per parameter sample, the sampled relative poses ``μ_θ + sqrt(noise_θ)·ε``, where ε is correlated
+across frames (an AR(1) per output, :func:`fit_noise_correlation`), which gives a position spread along
+the path.
 
-Every summary is taken on the intervals a corruption hit (``Hits.interval``): the std ratio compares the
-same intervals degraded and nominal.
+Every per-interval measure is a root mean square over the intervals a corruption hit (``Hits.interval``),
+compared with the same intervals undegraded (:func:`summarise`):
+
+- ``error_ratio``: RMS error degraded / nominal;
+- ``std_ratio``: RMS predictive std, ``sqrt(mean var)``, degraded / nominal;
+- ``epistemic_std_ratio``: the same for the epistemic variance alone;
+- ``z_rms``: ``sqrt(mean(e² / var))`` (1 for a calibrated Gaussian).
 """
 
 from __future__ import annotations
@@ -26,6 +33,9 @@ from .evaluate import window_batches
 from .geometry import integrate
 from .models import OdometryNet
 
+#: frames per block whose summed standardised residual fits the noise correlation
+CORRELATION_BLOCK = 40
+
 
 @torch.no_grad()
 def sampled_outputs(posterior: lt.Posterior, model: OdometryNet, seq: SequenceTensors, n_samples: int = 30,
@@ -40,12 +50,58 @@ def sampled_outputs(posterior: lt.Posterior, model: OdometryNet, seq: SequenceTe
     return torch.stack(out)
 
 
+def ar1_normal(shape: tuple[int, ...], rho: Tensor, gen: torch.Generator) -> Tensor:
+    """Standard normal noise (..., T, D) correlated along T as an AR(1) per output d:
+    ``ε_0 = η_0``, ``ε_t = ρ_d ε_{t−1} + sqrt(1 − ρ_d²) η_t``, η i.i.d. N(0, 1); ``rho`` (D,)."""
+    eta = torch.randn(shape, generator=gen, dtype=torch.float64)
+    rho = rho.double()
+    out = torch.empty_like(eta)
+    out[..., 0, :] = eta[..., 0, :]
+    keep = (1 - rho ** 2).sqrt()
+    for t in range(1, shape[-2]):
+        out[..., t, :] = rho * out[..., t - 1, :] + keep * eta[..., t, :]
+    return out
+
+
+def ar1_block_variance(rho: float, length: int) -> float:
+    """``Var(Σ_{t<L} ε_t) / L`` of a unit-variance AR(1) with coefficient ρ: ``1 + 2 Σ_k (1 − k/L) ρ^k``."""
+    k = np.arange(1, length)
+    return float(1 + 2 * np.sum((1 - k / length) * rho ** k))
+
+
+def fit_noise_correlation(z: list[Tensor], block: int = CORRELATION_BLOCK) -> Tensor:
+    """Per output, the AR(1) coefficient ρ ∈ [0, 0.999] whose :func:`ar1_block_variance` equals the mean
+    of ``(Σ z)² / L`` over non-overlapping blocks of L = ``block`` frames of the standardised residuals
+    ``z`` (one (T, D) tensor per sequence, ``r / sqrt(var)``); ρ = 0 where that mean is ≤ 1. A bias that
+    persists over a block counts as correlation, as it does along a path."""
+    sums = [s[i:i + block].sum(0) for s in z for i in range(0, len(s) - block + 1, block)]
+    if not sums:
+        return torch.zeros(z[0].shape[-1] if z else 6, dtype=torch.float64)
+    target = (torch.stack(sums).double() ** 2).mean(0) / block
+    out = []
+    for t in target.tolist():
+        lo, hi = 0.0, 0.999
+        if t <= 1:
+            out.append(0.0)
+            continue
+        if ar1_block_variance(hi, block) <= t:
+            out.append(hi)
+            continue
+        for _ in range(60):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if ar1_block_variance(mid, block) < t else (lo, mid)
+        out.append((lo + hi) / 2)
+    return torch.tensor(out, dtype=torch.float64)
+
+
 @dataclass
 class SequenceUncertainty:
     """Samples and summaries of one sequence under one condition.
 
     ``outputs`` (S, F−1, K): sampled network outputs; ``noise_variance`` (6,): the constant noise (used when
-    K = 6); ``hits`` (F−1,): the intervals the condition's corruption touched (all True when nominal).
+    K = 6; zeros for an epistemic-only configuration); ``hits`` (F−1,): the intervals the condition's
+    corruption touched (all True when nominal); ``correlation`` (6,): the noise's AR(1) coefficient across
+    frames in the sampled trajectories (None: independent).
     """
 
     name: str
@@ -55,12 +111,19 @@ class SequenceUncertainty:
     noise_variance: Tensor
     hits: Tensor
     seed: int = 0
-    trajectories: np.ndarray = field(init=False)  # (S, F, 4, 4)
+    correlation: Tensor | None = None
+    _trajectories: np.ndarray | None = field(default=None, init=False, repr=False)
 
-    def __post_init__(self):
-        gen = torch.Generator().manual_seed(self.seed)
-        eps = torch.randn(self.sampled_noise.shape, generator=gen)
-        self.trajectories = integrate((self.outputs[..., :6] + self.sampled_noise.sqrt() * eps).double()).numpy()
+    @property
+    def trajectories(self) -> np.ndarray:
+        """Sampled trajectories (S, F, 4, 4): ``integrate(μ_θ + sqrt(noise_θ)·ε)``, ε from :func:`ar1_normal`."""
+        if self._trajectories is None:
+            gen = torch.Generator().manual_seed(self.seed)
+            rho = torch.zeros(6) if self.correlation is None else self.correlation
+            eps = ar1_normal(tuple(self.sampled_noise.shape), rho, gen)
+            self._trajectories = integrate(self.outputs[..., :6].double()
+                                           + self.sampled_noise.double().sqrt() * eps).numpy()
+        return self._trajectories
 
     @property
     def sampled_noise(self) -> Tensor:
@@ -96,32 +159,76 @@ class SequenceUncertainty:
         p = self.trajectories[:, :, :3, 3]
         return p.mean(0), p.std(0, ddof=1)
 
+    def ground_truth_positions(self) -> np.ndarray:
+        """(F, 3): the targets integrated from the identity, the frame the sampled paths start in."""
+        return integrate(self.targets.double()).numpy()[:, :3, 3]
+
+    def band_coverage(self, k: float = 2.0) -> float:
+        """Fraction of frames 1 … F−1 whose ground-truth position (x, z) lies inside the sampled positions'
+        ±kσ ellipse, ``(g − m)ᵀ Σ⁻¹ (g − m) ≤ k²`` (m, Σ: mean and covariance of the S sampled x-z positions)."""
+        p = self.trajectories[:, 1:, :3, 3][..., [0, 2]]
+        m = p.mean(0)
+        c = p - m
+        cov = np.einsum("sni,snj->nij", c, c) / max(len(p) - 1, 1) + 1e-12 * np.eye(2)
+        d = self.ground_truth_positions()[1:][:, [0, 2]] - m
+        return float(np.mean(np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov), d) <= k ** 2))
+
+    def end_position(self) -> tuple[float, float]:
+        """(std, error) at the last frame: ``sqrt(trace Σ_end)`` of the sampled positions and
+        ``‖mean − ground truth‖``, in metres."""
+        mean, std = self.position_mean_std()
+        return float(np.linalg.norm(std[-1])), float(np.linalg.norm(mean[-1] - self.ground_truth_positions()[-1]))
+
+
+def rms(x: Tensor) -> Tensor:
+    """Root mean square over the first axis: (n, D) → (D,)."""
+    return x.double().pow(2).mean(0).sqrt()
+
+
+def interval_measures(mean: Tensor, variance: Tensor, epistemic: Tensor, targets: Tensor) -> dict[str, list[float]]:
+    """Per output, over n intervals (all (n, 6)): ``rms_error`` = RMS(μ − y), ``rms_std`` = sqrt(mean var),
+    ``rms_epistemic_std`` = sqrt(mean epistemic), ``z_rms`` = sqrt(mean((μ − y)² / var))."""
+    e = (mean - targets).double()
+    return {"rms_error": rms(e).tolist(), "rms_std": variance.double().mean(0).sqrt().tolist(),
+            "rms_epistemic_std": epistemic.double().mean(0).sqrt().tolist(),
+            "z_rms": (e ** 2 / variance.double()).mean(0).sqrt().tolist()}
+
+
+def _ratio(a: list[float], b: list[float]) -> list[float]:
+    return [x / y if y > 0 else float("nan") for x, y in zip(a, b)]
+
 
 def summarise(items: list[SequenceUncertainty], nominal: list[SequenceUncertainty] | None = None,
-              on: list[Tensor] | None = None) -> dict:
+              on: list[Tensor] | None = None, paths: bool = True) -> dict:
     """Metrics over the hit intervals of ``items`` (pooled over sequences; ``on``: other interval masks, one
-    per item); with ``nominal`` (the same sequences undegraded) also the std ratio degraded / nominal on those
-    intervals, per output."""
+    per item): :func:`interval_measures`, Spearman(|error|, std), NLL, miscalibration; with ``paths`` the
+    whole-path figures per sequence (``band_coverage``, and the means over sequences of ``end_position_std``
+    and ``end_position_error``). With ``nominal`` (the same sequences undegraded) also, on the same
+    intervals, the ratios ``error_ratio``, ``std_ratio``, ``epistemic_std_ratio`` (degraded / nominal, per
+    output) and ``nominal_z_rms``."""
     masks = on if on is not None else [u.hits for u in items]
 
-    def _cat(attr: str) -> Tensor:
-        return torch.cat([getattr(u, attr)[m] for u, m in zip(items, masks)])
+    def _cat(group: list[SequenceUncertainty], attr: str) -> Tensor:
+        return torch.cat([getattr(u, attr)[m] for u, m in zip(group, masks)])
 
-    mean, var, tgt = _cat("mean"), _cat("variance"), _cat("targets")
-    std = var.sqrt()
-    out = {
+    mean, var, tgt = _cat(items, "mean"), _cat(items, "variance"), _cat(items, "targets")
+    out: dict = {
         "intervals": int(sum(int(m.sum()) for m in masks)),
+        **interval_measures(mean, var, _cat(items, "epistemic"), tgt),
         "spearman": metrics.error_std_spearman(mean, var, tgt, per_dim=True).tolist(),
-        "mean_std": std.mean(0).tolist(),
-        "mean_epistemic_std": _cat("epistemic").sqrt().mean(0).tolist(),
-        "mean_error": (mean - tgt).abs().mean(0).tolist(),
         "nll": float(metrics.gaussian_nll(mean, var, tgt)),
         "miscalibration": float(metrics.miscalibration_area(mean, var, tgt)),
-        "end_position_std": float(np.mean([np.linalg.norm(u.position_mean_std()[1][-1]) for u in items])),
     }
+    if paths:
+        ends = np.array([u.end_position() for u in items])
+        out["band_coverage"] = {u.name: u.band_coverage() for u in items}
+        out["end_position_std"], out["end_position_error"] = float(ends[:, 0].mean()), float(ends[:, 1].mean())
+        out["end_position"] = {u.name: {"std": float(s), "error": float(e)} for u, (s, e) in zip(items, ends)}
     if nominal is not None:
-        base = torch.cat([n.std[m] for n, m in zip(nominal, masks)])
-        ratio = std.mean(0) / base.mean(0)
-        out["std_ratio"] = ratio.tolist()
-        out["mean_std_ratio"] = float(ratio.mean())
+        base = interval_measures(_cat(nominal, "mean"), _cat(nominal, "variance"), _cat(nominal, "epistemic"),
+                                 _cat(nominal, "targets"))
+        out["error_ratio"] = _ratio(out["rms_error"], base["rms_error"])
+        out["std_ratio"] = _ratio(out["rms_std"], base["rms_std"])
+        out["epistemic_std_ratio"] = _ratio(out["rms_epistemic_std"], base["rms_epistemic_std"])
+        out["nominal_z_rms"] = base["z_rms"]
     return out

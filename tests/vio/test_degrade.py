@@ -24,7 +24,7 @@ from examples.vio_mha.data.degrade import (
     occlusion_size,
     repeat_missing,
 )
-from examples.vio_mha.data.windows import ACCEL_SCALE, GYRO_SCALE, SequenceTensors
+from examples.vio_mha.data.windows import ACCEL_SCALE, GYRO_SCALE, SequenceTensors, WindowLoader
 
 SIZES = [(64, 192), (184, 608)]
 
@@ -206,13 +206,21 @@ def test_presets_touch_only_their_sensor_and_their_hits(size):
 
 
 def test_a_sequence_is_degraded_once_so_overlapping_windows_agree():
+    """A hit frame shared by two windows is corrupted in both, identically: the corruption belongs to the
+    sequence, not to the window (degrading each window afresh would redraw the occlusion's place)."""
     seq = sequence()
     (a, ha), (b, hb) = degrade_split({"07": seq}, "all"), degrade_split({"07": seq}, "all")
     assert torch.equal(a["07"].images, b["07"].images) and torch.equal(a["07"].imu, b["07"].imu)
     assert torch.equal(ha["07"].interval(), hb["07"].interval())
-    (i1, u1), _ = a["07"].window(5, 10)
-    (i2, u2), _ = a["07"].window(10, 10)
-    assert torch.equal(i1[5:], i2[:6]) and torch.equal(u1[5:], u2[:5])  # frames 10–15 and intervals 10–14 agree
+    (images, _), _ = next(iter(WindowLoader(a, [("07", 5, 10), ("07", 10, 10)], batch_size=2)))
+    i1, i2 = images
+    clean = seq.images.float() / 255.0 - 0.5
+    frames = torch.arange(10, 16)
+    hit = ha["07"].occlusion[frames] | ha["07"].noise_blur[frames] | ha["07"].missing_images[frames]
+    assert hit.any()
+    assert torch.equal(i1[5:], i2[:6])  # the shared frames 10–15 agree
+    changed = (i1[5:] != clean[frames]).flatten(1).any(1)
+    assert torch.equal(changed, hit)  # and they are corrupted exactly where hit
     assert degradation_seed("vision", "07") != degradation_seed("vision", "07-val")
     assert degradation_seed("vision", "07") != degradation_seed("all", "07")
     assert degradation_seed("vision", "07", seed=1) != degradation_seed("vision", "07")

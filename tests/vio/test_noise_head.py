@@ -1,12 +1,16 @@
-"""mha_nll's noise model: a power law in the predicted motion, refitted on held-out windows."""
+"""mha_nll's noise model: a power law in the predicted motion and a log-linear map of what the camera
+delivered, refitted on held-out windows."""
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
+from examples.vio_mha.data.degrade import Degradation, degrade_sequence
 from examples.vio_mha.data.windows import MIX_SEP
 from examples.vio_mha.models import TINY, build_model
+from examples.vio_mha.models.networks import SENSOR_FLOOR, sensor_features
 from examples.vio_mha.noise_head import (
     choose_penalties,
     fit_motion_noise,
@@ -133,3 +137,62 @@ def test_sequence_groups_count_a_sequence_and_its_degraded_copies_as_one():
     per_copy = {n: sum(ln for batch in loader.batches() for name, _, ln in batch if name == n) for n in mixed}
     assert int((groups == 0).sum()) == per_copy[f"00{MIX_SEP}nominal"] + per_copy[f"00{MIX_SEP}vision"]
     assert int((groups == 1).sum()) == per_copy[f"01{MIX_SEP}nominal"] + per_copy[f"01{MIX_SEP}vision"]
+
+
+def test_the_sensor_features_of_a_repeated_frame_against_numpy():
+    """A window whose frames 4 and 5 repeat frame 3 (two missing images): intervals 3 and 4 are marked
+    repeated, interval 5 (frame 5 → the delivered frame 6) catches up two, their energy is log δ exactly, and
+    every other energy is log(mean (I_{t+1} − I_t)² + δ) computed by numpy."""
+    gen = torch.Generator().manual_seed(0)
+    images = torch.rand(1, 11, 3, 8, 12, generator=gen) - 0.5
+    images[0, 4] = images[0, 3]
+    images[0, 5] = images[0, 3]
+    f = sensor_features(images)[0].double().numpy()
+    x = images[0].double().numpy()
+    d = ((x[1:] - x[:-1]) ** 2).mean((1, 2, 3))
+    assert f[:, 0].tolist() == [0, 0, 0, 1, 1, 0, 0, 0, 0, 0]
+    assert f[:, 1].tolist() == [0, 0, 0, 0, 0, 2, 0, 0, 0, 0]
+    assert f[3, 2] == f[4, 2] == pytest.approx(math.log(SENSOR_FLOOR))
+    np.testing.assert_allclose(f[:, 2], np.log(d + SENSOR_FLOOR), rtol=1e-5)
+
+
+def test_the_repeated_frame_feature_is_the_missing_image_hit_mask():
+    """Through ``degrade``: over a whole sequence, interval t is marked repeated exactly where frame t+1 was a
+    missing image (no two frames of the random sequence are equal)."""
+    seq = sequence("07", f=80, seed=3)
+    degraded, hits = degrade_sequence(seq, Degradation(missing_images=0.3), 0)
+    assert hits.missing_images.sum() >= 5
+    f = sensor_features((degraded.images.float() / 255 - 0.5)[None])[0]
+    torch.testing.assert_close(f[:, 0].bool(), hits.missing_images[1:])
+
+
+def test_the_floor_the_leave_one_sequence_out_fit_picks_is_the_true_one():
+    """Synthetic truth: r = (|μ| + ε*)·0.1·N(0, 1) with ε* = 0.1·mean|μ| and |μ| log-uniform over three decades:
+    log r² is linear in log(|μ| + ε*) only at the floor fraction 0.1, which the fit picks over 0.001."""
+    gen = torch.Generator().manual_seed(0)
+    n = 3000
+    mu = 10.0 ** (torch.rand(n, 6, generator=gen, dtype=torch.float64) * 3 - 3)
+    floor = 0.1 * mu.mean(0)
+    r = (mu + floor) * 0.1 * torch.randn(n, 6, generator=gen, dtype=torch.float64)
+    got, gain, _, chosen = fit_motion_noise(mu, r ** 2, torch.arange(n) % 3, fractions=(1e-3, 0.1))
+    assert chosen["floor_fraction"] == 0.1
+    torch.testing.assert_close(got, floor)
+    torch.testing.assert_close(gain, 2.0 * torch.eye(6, dtype=torch.float64), rtol=0, atol=0.15)
+
+
+def test_a_noise_that_quadruples_on_repeated_frames_is_recovered_from_the_sensor_feature():
+    """Synthetic truth: output 2's variance is 4× on repeated frames, the others ignore them; the motion
+    carries nothing. The fitted log-variance rises by log 4 on output 2 and not on the others."""
+    gen = torch.Generator().manual_seed(1)
+    n = 4000
+    mu = 10.0 ** (torch.rand(n, 6, generator=gen, dtype=torch.float64) * 2 - 2)
+    repeated = (torch.rand(n, generator=gen) < 0.15).double()
+    sensors = torch.stack([repeated, torch.zeros(n, dtype=torch.float64), torch.randn(n, generator=gen).double()], 1)
+    scale = torch.ones(n, 6, dtype=torch.float64) * 0.01
+    scale[:, 2] *= 1 + repeated  # std ×2: variance ×4
+    r = scale * torch.randn(n, 6, generator=gen, dtype=torch.float64)
+    floor, gain, constant, _ = fit_motion_noise(mu, r ** 2, torch.arange(n) % 4, fractions=(0.1,), sensors=sensors)
+    assert gain.shape == (6, 9)
+    rise = gain[:, 6]  # d s / d repeated
+    assert rise[2] == pytest.approx(math.log(4), abs=0.25)
+    assert rise[[0, 1, 3, 4, 5]].abs().max() < 0.2

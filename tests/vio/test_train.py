@@ -119,21 +119,31 @@ def _two_sequences():
 
 
 def test_a_trained_variance_network_gets_its_noise_head_fitted_once_and_saved(tmp_path):
+    from examples.vio_mha.noise_head import NOISE_INPUTS
     from examples.vio_mha.train import load_model
 
     data = _two_sequences()
     config = TrainConfig(epochs=1, batch_size=4)
     model, history = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
-    assert len(history["noise_head"]["penalties"]) == 6
+    assert len(history["noise_head"]["penalties"]) == 6 and history["noise_head"]["inputs"] == NOISE_INPUTS
     assert model.noise_gain.abs().sum() > 0  # the fit set the motion gain
     loaded = load_model(tmp_path / "m.pt")
-    for name in ("noise_gain", "noise_floor", "head.weight", "head.bias"):
-        torch.testing.assert_close(loaded.get_buffer(name) if name.startswith("noise") else loaded.get_parameter(name),
-                                   model.get_buffer(name) if name.startswith("noise") else model.get_parameter(name))
-    with torch.no_grad():
-        model.noise_gain.mul_(2.0)  # a finished run returns what it saved, not a new fit
+    for name in ("noise_gain", "noise_floor", "sensor_gain", "head.weight", "head.bias"):
+        torch.testing.assert_close(loaded.get_buffer(name) if name.startswith(("noise", "sensor")) else
+                                   loaded.get_parameter(name),
+                                   model.get_buffer(name) if name.startswith(("noise", "sensor")) else
+                                   model.get_parameter(name))
+    # a finished run returns what it saved, not a new fit: a gain written into the checkpoint survives
+    state = torch.load(tmp_path / "m.pt", weights_only=False)
+    state["best"]["noise_gain"] = state["best"]["noise_gain"] * 2.0 + 0.5
+    torch.save(state, tmp_path / "m.pt")
     again, _ = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
-    torch.testing.assert_close(again.noise_gain, loaded.noise_gain)
+    torch.testing.assert_close(again.noise_gain, model.noise_gain * 2.0 + 0.5)
+    # a checkpoint whose noise head read less than NOISE_INPUTS is refitted: the fit's own gain comes back
+    state["history"]["noise_head"]["inputs"] = "motion"
+    torch.save(state, tmp_path / "m.pt")
+    refit, _ = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
+    torch.testing.assert_close(refit.noise_gain, model.noise_gain)
 
 
 def test_a_checkpoint_from_before_the_motion_noise_loads_unchanged_and_is_refitted_on_resume(tmp_path):
@@ -144,7 +154,7 @@ def test_a_checkpoint_from_before_the_motion_noise_loads_unchanged_and_is_refitt
     model, history = train_model("mha_nll", data, data, "tiny", config, tmp_path / "m.pt", progress=False)
     state = torch.load(tmp_path / "m.pt", weights_only=False)
     for key in ("best", "last"):  # as 0.x wrote it: no noise buffers, the penalties under their old name
-        state[key] = {k: v for k, v in state[key].items() if not k.startswith("noise_")}
+        state[key] = {k: v for k, v in state[key].items() if not k.startswith(("noise_", "sensor_"))}
     state["history"]["noise_head_penalties"] = state["history"].pop("noise_head")["penalties"]
     torch.save(state, tmp_path / "old.pt")
     old = load_model(tmp_path / "old.pt")

@@ -1,16 +1,22 @@
-"""The VIO uncertainty summaries against numpy computed by hand."""
+"""The VIO uncertainty summaries against numpy computed by hand, and the sampled paths' band on a constructed case."""
 
 import numpy as np
 import pytest
 import torch
 
-from examples.vio_mha.uncertainty import SequenceUncertainty, summarise
+from examples.vio_mha.uncertainty import (
+    SequenceUncertainty,
+    ar1_block_variance,
+    ar1_normal,
+    fit_noise_correlation,
+    summarise,
+)
 
 
-def item(outputs, hits, noise=None, name="07", condition="vision"):
+def item(outputs, hits, noise=None, name="07", condition="vision", targets=None, correlation=None):
     f = outputs.shape[1]
-    return SequenceUncertainty(name, condition, outputs, torch.zeros(f, 6),
-                               torch.full((6,), 0.01) if noise is None else noise, hits)
+    return SequenceUncertainty(name, condition, outputs, torch.zeros(f, 6) if targets is None else targets,
+                               torch.full((6,), 0.01) if noise is None else noise, hits, correlation=correlation)
 
 
 def test_predictive_variance_is_epistemic_plus_the_models_own_noise():
@@ -27,6 +33,41 @@ def test_predictive_variance_is_epistemic_plus_the_models_own_noise():
     assert still.position_mean_std()[1][-1].max() > 0
 
 
+def _rms(x, axis=0):
+    return np.sqrt(np.mean(np.asarray(x, dtype=np.float64) ** 2, axis=axis))
+
+
+@pytest.mark.filterwarnings("ignore::scipy.stats.ConstantInputWarning")
+def test_ratios_and_z_scores_are_root_mean_squares_on_the_same_hit_intervals():
+    """Two sequences, random outputs and targets, a hit mask per sequence: every figure of ``summarise``
+    against numpy on the pooled hit intervals of the degraded and the nominal items."""
+    g = torch.Generator().manual_seed(3)
+    f, s = 25, 16
+    masks = [torch.rand(f, generator=g) < 0.4, torch.rand(f, generator=g) < 0.4]
+    targets = [torch.randn(f, 6, generator=g) * 0.1 for _ in range(2)]
+    nominal_out = [torch.randn(s, f, 12, generator=g) * 0.1 - torch.tensor([0.0] * 6 + [4.0] * 6) for _ in range(2)]
+    degraded_out = [o + torch.randn(s, f, 12, generator=g) * 0.2 for o in nominal_out]
+    nominal = [item(o, torch.ones(f, dtype=torch.bool), name=f"0{i}", condition="nominal", targets=t)
+               for i, (o, t) in enumerate(zip(nominal_out, targets))]
+    degraded = [item(o, m, name=f"0{i}", targets=t) for i, (o, m, t) in enumerate(zip(degraded_out, masks, targets))]
+    got = summarise(degraded, nominal, paths=False)
+
+    def moments(outs):
+        o = np.concatenate([x.double().numpy()[:, m.numpy()] for x, m in zip(outs, masks)], 1)
+        mean, epi = o[..., :6].mean(0), o[..., :6].var(0, ddof=1)
+        return mean, epi + np.exp(o[..., 6:]).mean(0), epi
+
+    y = np.concatenate([t.double().numpy()[m.numpy()] for t, m in zip(targets, masks)])
+    (dm, dv, de), (nm, nv, ne) = moments(degraded_out), moments(nominal_out)
+    assert got["intervals"] == int(sum(m.sum() for m in masks))
+    np.testing.assert_allclose(got["error_ratio"], _rms(dm - y) / _rms(nm - y), rtol=1e-5)
+    np.testing.assert_allclose(got["std_ratio"], np.sqrt(dv.mean(0)) / np.sqrt(nv.mean(0)), rtol=1e-5)
+    np.testing.assert_allclose(got["epistemic_std_ratio"], np.sqrt(de.mean(0)) / np.sqrt(ne.mean(0)), rtol=1e-4)
+    np.testing.assert_allclose(got["z_rms"], np.sqrt(((dm - y) ** 2 / dv).mean(0)), rtol=1e-5)
+    np.testing.assert_allclose(got["nominal_z_rms"], np.sqrt(((nm - y) ** 2 / nv).mean(0)), rtol=1e-5)
+    np.testing.assert_allclose(got["rms_std"], np.sqrt(dv.mean(0)), rtol=1e-5)
+
+
 @pytest.mark.filterwarnings("ignore::scipy.stats.ConstantInputWarning")  # constant stds: Spearman undefined
 def test_std_ratio_compares_the_same_hit_intervals_degraded_and_nominal():
     f = 12
@@ -41,5 +82,55 @@ def test_std_ratio_compares_the_same_hit_intervals_degraded_and_nominal():
     degraded = [item(torch.cat([zeros, degraded_s], -1), hits)]
     s = summarise(degraded, nominal)
     assert s["intervals"] == 3
-    assert s["std_ratio"] == pytest.approx([2.0] * 6, rel=1e-5) and s["mean_std_ratio"] == pytest.approx(2.0, rel=1e-5)
-    assert s["mean_std"] == pytest.approx([0.2] * 6, rel=1e-5)
+    assert s["std_ratio"] == pytest.approx([2.0] * 6, rel=1e-5)
+    assert s["rms_std"] == pytest.approx([0.2] * 6, rel=1e-5)
+
+
+def _known_band(a=1.0, step=(0.0, 0.0, 1.0), jumps=(0, 0, 0, 0, 0, 5, 5, 5, 5, 5, 5, 5, 5, 5, 5, 5)):
+    """Four sampled paths without rotation: per step the samples move tz = 1 ± a and tx = ±a in the four sign
+    combinations, so at frame k their x-z positions have mean (0, k) and covariance (4/3)(ak)² I (ddof 1). The
+    ground truth moves tx = ``jumps[k]``, tz = 1: inside the 2σ ellipse iff |x_k| / k ≤ 4a/√3."""
+    n = len(jumps)
+    signs = torch.tensor([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=torch.float64)
+    out = torch.zeros(4, n, 6, dtype=torch.float64)
+    out[..., 0] = a * signs[:, None, 0]
+    out[..., 2] = 1.0 + a * signs[:, None, 1]
+    targets = torch.zeros(n, 6, dtype=torch.float64)
+    targets[:, 0] = torch.tensor(jumps, dtype=torch.float64)
+    targets[:, 2] = 1.0
+    u = item(out.float(), torch.ones(n, dtype=torch.bool), noise=torch.full((6,), 1e-12), targets=targets.float())
+    x = np.cumsum(jumps)
+    k = np.arange(1, n + 1)
+    return u, float(np.mean(np.abs(x) / k <= 4 * a / np.sqrt(3))), x, k
+
+
+def test_band_coverage_counts_the_frames_whose_truth_lies_in_the_two_sigma_ellipse():
+    u, expected, x, k = _known_band()
+    assert 0 < expected < 1  # a case with frames inside and outside
+    assert u.band_coverage() == pytest.approx(expected)
+    std, error = u.end_position()
+    assert std == pytest.approx(np.sqrt(2 * 4 / 3) * k[-1], rel=1e-5)  # sqrt(trace) of (4/3)(ak)² I
+    assert error == pytest.approx(abs(x[-1]), rel=1e-5)
+    s = summarise([u])
+    assert s["band_coverage"] == {"07": pytest.approx(expected)}
+    assert s["end_position_std"] == pytest.approx(std) and s["end_position_error"] == pytest.approx(error)
+
+
+def test_ar1_noise_has_unit_variance_and_the_stated_lag_correlation():
+    rho = torch.tensor([0.0, 0.5, 0.9, 0.0, 0.5, 0.9])
+    e = ar1_normal((400, 200, 6), rho, torch.Generator().manual_seed(0)).numpy()
+    np.testing.assert_allclose(e.var((0, 1)), 1.0, atol=0.03)
+    lag = (e[:, 1:] * e[:, :-1]).mean((0, 1))
+    np.testing.assert_allclose(lag, rho.numpy(), atol=0.04)
+
+
+def test_block_variance_is_the_sum_of_the_ar1_covariance_and_the_fit_recovers_rho():
+    for rho, length in ((0.0, 5), (0.6, 10), (0.95, 40)):
+        i = np.arange(length)
+        dense = rho ** np.abs(i[:, None] - i[None, :])
+        assert ar1_block_variance(rho, length) == pytest.approx(dense.sum() / length)
+    truth = torch.tensor([0.0, 0.3, 0.7, 0.9, 0.0, 0.8])
+    z = list(ar1_normal((60, 400, 6), truth, torch.Generator().manual_seed(1)).unbind(0))
+    fitted = fit_noise_correlation(z, block=20)
+    np.testing.assert_allclose(fitted.numpy(), truth.numpy(), atol=0.08)
+    assert fitted.min() >= 0 and fitted.max() <= 0.999

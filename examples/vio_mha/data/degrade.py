@@ -68,10 +68,11 @@ def bursts(n: int, prob: float, length: int, gen: torch.Generator) -> tuple[Tens
     return hit, index
 
 
-def occlusion_size(image_size: tuple[int, int]) -> tuple[int, int]:
-    """Patch (h, w) for images of ``image_size``: 200 px at KITTI's 376×1241, scaled per axis."""
+def occlusion_size(image_size: tuple[int, int], side: float = OCCLUSION_SIDE) -> tuple[int, int]:
+    """Patch (h, w) for images of ``image_size``: ``side`` px (200) at KITTI's 376×1241, scaled per axis and
+    clipped to the image."""
     h, w = image_size
-    return (max(1, round(OCCLUSION_SIDE * h / KITTI_SIZE[0])), max(1, round(OCCLUSION_SIDE * w / KITTI_SIZE[1])))
+    return (min(h, max(1, round(side * h / KITTI_SIZE[0]))), min(w, max(1, round(side * w / KITTI_SIZE[1]))))
 
 
 def blur_sigma_px(sigma_kitti: float, image_size: tuple[int, int]) -> float:
@@ -79,11 +80,12 @@ def blur_sigma_px(sigma_kitti: float, image_size: tuple[int, int]) -> float:
     return sigma_kitti * image_size[0] / KITTI_SIZE[0]
 
 
-def occlude(images: Tensor, hits: Tensor, gen: torch.Generator, burst: Tensor | None = None) -> Tensor:
-    """Black out one ``occlusion_size`` patch at a uniform place in every hit frame, the same place for the
-    frames of one burst (``burst``: (F,) burst index, from :func:`bursts`). images (F, 3, H, W) uint8."""
+def occlude(images: Tensor, hits: Tensor, gen: torch.Generator, burst: Tensor | None = None,
+            side: float = OCCLUSION_SIDE) -> Tensor:
+    """Black out one ``occlusion_size(side)`` patch at a uniform place in every hit frame, the same place for
+    the frames of one burst (``burst``: (F,) burst index, from :func:`bursts`). images (F, 3, H, W) uint8."""
     f, _, h, w = images.shape
-    ph, pw = occlusion_size((h, w))
+    ph, pw = occlusion_size((h, w), side)
     out = images.clone()
     place = torch.arange(f) if burst is None else burst.clamp_min(0)
     top = torch.randint(0, h - ph + 1, (f,), generator=gen)[place]
@@ -208,6 +210,7 @@ class Degradation:
     gyro_bias: float = 0.005        # rad/s, initial
     gyro_walk: float = 0.0005       # rad/s/√s
     imu_drop_fraction: float = 0.5
+    occlusion_side: float = OCCLUSION_SIDE  # px at KITTI's resolution
     occlusion_burst: int = 5        # frames per burst: dust or an object stays in view
     noise_blur_burst: int = 3       # a stretch of fast motion or bad light
     missing_burst: int = 3          # a disconnection or a tunnel
@@ -229,7 +232,7 @@ class Degradation:
                     _hit(t, self.imu_noise, gen), _hit(t, self.missing_imu, gen))
         hits.missing_images[0] = False
         if self.occlusion:
-            images = occlude(images, hits.occlusion, gen, occlusion_burst)
+            images = occlude(images, hits.occlusion, gen, occlusion_burst, self.occlusion_side)
         if self.noise_blur:
             images = noise_blur(images, hits.noise_blur, gen, self.salt_pepper_amount, self.blur_sigma)
         if self.missing_images:
@@ -252,7 +255,13 @@ def degrade_split(data: dict[str, SequenceTensors], name: str, seed: int = 0
                   ) -> tuple[dict[str, SequenceTensors], dict[str, Hits]]:
     """Every sequence of ``data`` under degradation ``name`` (seeded per sequence by
     :func:`degradation_seed`), and their hits."""
-    degradation = get_degradation(name)
+    return degrade_with(data, get_degradation(name), name, seed)
+
+
+def degrade_with(data: dict[str, SequenceTensors], degradation: Degradation, name: str, seed: int = 0
+                 ) -> tuple[dict[str, SequenceTensors], dict[str, Hits]]:
+    """Every sequence of ``data`` under ``degradation``, seeded per sequence by
+    ``degradation_seed(name, sequence, seed)``, and their hits."""
     pairs = {n: degrade_sequence(s, degradation, degradation_seed(name, n, seed)) for n, s in data.items()}
     return {n: p[0] for n, p in pairs.items()}, {n: p[1] for n, p in pairs.items()}
 
@@ -274,10 +283,36 @@ CORRUPTIONS = {
 }
 
 
+@dataclass(frozen=True)
+class SweepCorruption:
+    """One corruption of the severity sweep: ``base`` (its probability, the other corruptions off) with the
+    severity field ``field`` set to each of ``severities`` (the first is the preset's)."""
+
+    base: Degradation
+    field: str
+    severities: tuple[float, ...]
+
+    def at(self, value: float) -> Degradation:
+        return replace(self.base, **{self.field: value})
+
+
+#: the severity sweep: each corruption alone, today's severity first, then harsher ones
+SWEEP = {
+    "occlusion": SweepCorruption(Degradation(occlusion=0.3), "occlusion_side", (200.0, 300.0, 376.0)),
+    "noise_blur": SweepCorruption(Degradation(noise_blur=0.3), "blur_sigma", (4.0, 12.0, 24.0)),
+    "missing_images": SweepCorruption(Degradation(missing_images=0.1), "missing_burst", (3, 6, 10)),
+    "gyro_bias": SweepCorruption(Degradation(imu_noise=1.0, accel_noise=0.0), "gyro_bias", (0.005, 0.02, 0.05)),
+    "accel_noise": SweepCorruption(Degradation(imu_noise=0.5, gyro_bias=0.0, gyro_walk=0.0), "accel_noise",
+                                   (0.5, 2.0, 5.0)),
+    "missing_imu": SweepCorruption(Degradation(missing_imu=0.2), "imu_drop_fraction", (0.5, 0.8, 0.95)),
+}
+
+
 def degradation_seed(name: str, sequence: str, seed: int = 0) -> int:
     """The seed of a (degradation, sequence) pair's corruption, so every model sees the same corrupted data;
-    ``seed`` draws another world of corruptions."""
-    index = list({**DEGRADATIONS, **CORRUPTIONS}).index(name)
+    ``seed`` draws another world of corruptions. ``name``: a preset, or any other name (a sweep corruption)."""
+    known = list({**DEGRADATIONS, **CORRUPTIONS})
+    index = known.index(name) if name in known else 100 + zlib.crc32(name.encode()) % 800
     return 1_000_000 * seed + 1000 * index + zlib.crc32(sequence.encode()) % 1000
 
 

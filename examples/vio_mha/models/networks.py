@@ -18,7 +18,8 @@ mha_nll    as mha                                        as mha, and a log-varia
 model of ``lt.HeteroscedasticGaussianLikelihood``), trained with the Gaussian NLL. ``s`` carries the fixed
 offsets ``−log λ`` of the paper's weighting λ = (1, 1, 1, β, β, β), so the head predicts the noise relative
 to the β ratios, plus ``noise_gain · log(|μ| + noise_floor)``: a noise that scales with the predicted
-motion (buffers, zero gain until ``noise_head.fit_noise_head`` sets them after training).
+motion, plus ``sensor_gain · sensor_features(images)``: what the camera delivered (buffers, zero gains until
+``noise_head.fit_noise_head`` sets them after training).
 """
 
 from __future__ import annotations
@@ -37,6 +38,30 @@ DISPLAY_NAMES = {"deepvo": "DeepVO", "vinet": "VINet", "soft": "VIO Soft", "mha"
 NLL_SUFFIX = "_nll"
 #: the paper's four networks
 PAPER_MODELS = MODEL_NAMES[:4]
+
+
+#: δ of the frame-difference feature ``log(mean (I_{t+1} − I_t)² + δ)`` (images in [−0.5, 0.5])
+SENSOR_FLOOR = 1e-4
+#: the names of :func:`sensor_features`' columns
+SENSOR_FEATURES = ("repeated frame", "frames caught up", "log frame-difference energy")
+
+
+def sensor_features(images: Tensor, floor: float = SENSOR_FLOOR) -> Tensor:
+    """What the camera delivered, per interval t of a window: images (B, T+1, 3, H, W) → (B, T, 3) with
+    d_t = mean (I_{t+1} − I_t)² over the pixels,
+
+    - ``repeated``: 1 where d_t = 0 exactly (a missing frame repeated; the synthetic car never stands), else 0;
+    - ``caught up``: on a delivered frame, the number of repeated intervals right before it in the window
+      (the motion of that many intervals arrives at once), else 0;
+    - ``log(d_t + floor)``: the frame-difference energy.
+    """
+    d = (images[:, 1:] - images[:, :-1]).pow(2).mean((2, 3, 4))
+    repeated = (d == 0).to(images.dtype)
+    runs, run = [], torch.zeros_like(d[:, 0])
+    for t in range(d.shape[1]):
+        runs.append(run * (1 - repeated[:, t]))
+        run = (run + 1) * repeated[:, t]
+    return torch.stack([repeated, torch.stack(runs, 1), torch.log(d + floor)], -1)
 
 
 class SoftFusion(nn.Module):
@@ -117,9 +142,10 @@ class OdometryNet(nn.Module):
             offset = torch.zeros(6)
         self.register_buffer("output_scale", scale, persistent=False)
         self.register_buffer("output_offset", offset, persistent=False)
-        if self.predicts_variance:  # s += gain · log(|μ| + floor), (6, 6) and (6,); set after training
+        if self.predicts_variance:  # s += gain · log(|μ| + floor) + sensor_gain · sensors; set after training
             self.register_buffer("noise_gain", torch.zeros(6, 6))
             self.register_buffer("noise_floor", torch.ones(6))
+            self.register_buffer("sensor_gain", torch.zeros(6, len(SENSOR_FEATURES)))
 
     def fused_features(self, images: Tensor, imu: Tensor) -> Tensor:
         """The core LSTM's input (B, T, D) for images (B, T+1, 3, H, W) and IMU (B, T, S, 6)."""
@@ -145,7 +171,8 @@ class OdometryNet(nn.Module):
         out = self.head(self.dropout(out)) * self.output_scale + self.output_offset
         if self.predicts_variance:
             motion = torch.log(out[..., :6].abs() + self.noise_floor)
-            out = torch.cat([out[..., :6], out[..., 6:] + motion @ self.noise_gain.T], dim=-1)
+            s = out[..., 6:] + motion @ self.noise_gain.T + sensor_features(images) @ self.sensor_gain.T
+            out = torch.cat([out[..., :6], s], dim=-1)
         return out
 
     def poses(self, output: Tensor) -> Tensor:
