@@ -73,10 +73,12 @@ def fit_noise_correlation(z: list[Tensor], block: int = CORRELATION_BLOCK) -> Te
     """Per output, the AR(1) coefficient ρ ∈ [0, 0.999] whose :func:`ar1_block_variance` equals the mean
     of ``(Σ z)² / L`` over non-overlapping blocks of L = ``block`` frames of the standardised residuals
     ``z`` (one (T, D) tensor per sequence, ``r / sqrt(var)``); ρ = 0 where that mean is ≤ 1. A bias that
-    persists over a block counts as correlation, as it does along a path."""
+    persists over a block counts as correlation, as it does along a path. Sequences shorter than two blocks
+    shorten L to half the longest sequence (at least 2)."""
+    if not z:
+        return torch.zeros(6, dtype=torch.float64)
+    block = max(2, min(block, max(len(s) for s in z) // 2))
     sums = [s[i:i + block].sum(0) for s in z for i in range(0, len(s) - block + 1, block)]
-    if not sums:
-        return torch.zeros(z[0].shape[-1] if z else 6, dtype=torch.float64)
     target = (torch.stack(sums).double() ** 2).mean(0) / block
     out = []
     for t in target.tolist():

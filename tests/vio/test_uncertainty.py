@@ -134,3 +134,11 @@ def test_block_variance_is_the_sum_of_the_ar1_covariance_and_the_fit_recovers_rh
     fitted = fit_noise_correlation(z, block=20)
     np.testing.assert_allclose(fitted.numpy(), truth.numpy(), atol=0.08)
     assert fitted.min() >= 0 and fitted.max() <= 0.999
+
+
+def test_short_sequences_shorten_the_block_instead_of_dropping_the_correlation():
+    """Validation sequences of 30 frames hold no 40-frame block: L becomes 15 and ρ is still recovered."""
+    truth = torch.tensor([0.8] * 6)
+    z = list(ar1_normal((400, 30, 6), truth, torch.Generator().manual_seed(2)).unbind(0))
+    fitted = fit_noise_correlation(z, block=40)
+    np.testing.assert_allclose(fitted.numpy(), truth.numpy(), atol=0.1)
