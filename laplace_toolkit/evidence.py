@@ -67,6 +67,15 @@ def noise_range(posterior: "Posterior") -> tuple[float, float]:
     return s2 * 10 ** -NOISE_DECADES, s2 * 10 ** NOISE_DECADES
 
 
+def widened_noise_range(posterior: "Posterior", s2: float) -> tuple[float, float]:
+    """:func:`noise_range` widened to ``NOISE_DECADES`` either side of ``s2`` too (a validation residual's σ²,
+    which an interpolating MAP's training residual can lie far below)."""
+    lo, hi = noise_range(posterior)
+    if not (s2 > 0 and math.isfinite(s2)):
+        return lo, hi
+    return min(lo, s2 * 10 ** -NOISE_DECADES), max(hi, s2 * 10 ** NOISE_DECADES)
+
+
 def maximise_evidence(posterior: "Posterior", prior_range: tuple[float, float], scale: float | None = None,
                       learn_noise: bool = True, noise_bounds: tuple[float, float] | None = None,
                       tol: float = 1e-5, max_iter: int = 2000) -> EvidenceMaximum:
@@ -90,3 +99,46 @@ def maximise_evidence(posterior: "Posterior", prior_range: tuple[float, float], 
         if -res.fun > value:
             (lt, ls), value = res.x, -float(res.fun)
     return EvidenceMaximum(10.0 ** lt, 10.0 ** ls, value)
+
+
+@dataclass
+class SearchBox:
+    """The box ``tune``'s deterministic strategies search, ``z = (log10 τ, log10 σ²)`` (``(log10 τ,)`` when σ²
+    stays): τ within ``prior_bounds``, σ² within ``noise_bounds`` (default :func:`noise_range`)."""
+
+    posterior: "Posterior"
+    prior_bounds: tuple[float, float]
+    learn_noise: bool
+    noise_bounds: tuple[float, float] | None = None
+
+    @property
+    def bounds(self) -> list[tuple[float, float]]:
+        lo, hi = (math.log10(b) for b in self.prior_bounds)
+        n_lo, n_hi = (math.log10(b) for b in self.noise_bounds or noise_range(self.posterior))
+        return [(lo, hi), (n_lo, n_hi)][:2 if self.learn_noise else 1]
+
+    def point(self, z) -> tuple[float, float]:
+        """``(τ, σ²)`` of ``z``."""
+        return 10.0 ** z[0], 10.0 ** z[1] if self.learn_noise else self.posterior.noise_scale
+
+    def clip(self, tau: float, s2: float) -> list[float]:
+        return [min(max(math.log10(v), lo), hi) for v, (lo, hi) in zip((tau, s2), self.bounds)]
+
+    def minimise(self, f: Callable[[float, float], float], starts: list[tuple[float, float]],
+                 tol: float = 1e-4) -> tuple[float, float, float]:
+        """``(τ, σ², f)`` minimising ``f(τ, σ²)`` by Nelder–Mead from each start to ``tol`` decades and ``tol²/10``
+        in ``f`` (non-finite values count as 1e300)."""
+        def g(z) -> float:
+            value = f(*self.point(z))
+            return value if math.isfinite(value) else 1e300
+
+        best: tuple[float, list[float]] | None = None
+        for start in starts:
+            z0 = self.clip(*start)
+            res = optimize.minimize(g, z0, method="Nelder-Mead", bounds=self.bounds,
+                                    options={"xatol": tol, "fatol": tol * tol / 10, "maxiter": 400})
+            candidate = (float(res.fun), list(res.x)) if res.fun <= g(z0) else (g(z0), z0)
+            if best is None or candidate[0] < best[0]:
+                best = candidate
+        assert best is not None
+        return (*self.point(best[1]), best[0])

@@ -1,41 +1,43 @@
 """Tuning the hyperparameters of a posterior: τ (``prior_precision``), the noise level σ² (``noise_scale``)
-and N (``scale``).
+and N (``scale``), one small function per strategy:
 
-- ``tune(post)``: τ and σ² maximise the Laplace evidence of the training data (:mod:`.evidence`).
-- ``tune(post, val_loader)``: τ and σ² maximise the evidence of the training data plus the log predictive
-  likelihood of the validation data, ``log p(D_train) + log p(D_val | D_train) ≈ log p(D_train ∪ D_val)``:
-  the validation data informs the choice without being able to shrink the variance where it has no points.
-- ``objective="nll"`` (or ``"crps"``, ``"calibration"``, a callable): the paper's recipe, an Optuna study
-  over (N, τ) by the validation objective alone, σ² fixed.
+- ``"evidence"`` (``tune(post)``): τ and σ² maximise the Laplace evidence of the training data (:mod:`.evidence`).
+- ``"evidence+nll"``: τ and σ² maximise ``log p(D_train) + log p(D_val | D_train)``, the evidence plus the
+  log predictive likelihood of the validation data.
+- ``"predictive"``: τ and σ² maximise ``log p(D_val | D_train)`` alone, the conditional marginal likelihood.
+  When the MAP interpolates its training data, the evidence explains the held-out error as noise (KFAC's
+  log-determinant counts more well-determined directions than there are data) or leaves the directions the
+  data do not determine at a prior too wide; the validation likelihood does neither.
+- ``"auto"`` (``tune(post, val_loader)``): ``"evidence+nll"`` or ``"predictive"``, whichever predicts
+  held-out validation rows better in a K-fold cross-validation over the validation set, then refitted on all
+  of it (docs/tuning.md has the measurements).
+- ``"nll"`` (or ``"crps"``, ``"calibration"``, a callable): the paper's recipe, an Optuna study over (N, τ) by
+  the validation objective alone, σ² fixed (:mod:`.study`).
 
-A trial never touches the training data, never refits and never re-decomposes: the validation batches
-and the posterior's standard-normal draws are fixed once (common random numbers), so the objective is
-a deterministic, smooth function of the hyperparameters, and a trial costs one prediction over the
-validation set (one re-contraction of fixed Jacobians for the GLM predictive).
+Validation batches and the posterior's standard-normal draws are fixed once (common random numbers), so every
+validation objective is a deterministic, smooth function of the hyperparameters, and an evaluation costs one
+prediction over the validation set (one re-contraction of fixed Jacobians for the GLM predictive).
 """
 
 from __future__ import annotations
 
-import inspect
 import math
-import os
-import socket
-import time
-import warnings
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable
+from typing import Callable, Iterable
 
 import optuna
 import torch
-from scipy import optimize
 from torch import Tensor
 
 from . import metrics
 from .batches import concat_outputs, eval_mode, split_batch, to_device
-from .evidence import maximise_evidence, noise_range
+from .evidence import SearchBox, maximise_evidence, widened_noise_range
 from .linearized import glm_variance, linearise_chunks
 from .posterior import DEFAULT_METHOD, Posterior
 from .predictive import Prediction
+from .study import run_study
+
+__all__ = ["GP_MIN_EVALUATION_SECONDS", "OBJECTIVES", "TuneResult", "ValidationEvaluator", "default_sampler", "tune"]
 
 Objective = Callable[[Prediction, Tensor], float]
 
@@ -44,9 +46,24 @@ Objective = Callable[[Prediction, Tensor], float]
 #: ≈ 5 ms (``benchmarks/bench_tuning.py``; docs/tuning.md has the measurements)
 GP_MIN_EVALUATION_SECONDS = 0.5
 
+
+def default_sampler(seed: int, evaluation_seconds: float) -> optuna.samplers.BaseSampler:
+    """The sampler ``tune`` uses when none is given: ``GPSampler(seed)`` if one evaluation of the objective takes
+    at least :data:`GP_MIN_EVALUATION_SECONDS`, else ``TPESampler(seed)``."""
+    if evaluation_seconds >= GP_MIN_EVALUATION_SECONDS:
+        return optuna.samplers.GPSampler(seed=seed)
+    return optuna.samplers.TPESampler(seed=seed)
+
+
 #: log-uniform search ranges: 14 orders of magnitude, covering the 8 seen in practice with margin
 DEFAULT_SCALE_RANGE = (1e-4, 1e10)
 DEFAULT_PRIOR_RANGE = (1e-4, 1e10)
+#: ``objective="auto"`` compares its two candidates over this many folds of the validation rows
+CV_FOLDS = 5
+#: their fits stop at this tolerance in decades of τ and σ² (the ranking of the two needs no more)
+CV_TOL = 1e-2
+#: the deterministic strategies, by their ``objective`` name
+STRATEGIES = ("evidence", "evidence+nll", "predictive", "auto")
 
 
 def _nll(pred: Prediction, y: Tensor) -> float:
@@ -72,17 +89,10 @@ class TuneResult:
     prior_precision: float
     value: float
     initial_value: float
-    study: optuna.Study | None  # None for the evidence objectives (no Optuna trials)
+    study: optuna.Study | None  # None for the deterministic strategies (no Optuna trials)
     noise_scale: float = float("nan")
-    sampler: str | None = None  # the Optuna sampler's class name (None for the evidence objectives)
-
-
-def default_sampler(seed: int, evaluation_seconds: float) -> optuna.samplers.BaseSampler:
-    """The sampler ``tune`` uses when none is given: ``GPSampler(seed)`` if one evaluation of the objective takes
-    at least :data:`GP_MIN_EVALUATION_SECONDS`, else ``TPESampler(seed)``."""
-    if evaluation_seconds >= GP_MIN_EVALUATION_SECONDS:
-        return optuna.samplers.GPSampler(seed=seed)
-    return optuna.samplers.TPESampler(seed=seed)
+    sampler: str | None = None  # the Optuna sampler's class name (None for the deterministic strategies)
+    objective: str = ""  # the strategy that set the result ("auto" names the one it chose)
 
 
 def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
@@ -151,6 +161,23 @@ class ValidationEvaluator:
         pred = _cat(list(self.predictions(scale, prior_precision, noise_scale)))
         return -_nll(pred, self.targets) * self.targets.numel()
 
+    def row_log_likelihoods(self, scale: float, prior_precision: float,
+                            noise_scale: float | None = None) -> Tensor:
+        """``[M]`` float64: ``Σ log N(y; mean, total_variance)`` per row of the pooled targets (a sample, or one
+        step of a sequence when the batches' lengths differ), the pieces of :meth:`log_likelihood`."""
+        pred = _cat(list(self.predictions(scale, prior_precision, noise_scale)))
+        var, r = pred.total_variance.double(), (self.targets - pred.mean).double()
+        ll = -0.5 * (torch.log(2 * math.pi * var) + r ** 2 / var)
+        return ll.reshape(ll.shape[0], -1).sum(1)
+
+    def residual_noise_scale(self) -> float:
+        """The maximum-likelihood σ² of the validation residuals of the predictive mean (at the posterior's
+        hyperparameters), ``mean(λ_d r_d²)``: the noise level the held-out data suggest."""
+        post = self.posterior
+        pred = _cat(list(self.predictions(post.scale, post.prior_precision)))
+        unit = post.noise_variance_at(1.0).double()  # 1 / λ_d
+        return float(((self.targets - pred.mean).double() ** 2 / unit).mean())
+
     def evaluate(self, scale: float, prior_precision: float, objective: str | Objective = "nll",
                  report: Callable[[float, int], None] | None = None, noise_scale: float | None = None) -> float:
         """The objective over the whole validation set; ``report(value_so_far, step)`` after each batch."""
@@ -170,65 +197,77 @@ def _cat(preds: list[Prediction]) -> Prediction:
                       concat_outputs([p.total_variance for p in preds]))
 
 
-def _rdb_storage(url: str, heartbeat_interval: int | None, grace_period: int | None,
-                 max_retry: int) -> optuna.storages.RDBStorage:
-    """An RDB storage whose workers send heartbeats: the trial of a worker that died (no heartbeat for
-    ``grace_period`` s) is failed by the next worker and retried up to ``max_retry`` times."""
-    if heartbeat_interval is None:
-        return optuna.storages.RDBStorage(url)
-    params = inspect.signature(optuna.storages.RDBStorage.__init__).parameters
-    retry: Any
-    with warnings.catch_warnings():  # Optuna marks heartbeats experimental; they are what makes workers mortal
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        if "heartbeat_stale_trial_callback" in params and hasattr(optuna.storages,
-                                                                 "RetryHeartbeatStaleTrialCallback"):
-            retry = {"heartbeat_stale_trial_callback": optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry)}
-        else:  # Optuna < 5
-            retry = {"failed_trial_callback": optuna.storages.RetryFailedTrialCallback(max_retry)}
-        return optuna.storages.RDBStorage(url, heartbeat_interval=heartbeat_interval, grace_period=grace_period,
-                                          **retry)
 
 
-def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int = 8,
-                heartbeat_interval: int | None = None, grace_period: int | None = None,
-                max_retry: int = 3) -> optuna.Study:
-    """Create or load the study (a URL becomes a heartbeat RDB storage); retried because workers that create
-    one new SQLite file at the same moment race in Optuna's schema set-up (``UNIQUE constraint failed:
-    alembic_version``)."""
-    name = study_name or ("laplace_toolkit" if storage is not None else None)
-    for attempt in range(attempts):
-        try:
-            store = _rdb_storage(storage, heartbeat_interval, grace_period, max_retry) \
-                if isinstance(storage, str) else storage
-            return optuna.create_study(storage=store, study_name=name, load_if_exists=storage is not None,
-                                       direction="minimize", sampler=sampler, pruner=pruner)
-        except Exception as e:  # sqlalchemy's IntegrityError / OperationalError, without importing it
-            if storage is None or attempt == attempts - 1 or "sqlalchemy" not in type(e).__module__:
-                raise
-            time.sleep(0.2 * (attempt + 1))
-    raise AssertionError("unreachable")
+def _evidence_start(search: SearchBox) -> tuple[float, float]:
+    best = maximise_evidence(search.posterior, search.prior_bounds, learn_noise=search.learn_noise)
+    return best.prior_precision, best.noise_scale
 
 
-def _joint_evidence(posterior: Posterior, evaluator: ValidationEvaluator, prior_range: tuple[float, float],
-                    learn_noise: bool, start: tuple[float, float], tol: float = 1e-4) -> tuple[float, float, float]:
-    """``(τ, σ², value)`` minimising ``−log Z(τ, σ²) − log p(D_val | τ, σ²)`` by Nelder–Mead from ``start``."""
-    p_lo, p_hi = (math.log10(b) for b in prior_range)
-    n_lo, n_hi = (math.log10(b) for b in noise_range(posterior))
+def _fit_evidence_nll(search: SearchBox, ev: ValidationEvaluator, rows: Tensor | None,
+                      start: tuple[float, float], tol: float = 1e-4) -> tuple[float, float, float]:
+    """``−log Z(τ, σ²) − Σ_rows log p(y_val | D_train; τ, σ²)`` minimised from the evidence's maximum."""
+    post = search.posterior
+    return search.minimise(lambda t, s: -post.log_evidence(None, t, s) - _rows_ll(ev, t, s, rows), [start], tol)
 
-    fixed_noise = math.log10(posterior.noise_scale)
 
-    def f(z) -> float:
-        tau, s2 = 10.0 ** z[0], 10.0 ** (z[1] if learn_noise else fixed_noise)
-        value = -posterior.log_evidence(None, tau, s2) - evaluator.log_likelihood(posterior.scale, tau, s2)
-        return value if math.isfinite(value) else 1e300
+def _fit_predictive(search: SearchBox, ev: ValidationEvaluator, rows: Tensor | None,
+                    start: tuple[float, float], tol: float = 1e-4) -> tuple[float, float, float]:
+    """``−Σ_rows log p(y_val | D_train; τ, σ²)`` minimised from the better of the evidence's maximum and its τ
+    with the validation residuals' σ²."""
+    f = lambda t, s: -_rows_ll(ev, t, s, rows)  # noqa: E731
+    starts = [start, (start[0], ev.residual_noise_scale())]
+    return search.minimise(f, [min(starts, key=lambda p: f(*p))], tol)
 
-    z0 = [math.log10(start[0]), min(max(math.log10(start[1]), n_lo), n_hi)][:2 if learn_noise else 1]
-    bounds = [(p_lo, p_hi), (n_lo, n_hi)][:len(z0)]
-    res = optimize.minimize(f, z0, method="Nelder-Mead", bounds=bounds,
-                            options={"xatol": tol, "fatol": 1e-9, "maxiter": 400})
-    best = list(res.x) if res.fun <= f(z0) else z0
-    s2 = 10.0 ** best[1] if learn_noise else posterior.noise_scale
-    return 10.0 ** best[0], s2, float(f(best))
+
+def _rows_ll(ev: ValidationEvaluator, tau: float, s2: float, rows: Tensor | None) -> float:
+    ll = ev.row_log_likelihoods(ev.posterior.scale, tau, s2)
+    return float(ll.sum() if rows is None else ll[rows].sum())
+
+
+FITS = {"evidence+nll": _fit_evidence_nll, "predictive": _fit_predictive}
+
+
+def _cross_validate(search: SearchBox, ev: ValidationEvaluator, start: tuple[float, float], seed: int) -> str:
+    """The candidate of :data:`FITS` whose fits on K − 1 folds of the validation rows give the held-out fold the
+    highest log likelihood, summed over the K folds (``"evidence+nll"`` on a tie or with under 2·K rows)."""
+    rows = len(ev.row_log_likelihoods(search.posterior.scale, *start))
+    if rows < 2 * CV_FOLDS:
+        return "evidence+nll"
+    fold = torch.randperm(rows, generator=torch.Generator().manual_seed(seed)) % CV_FOLDS
+    held_out = {name: 0.0 for name in FITS}
+    for k in range(CV_FOLDS):
+        for name, fit in FITS.items():
+            tau, s2, _ = fit(search, ev, fold != k, start, CV_TOL)
+            held_out[name] += _rows_ll(ev, tau, s2, fold == k)
+    return "predictive" if held_out["predictive"] > held_out["evidence+nll"] else "evidence+nll"
+
+
+def _tune_with_validation(search: SearchBox, ev: ValidationEvaluator, objective: str, seed: int) -> TuneResult:
+    """The strategies that use the validation data (``"evidence+nll"``, ``"predictive"``, ``"auto"``)."""
+    post = search.posterior
+    start = _evidence_start(search)
+    if search.learn_noise:
+        search = SearchBox(post, search.prior_bounds, True, widened_noise_range(post, ev.residual_noise_scale()))
+    if objective == "auto":
+        objective = _cross_validate(search, ev, start, seed)
+    fit = FITS[objective]
+    initial = -_rows_ll(ev, post.prior_precision, post.noise_scale, None)
+    if objective == "evidence+nll":
+        initial -= post.log_evidence()
+    tau, s2, value = fit(search, ev, None, start)
+    post.prior_precision, post.noise_scale = tau, s2
+    return TuneResult(post.scale, tau, value, initial, None, s2, objective=objective)
+
+
+def _tune_evidence(search: SearchBox) -> TuneResult:
+    """``"evidence"``: the maximum of the Laplace evidence (:func:`laplace_toolkit.evidence.maximise_evidence`)."""
+    post = search.posterior
+    initial = -post.log_evidence()
+    best = maximise_evidence(post, search.prior_bounds, learn_noise=search.learn_noise)
+    post.prior_precision, post.noise_scale = best.prior_precision, best.noise_scale
+    return TuneResult(post.scale, best.prior_precision, -best.log_evidence, initial, None, best.noise_scale,
+                      objective="evidence")
 
 
 def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int = 50,
@@ -242,21 +281,24 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     """Tune the posterior's hyperparameters and set them on it; the obvious call needs no keyword.
 
     ``tune(post)``: τ and the noise level σ² maximise the Laplace evidence (no validation data; N stays).
-    ``tune(post, val_loader)``: τ and σ² maximise the evidence plus the validation log likelihood
-    (``objective="evidence+nll"``), which uses the validation data without letting an in-range split
-    shrink the variance away from the data.
+    ``tune(post, val_loader)``: τ and σ² by ``objective="auto"``: the evidence plus the validation log
+    likelihood, or the validation log likelihood alone, whichever cross-validates better on the validation
+    rows (the second wins when the MAP interpolates its training data; N stays).
 
     Args:
-        objective: default ``"evidence"`` without and ``"evidence+nll"`` with ``val_loader``. The paper's
-            recipe, an Optuna study over (N, τ) by a validation objective alone (σ² fixed): ``"nll"``
-            (Gaussian NLL of ``total_variance``), ``"crps"``, ``"calibration"`` (miscalibration area), or a
-            callable ``(Prediction, targets) -> float``; always minimised.
+        objective: default ``"evidence"`` without and ``"auto"`` with ``val_loader``. Deterministic
+            strategies over (τ, σ²): ``"evidence"``, ``"evidence+nll"`` (``log p(D_train) + log p(D_val |
+            D_train)``), ``"predictive"`` (``log p(D_val | D_train)``), ``"auto"`` (one of the last two by
+            :data:`CV_FOLDS`-fold cross-validation). The paper's recipe, an Optuna study over (N, τ) by a
+            validation objective alone (σ² fixed): ``"nll"`` (Gaussian NLL of ``total_variance``), ``"crps"``,
+            ``"calibration"`` (miscalibration area), or a callable ``(Prediction, targets) -> float``;
+            always minimised.
         method: the predictive the validation objective is computed with, ``"glm"`` or ``"mc"`` (default: the
             posterior's default predictive, :data:`laplace_toolkit.posterior.DEFAULT_METHOD`).
-        learn_noise: learn σ² with τ (the evidence objectives); false keeps ``posterior.noise_scale``.
+        learn_noise: learn σ² with τ (the deterministic strategies); false keeps ``posterior.noise_scale``.
         n_trials: Optuna trials run by this call (a resumed or shared study keeps its earlier trials).
         n_samples: posterior samples per MC prediction (the paper's T = 30).
-        seed: the seed of those samples and of the default sampler.
+        seed: the seed of those samples, of the cross-validation folds and of the default sampler.
         storage: None (in memory) or an Optuna storage URL, e.g. ``"sqlite:///tune.db"``: resumable,
             and several processes may tune one study together.
         study_name: the study's name in ``storage`` (default ``"laplace_toolkit"``).
@@ -274,76 +316,43 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         max_retry: how many times such a trial is retried.
 
     The first Optuna trial of a new study is the posterior's current (N, τ). NaN or inf objective values
-    mark a trial as failed; the study goes on. ``TuneResult.value`` is the minimised objective (for the
-    evidence objectives: −log Z, and −log Z − log p(D_val) for ``"evidence+nll"``).
+    mark a trial as failed; the study goes on. ``TuneResult.value`` is the minimised objective (−log Z,
+    −log Z − log p(D_val) or −log p(D_val) for the deterministic strategies; ``TuneResult.objective`` names
+    the strategy that set it).
     """
     s_lo, s_hi = _check_range("scale_range", scale_range)
     p_lo, p_hi = _check_range("prior_range", prior_range)
     if not isinstance(n_trials, int) or n_trials < 1:
         raise ValueError(f"n_trials must be a positive integer, got {n_trials!r}")
     if objective is None:
-        objective = "evidence" if val_loader is None else "evidence+nll"
+        objective = "evidence" if val_loader is None else "auto"
     method = DEFAULT_METHOD if method is None else method
     learn_noise = learn_noise and posterior.likelihood.learns_noise  # a heteroscedastic model has no σ² to learn
-    if objective in ("evidence", "evidence+nll"):
+    if isinstance(objective, str) and objective in STRATEGIES:
         optuna_only = {"storage": storage, "study_name": study_name, "sampler": sampler, "pruner": pruner}
         given = [k for k, v in optuna_only.items() if v is not None]
         if given:
             raise ValueError(f"{', '.join(given)} apply to an Optuna study (objective='nll', 'crps', 'calibration' "
                              f"or a callable), not to objective={objective!r}")
-        initial_evidence = -posterior.log_evidence()
-        best = maximise_evidence(posterior, (p_lo, p_hi), learn_noise=learn_noise)
+        search = SearchBox(posterior, (p_lo, p_hi), learn_noise)
         if objective == "evidence":
-            posterior.prior_precision, posterior.noise_scale = best.prior_precision, best.noise_scale
-            return TuneResult(posterior.scale, best.prior_precision, -best.log_evidence, initial_evidence, None,
-                              best.noise_scale)
+            return _tune_evidence(search)
         if val_loader is None:
-            raise ValueError("objective='evidence+nll' needs a val_loader")
+            raise ValueError(f"objective={objective!r} needs a val_loader")
         evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed, method)
-        initial = initial_evidence - evaluator.log_likelihood(posterior.scale, posterior.prior_precision)
-        tau, s2, value = _joint_evidence(posterior, evaluator, (p_lo, p_hi), learn_noise,
-                                         (best.prior_precision, best.noise_scale))
-        posterior.prior_precision, posterior.noise_scale = tau, s2
-        return TuneResult(posterior.scale, tau, value, initial, None, s2)
+        return _tune_with_validation(search, evaluator, objective, seed)
     if val_loader is None:
         raise ValueError(f"objective={objective!r} needs a val_loader")
     fn = _objective_fn(objective)
     evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed, method)
-    start = (posterior.scale, posterior.prior_precision)
-    t0 = time.perf_counter()
-    initial = evaluator.evaluate(*start, fn)
-    if sampler is None:
-        sampler = default_sampler(seed, time.perf_counter() - t0)
-
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = _open_study(storage, study_name, sampler,
-                        pruner or optuna.pruners.NopPruner(), heartbeat_interval=heartbeat_interval,
-                        grace_period=grace_period, max_retry=max_retry)
-    if not study.trials and s_lo <= start[0] <= s_hi and p_lo <= start[1] <= p_hi:
-        study.enqueue_trial({"log10_scale": math.log10(start[0]), "log10_prior": math.log10(start[1])})
-
-    def run(trial: optuna.Trial) -> float:
-        log_n = trial.suggest_float("log10_scale", math.log10(s_lo), math.log10(s_hi))
-        log_t = trial.suggest_float("log10_prior", math.log10(p_lo), math.log10(p_hi))
-
-        def report(value: float, step: int) -> None:
-            if math.isfinite(value):
-                trial.report(value, step)
-                if trial.should_prune():
-                    raise optuna.TrialPruned()
-
-        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
-        value = evaluator.evaluate(10.0 ** log_n, 10.0 ** log_t, fn, report)
-        return value if math.isfinite(value) else float("nan")  # NaN → the trial is recorded as failed
-
-    study.optimize(run, n_trials=n_trials, timeout=timeout, show_progress_bar=progress,
-                   catch=(FloatingPointError, ValueError))
-    completed = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
-    if not completed:
-        raise RuntimeError("no tuning trial completed; the posterior keeps its (N, tau)")
-    best_trial = study.best_trial
-    posterior.scale = 10.0 ** best_trial.params["log10_scale"]
-    posterior.prior_precision = 10.0 ** best_trial.params["log10_prior"]
-    assert best_trial.value is not None  # a completed trial
-    return TuneResult(posterior.scale, posterior.prior_precision, float(best_trial.value), initial, study,
-                      posterior.noise_scale, type(sampler).__name__)
+    choose = sampler or (lambda seconds: default_sampler(seed, seconds))
+    study, initial, sampler_name = run_study(evaluator, fn, n_trials, (s_lo, s_hi), (p_lo, p_hi), storage,
+                                             study_name, choose, pruner, timeout, progress, heartbeat_interval,
+                                             grace_period, max_retry)
+    best = study.best_trial
+    posterior.scale = 10.0 ** best.params["log10_scale"]
+    posterior.prior_precision = 10.0 ** best.params["log10_prior"]
+    assert best.value is not None  # a completed trial
+    name = objective if isinstance(objective, str) else getattr(objective, "__name__", "callable")
+    return TuneResult(posterior.scale, posterior.prior_precision, float(best.value), initial, study,
+                      posterior.noise_scale, sampler_name, objective=name)

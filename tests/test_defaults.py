@@ -1,6 +1,8 @@
 """The defaults (``structure="auto"``, ``fisher="auto"``, the GLM predictive, ``tune`` by the evidence) on an
 LSTM + attention model with sequence outputs, small (dense posterior) and large (KFAC)."""
 
+import functools
+
 import pytest
 import torch
 
@@ -44,3 +46,45 @@ def test_defaults_on_a_recurrent_attention_sequence_model(h, structure, fisher):
                 for b in post.blocks).reshape(2, 5, 2)
     torch.testing.assert_close(pred.variance[:2], dense)
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+
+
+@functools.lru_cache(maxsize=1)
+def _interpolating_network(seed: int = 0, n: int = 24, width: int = 50):
+    """1→50→50→1 ReLU (2,701 parameters) trained to interpolate 24 noisy points of sin x (noise std 0.1); 40
+    validation and 400 test points from the same range."""
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+
+    def data(m):
+        x = torch.rand(m, 1, generator=g, dtype=torch.float64) * 6 - 3
+        return x, torch.sin(x) + 0.1 * torch.randn(x.shape, generator=g, dtype=torch.float64)
+
+    train, val, test = data(n), data(40), data(400)
+    model = torch.nn.Sequential(torch.nn.Linear(1, width), torch.nn.ReLU(), torch.nn.Linear(width, width),
+                                torch.nn.ReLU(), torch.nn.Linear(width, 1)).double()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(2000):
+        opt.zero_grad()
+        ((model(train[0]) - train[1]) ** 2).mean().backward()
+        opt.step()
+    return model, train, val, test
+
+
+@pytest.mark.parametrize("structure", ["kfac", "full"])
+def test_tune_with_validation_does_not_collapse_when_the_map_interpolates(structure):
+    """On an interpolating MAP, the evidence explains the held-out error as noise or keeps a prior too wide:
+    ``tune(post, val, objective="evidence+nll")`` lands ≥ 0.5 nats above the best test NLL of a brute-force
+    (τ, σ²) grid of the same posterior, while the default ``tune(post, val)`` comes within 0.1 of it."""
+    from laplace_toolkit.tuning import ValidationEvaluator
+
+    model, train, val, test = _interpolating_network()
+    post = lt.fit_laplace(model, [train], structure=structure, progress=False)
+    assert post.residual_noise_scale() < 0.5 * 0.1 ** 2  # the MAP interpolates: residual ≪ the true noise
+    ev = ValidationEvaluator(post, [test])
+    nll = lambda tau, s2: -ev.log_likelihood(post.scale, tau, s2) / len(test[0])  # noqa: E731
+    grid = min(nll(10 ** (a / 2), 10 ** (b / 2)) for a in range(-8, 13) for b in range(-12, 3))
+    old = lt.tune(post, [val], objective="evidence+nll")
+    assert nll(old.prior_precision, old.noise_scale) >= grid + 0.5
+    new = lt.tune(post, [val])
+    assert new.objective == "predictive"
+    assert nll(new.prior_precision, new.noise_scale) <= grid + 0.1

@@ -122,7 +122,8 @@ def _mlp_problem(seed=0):
 def test_evidence_plus_validation_tuning_is_the_grid_optimum(method):
     model, train, val = _mlp_problem()
     post = lt.fit_laplace(model, train, structure="kfac", fisher="exact", progress=False)
-    result = lt.tune(post, val, method=method)
+    result = lt.tune(post, val, method=method, objective="evidence+nll")
+    assert result.objective == "evidence+nll"
     ev = ValidationEvaluator(post, val, 30, 0, method)
     objective = lambda t, s: -post.log_evidence(None, t, s) - ev.log_likelihood(post.scale, t, s)  # noqa: E731
     assert result.value == pytest.approx(objective(result.prior_precision, result.noise_scale), rel=1e-9)
@@ -165,3 +166,82 @@ def test_learn_noise_false_keeps_the_noise():
     assert post.noise_scale == 0.5 and r.noise_scale == 0.5
     r = lt.tune(post, val, learn_noise=False)
     assert post.noise_scale == 0.5
+
+
+def _interpolating_linear_problem(n=10, p=30, seed=0):
+    """More features than training points: θ* interpolates the training targets (minimum-norm solution)."""
+    g = torch.Generator().manual_seed(seed)
+    w = torch.randn(p, generator=g, dtype=torch.float64) / math.sqrt(p)
+    x, xv = torch.randn(n, p, generator=g, dtype=torch.float64), torch.randn(60, p, generator=g, dtype=torch.float64)
+    y = (x @ w + 0.3 * torch.randn(n, generator=g, dtype=torch.float64))[:, None]
+    yv = (xv @ w + 0.3 * torch.randn(60, generator=g, dtype=torch.float64))[:, None]
+    model = nn.Linear(p, 1, bias=False).double()
+    with torch.no_grad():
+        model.weight.copy_((torch.linalg.pinv(x) @ y).T)
+    return model, x, y, xv, yv
+
+
+def _dense_predictive_log_likelihood(x, xv, yv, theta, N, tau, s2):
+    """``Σ_i log N(y_i; x_iᵀθ*, x_iᵀ (N·XᵀX/(n·σ²) + τI)⁻¹ x_i + σ²)`` over the validation rows, densely."""
+    n, p = x.shape
+    cov = torch.linalg.inv(N / n * x.T @ x / s2 + tau * torch.eye(p, dtype=torch.float64))
+    var = torch.einsum("ip,pq,iq->i", xv, cov, xv) + s2
+    r = yv[:, 0] - xv @ theta
+    return float((-0.5 * torch.log(2 * math.pi * var) - 0.5 * r ** 2 / var).sum())
+
+
+@pytest.mark.parametrize("structure", ["full", "kfac"])
+def test_predictive_tuning_is_the_dense_maximum_of_the_validation_likelihood(structure):
+    model, x, y, xv, yv = _interpolating_linear_problem(n=20, seed=1)
+    post = lt.fit_laplace(model, [(x, y)], structure=structure, fisher="exact", progress=False)
+    theta = model.weight.detach()[0]
+    ev = ValidationEvaluator(post, [(xv, yv)])
+    ll = ev.row_log_likelihoods(post.scale, 0.7, 0.2)
+    assert float(ll.sum()) == pytest.approx(
+        _dense_predictive_log_likelihood(x, xv, yv, theta, post.scale, 0.7, 0.2), rel=1e-10)
+    assert float(ll.sum()) == pytest.approx(ev.log_likelihood(post.scale, 0.7, 0.2), rel=1e-10)
+
+    def neg(z):
+        return -_dense_predictive_log_likelihood(x, xv, yv, theta, post.scale, 10 ** z[0], 10 ** z[1])
+
+    grid = [(a / 4, b / 4) for a in range(-16, 24) for b in range(-24, 8)]  # τ 1e-4…1e6, σ² 1e-6…1e2
+    start = min(grid, key=neg)
+    res = optimize.minimize(neg, start, method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12})
+    assert -10 < res.x[1] < 1  # an interior maximum (this problem has one; σ² → 0 is a ridge on others)
+    result = lt.tune(post, [(xv, yv)], objective="predictive")
+    assert result.objective == "predictive"
+    assert math.log10(result.prior_precision) == pytest.approx(res.x[0], abs=2e-3)
+    assert math.log10(result.noise_scale) == pytest.approx(res.x[1], abs=2e-3)
+    assert result.value == pytest.approx(res.fun, rel=1e-6)
+    assert (post.prior_precision, post.noise_scale) == (result.prior_precision, result.noise_scale)
+
+
+def test_auto_picks_the_strategy_that_cross_validates_better():
+    """``objective="auto"`` refits both candidates on 4 of 5 folds of the validation rows (the folds of the
+    documented seeded permutation) and keeps the one whose held-out folds' log likelihood, computed densely, is
+    higher; its result equals that strategy's own call."""
+    from laplace_toolkit.tuning import CV_FOLDS
+
+    model, x, y, xv, yv = _interpolating_linear_problem(seed=2)
+    theta = model.weight.detach()[0]
+    fold = torch.randperm(len(xv), generator=torch.Generator().manual_seed(0)) % CV_FOLDS
+    held_out = {}
+    for name in ("evidence+nll", "predictive"):
+        total = 0.0
+        for k in range(CV_FOLDS):
+            post = lt.fit_laplace(model, [(x, y)], structure="full", progress=False)
+            r = lt.tune(post, [(xv[fold != k], yv[fold != k])], objective=name)
+            total += _dense_predictive_log_likelihood(x, xv[fold == k], yv[fold == k], theta, post.scale,
+                                                      r.prior_precision, r.noise_scale)
+        held_out[name] = total
+    expected = max(held_out, key=held_out.__getitem__)
+    post = lt.fit_laplace(model, [(x, y)], structure="full", progress=False)
+    auto = lt.tune(post, [(xv, yv)])
+    assert auto.objective == expected
+    same = lt.tune(lt.fit_laplace(model, [(x, y)], structure="full", progress=False), [(xv, yv)], objective=expected)
+    assert (auto.prior_precision, auto.noise_scale, auto.value) == (same.prior_precision, same.noise_scale,
+                                                                   same.value)
+    # under 2·K validation rows there is nothing to cross-validate: the evidence keeps its voice
+    few = lt.tune(lt.fit_laplace(model, [(x, y)], structure="full", progress=False), [(xv[:2 * CV_FOLDS - 1],
+                                                                                      yv[:2 * CV_FOLDS - 1])])
+    assert few.objective == "evidence+nll"

@@ -1,0 +1,103 @@
+"""The paper's recipe: an Optuna study over (N, τ) by a validation objective alone, σ² fixed.
+
+A trial never touches the training data, never refits and never re-decomposes: it runs one prediction over
+the fixed validation batches with fixed standard-normal draws (:class:`laplace_toolkit.tuning.ValidationEvaluator`),
+so the objective is a deterministic, smooth function of (log N, log τ). Storage URLs make the study resumable
+and shared between processes, each worker sending heartbeats so that a dead worker's trial is retried.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import os
+import socket
+import time
+import warnings
+from typing import TYPE_CHECKING, Any, Callable
+
+import optuna
+
+if TYPE_CHECKING:
+    from .tuning import ValidationEvaluator
+
+def _rdb_storage(url: str, heartbeat_interval: int | None, grace_period: int | None,
+                 max_retry: int) -> optuna.storages.RDBStorage:
+    """An RDB storage whose workers send heartbeats: the trial of a worker that died (no heartbeat for
+    ``grace_period`` s) is failed by the next worker and retried up to ``max_retry`` times."""
+    if heartbeat_interval is None:
+        return optuna.storages.RDBStorage(url)
+    params = inspect.signature(optuna.storages.RDBStorage.__init__).parameters
+    retry: Any
+    with warnings.catch_warnings():  # Optuna marks heartbeats experimental; they are what makes workers mortal
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        if "heartbeat_stale_trial_callback" in params and hasattr(optuna.storages,
+                                                                 "RetryHeartbeatStaleTrialCallback"):
+            retry = {"heartbeat_stale_trial_callback": optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry)}
+        else:  # Optuna < 5
+            retry = {"failed_trial_callback": optuna.storages.RetryFailedTrialCallback(max_retry)}
+        return optuna.storages.RDBStorage(url, heartbeat_interval=heartbeat_interval, grace_period=grace_period,
+                                          **retry)
+
+
+def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int = 8,
+                heartbeat_interval: int | None = None, grace_period: int | None = None,
+                max_retry: int = 3) -> optuna.Study:
+    """Create or load the study (a URL becomes a heartbeat RDB storage); retried because workers that create
+    one new SQLite file at the same moment race in Optuna's schema set-up (``UNIQUE constraint failed:
+    alembic_version``)."""
+    name = study_name or ("laplace_toolkit" if storage is not None else None)
+    for attempt in range(attempts):
+        try:
+            store = _rdb_storage(storage, heartbeat_interval, grace_period, max_retry) \
+                if isinstance(storage, str) else storage
+            return optuna.create_study(storage=store, study_name=name, load_if_exists=storage is not None,
+                                       direction="minimize", sampler=sampler, pruner=pruner)
+        except Exception as e:  # sqlalchemy's IntegrityError / OperationalError, without importing it
+            if storage is None or attempt == attempts - 1 or "sqlalchemy" not in type(e).__module__:
+                raise
+            time.sleep(0.2 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
+def run_study(evaluator: "ValidationEvaluator", fn: Callable, n_trials: int,
+              scale_range: tuple[float, float], prior_range: tuple[float, float], storage, study_name: str | None,
+              sampler: optuna.samplers.BaseSampler | Callable[[float], optuna.samplers.BaseSampler],
+              pruner: optuna.pruners.BasePruner | None,
+              timeout: float | None, progress: bool, heartbeat_interval: int | None, grace_period: int | None,
+              max_retry: int) -> tuple[optuna.Study, float, str]:
+    """Minimise ``fn`` over log-uniform (N, τ); the first trial of a new study is the posterior's current pair.
+    ``sampler`` may be a function of the seconds one evaluation took (the start's, timed). Returns
+    ``(study, value at the start, the sampler's class name)``; the posterior is left as it was."""
+    post = evaluator.posterior
+    (s_lo, s_hi), (p_lo, p_hi) = scale_range, prior_range
+    start = (post.scale, post.prior_precision)
+    t0 = time.perf_counter()
+    initial = evaluator.evaluate(*start, fn)
+    if not isinstance(sampler, optuna.samplers.BaseSampler):
+        sampler = sampler(time.perf_counter() - t0)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = _open_study(storage, study_name, sampler, pruner or optuna.pruners.NopPruner(),
+                        heartbeat_interval=heartbeat_interval, grace_period=grace_period, max_retry=max_retry)
+    if not study.trials and s_lo <= start[0] <= s_hi and p_lo <= start[1] <= p_hi:
+        study.enqueue_trial({"log10_scale": math.log10(start[0]), "log10_prior": math.log10(start[1])})
+
+    def run(trial: optuna.Trial) -> float:
+        log_n = trial.suggest_float("log10_scale", math.log10(s_lo), math.log10(s_hi))
+        log_t = trial.suggest_float("log10_prior", math.log10(p_lo), math.log10(p_hi))
+
+        def report(value: float, step: int) -> None:
+            if math.isfinite(value):
+                trial.report(value, step)
+                if trial.should_prune():
+                    raise optuna.TrialPruned()
+
+        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+        value = evaluator.evaluate(10.0 ** log_n, 10.0 ** log_t, fn, report)
+        return value if math.isfinite(value) else float("nan")  # NaN → the trial is recorded as failed
+
+    study.optimize(run, n_trials=n_trials, timeout=timeout, show_progress_bar=progress,
+                   catch=(FloatingPointError, ValueError))
+    if not any(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials):
+        raise RuntimeError("no tuning trial completed; the posterior keeps its (N, tau)")
+    return study, initial, type(sampler).__name__
