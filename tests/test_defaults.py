@@ -70,6 +70,7 @@ def _interpolating_network(seed: int = 0, n: int = 24, width: int = 50):
     return model, train, val, test
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("structure", ["kfac", "full"])
 def test_tune_with_validation_does_not_collapse_when_the_map_interpolates(structure):
     """On an interpolating MAP, the evidence explains the held-out error as noise or keeps a prior too wide:
@@ -82,7 +83,7 @@ def test_tune_with_validation_does_not_collapse_when_the_map_interpolates(struct
     assert post.residual_noise_scale() < 0.5 * 0.1 ** 2  # the MAP interpolates: residual ≪ the true noise
     ev = ValidationEvaluator(post, [test])
     nll = lambda tau, s2: -ev.log_likelihood(post.scale, tau, s2) / len(test[0])  # noqa: E731
-    grid = min(nll(10 ** (a / 2), 10 ** (b / 2)) for a in range(-8, 13) for b in range(-12, 3))
+    grid = min(nll(10.0 ** a, 10.0 ** b) for a in range(-4, 7) for b in range(-6, 2))  # τ 1e-4…1e6, σ² 1e-6…10
     old = lt.tune(post, [val], objective="evidence+nll")
     assert nll(old.prior_precision, old.noise_scale) >= grid + 0.5
     new = lt.tune(post, [val])

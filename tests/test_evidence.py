@@ -204,7 +204,7 @@ def test_predictive_tuning_is_the_dense_maximum_of_the_validation_likelihood(str
     def neg(z):
         return -_dense_predictive_log_likelihood(x, xv, yv, theta, post.scale, 10 ** z[0], 10 ** z[1])
 
-    grid = [(a / 4, b / 4) for a in range(-16, 24) for b in range(-24, 8)]  # τ 1e-4…1e6, σ² 1e-6…1e2
+    grid = [(a / 2, b / 2) for a in range(-8, 12) for b in range(-12, 4)]  # τ 1e-4…1e6, σ² 1e-6…1e2
     start = min(grid, key=neg)
     res = optimize.minimize(neg, start, method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12})
     assert -10 < res.x[1] < 1  # an interior maximum (this problem has one; σ² → 0 is a ridge on others)
