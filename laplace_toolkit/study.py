@@ -14,12 +14,10 @@ import os
 import socket
 import time
 import warnings
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable, Protocol
 
 import optuna
 
-if TYPE_CHECKING:
-    from .tuning import ValidationEvaluator
 
 def _rdb_storage(url: str, heartbeat_interval: int | None, grace_period: int | None,
                  max_retry: int) -> optuna.storages.RDBStorage:
@@ -60,7 +58,16 @@ def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int 
     raise AssertionError("unreachable")
 
 
-def run_study(evaluator: "ValidationEvaluator", fn: Callable, n_trials: int,
+class Evaluator(Protocol):
+    """What a study needs of :class:`laplace_toolkit.tuning.ValidationEvaluator`: the posterior and the
+    objective at (N, τ)."""
+
+    posterior: Any
+
+    def evaluate(self, scale: float, prior_precision: float, fn: Callable, report: Any = None) -> float: ...
+
+
+def run_study(evaluator: Evaluator, fn: Callable, n_trials: int,
               scale_range: tuple[float, float], prior_range: tuple[float, float], storage, study_name: str | None,
               sampler: optuna.samplers.BaseSampler | Callable[[float], optuna.samplers.BaseSampler],
               pruner: optuna.pruners.BasePruner | None,

@@ -1,5 +1,5 @@
-"""The curvature package's layout: no import circle (TYPE_CHECKING and function-level imports included) and
-no module over 350 lines."""
+"""The package's layout: no import circle anywhere in laplace_toolkit (TYPE_CHECKING and function-level imports
+included), and no module of the curvature package over 350 lines."""
 
 import ast
 from pathlib import Path
@@ -33,9 +33,9 @@ def _imports(name: str, path: Path, mods: dict[str, Path]) -> set[str]:
     return {m for m in out if m in mods and m != name and not name.startswith(m + ".")}
 
 
-def test_the_curvature_package_has_no_import_circle():
+def test_the_package_has_no_import_circle():
     mods = _modules()
-    graph = {m: _imports(m, p, mods) for m, p in mods.items() if m.startswith(SCOPE)}
+    graph = {m: _imports(m, p, mods) for m, p in mods.items()}
     graph = {m: {t for t in ts if t in graph} for m, ts in graph.items()}
 
     def reaches(start: str, goal: str) -> bool:
