@@ -67,7 +67,7 @@ def run(model, capture: Capture, batches) -> tuple[dict[str, torch.Tensor], torc
     """Features of every frame of ``batches`` ((images, imu), targets, …) and the residuals (n, 6)."""
     means, residuals = [], []
     for (images, imu), y, *_ in batches:
-        mu = model(images, imu)[..., :6]
+        mu = model.poses(model(images, imu))
         means.append(mu.flatten(0, -2))
         residuals.append((mu - y).flatten(0, -2))
     return capture.take(torch.cat(means).double()), torch.cat(residuals).double()

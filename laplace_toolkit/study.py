@@ -1,7 +1,7 @@
 """The paper's recipe: an Optuna study over (N, τ) by a validation objective alone, σ² fixed.
 
 A trial never touches the training data, never refits and never re-decomposes: it runs one prediction over
-the fixed validation batches with fixed standard-normal draws (:class:`laplace_toolkit.tuning.ValidationEvaluator`),
+the fixed validation batches with fixed standard-normal draws (:class:`laplace_toolkit.validation.ValidationEvaluator`),
 so the objective is a deterministic, smooth function of (log N, log τ). Storage URLs make the study resumable
 and shared between processes, each worker sending heartbeats so that a dead worker's trial is retried.
 """
@@ -59,7 +59,7 @@ def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int 
 
 
 class Evaluator(Protocol):
-    """What a study needs of :class:`laplace_toolkit.tuning.ValidationEvaluator`: the posterior and the
+    """What a study needs of :class:`laplace_toolkit.validation.ValidationEvaluator`: the posterior and the
     objective at (N, τ)."""
 
     posterior: Any

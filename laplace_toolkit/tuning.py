@@ -14,33 +14,25 @@ and N (``scale``), one small function per strategy:
 - ``"nll"`` (or ``"crps"``, ``"calibration"``, a callable): the paper's recipe, an Optuna study over (N, τ) by
   the validation objective alone, σ² fixed (:mod:`.study`).
 
-Validation batches and the posterior's standard-normal draws are fixed once (common random numbers), so every
-validation objective is a deterministic, smooth function of the hyperparameters, and an evaluation costs one
-prediction over the validation set (one re-contraction of fixed Jacobians for the GLM predictive).
+The validation objectives and their evaluator are in :mod:`.validation`.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from typing import Iterable
 
 import optuna
 import torch
 from torch import Tensor
 
-from . import metrics
-from .batches import check_finite, concat_outputs, eval_mode, input_tensors, split_batch, to_device
 from .evidence import SearchBox, maximise_evidence, widened_noise_range
-from .linearized import glm_variance, linearise_chunks
-from .options import PredictiveMethod
 from .posterior import DEFAULT_METHOD, Posterior
-from .predictive import Prediction
 from .study import run_study
+from .validation import OBJECTIVES, Objective, ValidationEvaluator, objective_function
 
 __all__ = ["GP_MIN_EVALUATION_SECONDS", "OBJECTIVES", "TuneResult", "ValidationEvaluator", "default_sampler", "tune"]
-
-Objective = Callable[[Prediction, Tensor], float]
 
 #: the default sampler is Optuna's GPSampler when one objective evaluation takes at least this long, TPE when
 #: it is faster: GP's own cost, ≈ 0.1 s a trial on 2 cores, is then at most a fifth of the trial, while TPE's is
@@ -67,21 +59,6 @@ CV_TOL = 1e-2
 STRATEGIES = ("evidence", "evidence+nll", "predictive", "auto")
 
 
-def _nll(pred: Prediction, y: Tensor) -> float:
-    return float(metrics.gaussian_nll(pred.mean, pred.total_variance, y))
-
-
-def _crps(pred: Prediction, y: Tensor) -> float:
-    return float(metrics.crps(pred.mean, pred.total_variance, y))
-
-
-def _calibration(pred: Prediction, y: Tensor) -> float:
-    return float(metrics.miscalibration_area(pred.mean, pred.total_variance, y))
-
-
-OBJECTIVES: dict[str, Objective] = {"nll": _nll, "crps": _crps, "calibration": _calibration}
-
-
 @dataclass
 class TuneResult:
     """Best (N, τ, σ²) found, its objective value (minimised), the value at the starting point, the study."""
@@ -106,98 +83,6 @@ def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
     if lo >= hi:
         raise ValueError(f"{name} needs low < high, got {r!r}")
     return lo, hi
-
-
-def _objective_fn(objective: str | Objective) -> Objective:
-    if callable(objective):
-        return objective
-    if objective not in OBJECTIVES:
-        raise ValueError(f"objective={objective!r} is not one of {tuple(OBJECTIVES)} or a callable")
-    return OBJECTIVES[objective]
-
-
-class ValidationEvaluator:
-    """Evaluates (N, τ) on fixed validation batches with fixed noise draws (common random numbers)."""
-
-    def __init__(self, posterior: Posterior, val_loader: Iterable, n_samples: int = 30, seed: int = 0,
-                 method: str = DEFAULT_METHOD):
-        device = posterior.map_params[posterior.names[0]].device
-        self.posterior = posterior
-        self.batches = []
-        for i, item in enumerate(val_loader):
-            x, y = split_batch(item, i)
-            check_finite(input_tensors(x), "validation inputs", i)  # before tuning changes anything
-            check_finite([y], "validation targets", i)
-            self.batches.append((to_device(x, device), y.to(device)))
-        if not self.batches:
-            raise ValueError("the validation loader yielded no batch")
-        self.targets = concat_outputs([y for _, y in self.batches])
-        self.method = PredictiveMethod.check(method, "method")
-        if method == "glm":  # Jacobians do not depend on (N, τ): computed once, re-contracted per trial
-            with eval_mode(posterior.model):
-                self.linearised = [linearise_chunks(posterior, x) for x, _ in self.batches]
-        else:
-            self.noise = posterior.noise(n_samples, seed)
-
-    def predictions(self, scale: float, prior_precision: float,
-                    noise_scale: float | None = None) -> Iterable[Prediction]:
-        """One :class:`Prediction` per validation batch, for the given (N, τ, σ²) (σ² default: the posterior's)."""
-        post = self.posterior
-        s2 = post.noise_scale if noise_scale is None else noise_scale
-        if self.method == "glm":
-            noise = post.noise_variance_at(s2)
-            for chunks in self.linearised:
-                mean = torch.cat([c.mean for c in chunks])
-                var = glm_variance(post, chunks, scale, prior_precision, s2)
-                yield post.likelihood.glm_prediction(mean, var, noise)
-            return
-        dev = post.deviations(self.noise, scale, prior_precision, s2)
-        mp = post.map_params
-        params = {k: mp[k] + d.to(mp[k]) for k, d in dev.items()}
-        for x, _ in self.batches:
-            yield post.predict_with(x, params, noise_scale=s2)
-
-    def log_likelihood(self, scale: float, prior_precision: float, noise_scale: float | None = None) -> float:
-        """``Σ log N(y; mean, total_variance)`` over every validation element (the predictive log likelihood)."""
-        pred = _cat(list(self.predictions(scale, prior_precision, noise_scale)))
-        return -_nll(pred, self.targets) * self.targets.numel()
-
-    def row_log_likelihoods(self, scale: float, prior_precision: float,
-                            noise_scale: float | None = None) -> Tensor:
-        """``[M]`` float64: ``Σ log N(y; mean, total_variance)`` per row of the pooled targets (a sample, or one
-        step of a sequence when the batches' lengths differ), the pieces of :meth:`log_likelihood`."""
-        pred = _cat(list(self.predictions(scale, prior_precision, noise_scale)))
-        var, r = pred.total_variance.double(), (self.targets - pred.mean).double()
-        ll = -0.5 * (torch.log(2 * math.pi * var) + r ** 2 / var)
-        return ll.reshape(ll.shape[0], -1).sum(1)
-
-    def residual_noise_scale(self) -> float:
-        """The maximum-likelihood σ² of the validation residuals of the predictive mean (at the posterior's
-        hyperparameters), ``mean(λ_d r_d²)``: the noise level the held-out data suggest."""
-        post = self.posterior
-        pred = _cat(list(self.predictions(post.scale, post.prior_precision)))
-        unit = post.noise_variance_at(1.0).double()  # 1 / λ_d
-        return float(((self.targets - pred.mean).double() ** 2 / unit).mean())
-
-    def evaluate(self, scale: float, prior_precision: float, objective: str | Objective = "nll",
-                 report: Callable[[float, int], None] | None = None, noise_scale: float | None = None) -> float:
-        """The objective over the whole validation set; ``report(value_so_far, step)`` after each batch."""
-        fn = _objective_fn(objective)
-        preds: list[Prediction] = []
-        for step, pred in enumerate(self.predictions(scale, prior_precision, noise_scale)):
-            preds.append(pred)
-            if report is not None and step < len(self.batches) - 1:
-                report(fn(_cat(preds), concat_outputs([y for _, y in self.batches[:step + 1]])), step)
-        return fn(_cat(preds), self.targets)
-
-
-def _cat(preds: list[Prediction]) -> Prediction:
-    if len(preds) == 1:
-        return preds[0]
-    return Prediction(concat_outputs([p.mean for p in preds]), concat_outputs([p.variance for p in preds]),
-                      concat_outputs([p.total_variance for p in preds]))
-
-
 
 
 def _evidence_start(search: SearchBox) -> tuple[float, float]:
@@ -344,7 +229,7 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         return _tune_with_validation(search, evaluator, objective, seed)
     if val_loader is None:
         raise ValueError(f"objective={objective!r} needs a val_loader")
-    fn = _objective_fn(objective)
+    fn = objective_function(objective)
     evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed, method)
     choose = sampler or (lambda seconds: default_sampler(seed, seconds))
     study, initial, sampler_name = run_study(evaluator, fn, n_trials, (s_lo, s_hi), (p_lo, p_hi), storage,

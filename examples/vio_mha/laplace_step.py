@@ -33,7 +33,7 @@ from .data.degrade import Degradation, degrade_split, degrade_with
 from .evaluate import window_batches
 from .plots import plot_calibration, plot_error_boxes, plot_uncertain_trajectory
 from .train import eval_loader, mixed_eval_loader
-from .uncertainty import SequenceUncertainty, fit_noise_correlation, sampled_outputs, summarise
+from .uncertainty import SequenceUncertainty, fit_noise_correlation, sample_sequence, summarise
 
 POSE_LABELS = ("tx", "ty", "tz", "rx (pitch)", "ry (yaw)", "rz (roll)")
 CONDITIONS = ("nominal", "occlusion", "noise_blur", "missing_images", "vision")
@@ -116,12 +116,6 @@ def fit_and_tune(data, model, config: UncertaintyConfig, progress: bool = True) 
                   "tuned": tuned}
 
 
-def constant_noise(post: lt.Posterior, config: UncertaintyConfig) -> torch.Tensor:
-    """The constant noise variance (6,) added to the epistemic one (zeros for ``noise="none"``)."""
-    noise = post.noise_variance.detach().cpu().float()
-    return torch.zeros_like(noise) if config.noise == "none" else noise
-
-
 @torch.no_grad()
 def noise_correlation(model, post: lt.Posterior, data, config: UncertaintyConfig) -> torch.Tensor:
     """The noise's AR(1) coefficient across frames per output (6,), :func:`uncertainty.fit_noise_correlation`
@@ -130,11 +124,11 @@ def noise_correlation(model, post: lt.Posterior, data, config: UncertaintyConfig
     if config.noise == "none":
         return torch.zeros(6, dtype=torch.float64)
     model.eval()
-    noise, z = constant_noise(post, config), []
+    z = []
     for seq in data.val.values():
         out = torch.cat([model(i, u).flatten(0, 1) for (i, u), _, _ in window_batches(seq, config.window, 16)])
-        var = out[:, 6:].exp() if out.shape[-1] == 12 else noise.expand(len(out), 6)
-        z.append((out[:, :6] - seq.targets) / var.sqrt())
+        mean, var = post.likelihood.sample_moments(out[None], post.noise_variance.detach().cpu())
+        z.append((mean[0] - seq.targets) / var[0].sqrt())
     return fit_noise_correlation(z)
 
 
@@ -143,14 +137,12 @@ def condition_items(post: lt.Posterior, model, config: UncertaintyConfig, test: 
                     samples: int | None = None) -> list[SequenceUncertainty]:
     """Every sequence of ``test`` (already degraded) as a :class:`SequenceUncertainty` with its hit intervals
     ``hits[name]`` (F−1,); ``samples`` posterior samples (default ``config.samples``)."""
-    noise = constant_noise(post, config)
     items = []
     for name, seq in test.items():
-        out = sampled_outputs(post, model, seq, samples or config.samples, config.window, config.seed)
+        s = sample_sequence(post, seq, samples or config.samples, config.window, config.seed)
         if config.noise == "none":
-            out = out[..., :6]
-        items.append(SequenceUncertainty(name, condition, out, seq.targets, noise, hits[name], config.seed,
-                                         correlation))
+            s = lt.SampledOutputs(s.mean, torch.zeros_like(s.noise_variance))
+        items.append(SequenceUncertainty(name, condition, s, seq.targets, hits[name], config.seed, correlation))
     return items
 
 

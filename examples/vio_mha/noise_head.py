@@ -43,7 +43,7 @@ def noise_fit_data(model: OdometryNet, loader, device: str = "cpu") -> tuple[tor
     features, means, squares = [], [], []
     try:
         for (images, imu), y in loader:
-            mu = model(images.to(device), imu.to(device))[..., :6]
+            mu = model.poses(model(images.to(device), imu.to(device)))
             features.append(captured.pop())
             means.append(mu.flatten(0, -2))
             squares.append(((mu - y.to(device)) ** 2).flatten(0, -2))

@@ -1,6 +1,6 @@
 """Laplace uncertainty for a trained odometry network, through the library's public API only.
 
-A posterior's S parameter samples (``functional_call``) give, per relative pose, the epistemic variance of
+A posterior's S parameter samples (``Posterior.sample_outputs``) give, per relative pose, the epistemic variance of
 the predicted mean; the noise is the model's own ``e^s`` (``mha_nll``) or the learned constant noise, or none
 (an epistemic-only configuration). The predictive variance is ``epistemic + noise``. Sampled trajectories
 compose, per parameter sample, the sampled relative poses ``μ_θ + sqrt(noise_θ)·ε``, where ε is correlated
@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from torch import Tensor
-from torch.func import functional_call
 
 import laplace_toolkit as lt
 from laplace_toolkit import metrics
@@ -31,23 +30,20 @@ from laplace_toolkit import metrics
 from .data.windows import SequenceTensors
 from .evaluate import window_batches
 from .geometry import integrate
-from .models import OdometryNet
 
 #: frames per block whose summed standardised residual fits the noise correlation
 CORRELATION_BLOCK = 40
 
 
-@torch.no_grad()
-def sampled_outputs(posterior: lt.Posterior, model: OdometryNet, seq: SequenceTensors, n_samples: int = 30,
-                    window: int = 10, seed: int = 0) -> Tensor:
-    """Network outputs (S, F−1, K) of ``seq`` under S posterior parameter sets (K = 6, or 12 for ``mha_nll``)."""
-    model.eval()
-    batches = list(window_batches(seq, window, 16))
-    out = []
-    for params in posterior.sample(n_samples, seed=seed):
-        rel = [functional_call(model, params, (images, imu)).flatten(0, 1) for (images, imu), _, _ in batches]
-        out.append(torch.cat(rel))
-    return torch.stack(out)
+def sample_sequence(posterior: lt.Posterior, seq: SequenceTensors, n_samples: int = 30, window: int = 10,
+                    seed: int = 0) -> lt.SampledOutputs:
+    """The posterior's per-sample relative poses of ``seq`` over contiguous windows
+    (:meth:`lt.Posterior.sample_outputs`, the same S parameter sets in every batch): ``mean`` and
+    ``noise_variance`` (S, F−1, 6), the noise the model's own ``e^s`` or the posterior's constant."""
+    parts = [posterior.sample_outputs((images, imu), n_samples, seed)
+             for (images, imu), _, _ in window_batches(seq, window, 16)]
+    return lt.SampledOutputs(torch.cat([p.mean.flatten(1, 2) for p in parts], 1),
+                             torch.cat([p.noise_variance.flatten(1, 2) for p in parts], 1))
 
 
 def ar1_normal(shape: tuple[int, ...], rho: Tensor, gen: torch.Generator) -> Tensor:
@@ -100,17 +96,16 @@ def fit_noise_correlation(z: list[Tensor], block: int = CORRELATION_BLOCK) -> Te
 class SequenceUncertainty:
     """Samples and summaries of one sequence under one condition.
 
-    ``outputs`` (S, F−1, K): sampled network outputs; ``noise_variance`` (6,): the constant noise (used when
-    K = 6; zeros for an epistemic-only configuration); ``hits`` (F−1,): the intervals the condition's
+    ``samples``: the sampled relative poses and their noise variance, each (S, F−1, 6) (zero noise for an
+    epistemic-only configuration, :func:`sample_sequence`); ``hits`` (F−1,): the intervals the condition's
     corruption touched (all True when nominal); ``correlation`` (6,): the noise's AR(1) coefficient across
     frames in the sampled trajectories (None: independent).
     """
 
     name: str
     condition: str
-    outputs: Tensor
+    samples: lt.SampledOutputs
     targets: Tensor
-    noise_variance: Tensor
     hits: Tensor
     seed: int = 0
     correlation: Tensor | None = None
@@ -122,31 +117,25 @@ class SequenceUncertainty:
         if self._trajectories is None:
             gen = torch.Generator().manual_seed(self.seed)
             rho = torch.zeros(6) if self.correlation is None else self.correlation
-            eps = ar1_normal(tuple(self.sampled_noise.shape), rho, gen)
-            self._trajectories = integrate(self.outputs[..., :6].double()
-                                           + self.sampled_noise.double().sqrt() * eps).numpy()
+            noise = self.samples.noise_variance.double()
+            eps = ar1_normal(tuple(noise.shape), rho, gen)
+            self._trajectories = integrate(self.samples.mean.double() + noise.sqrt() * eps).numpy()
         return self._trajectories
 
     @property
-    def sampled_noise(self) -> Tensor:
-        """Noise variance (S, F−1, 6) of every sample: ``e^s`` or the constant."""
-        if self.outputs.shape[-1] == 12:
-            return self.outputs[..., 6:].exp()
-        return self.noise_variance.expand(self.outputs.shape)
-
-    @property
     def mean(self) -> Tensor:
-        return self.outputs[..., :6].mean(0)
+        """Mean of the sampled relative poses (F−1, 6)."""
+        return self.samples.mean.mean(0)
 
     @property
     def epistemic(self) -> Tensor:
-        """Variance of the sampled means (F−1, 6)."""
-        return self.outputs[..., :6].var(0)
+        """Variance of the sampled relative poses (F−1, 6)."""
+        return self.samples.mean.var(0)
 
     @property
     def variance(self) -> Tensor:
         """Predictive variance (F−1, 6): epistemic + mean noise."""
-        return self.epistemic + self.sampled_noise.mean(0)
+        return self.epistemic + self.samples.noise_variance.mean(0)
 
     @property
     def std(self) -> Tensor:

@@ -7,15 +7,16 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 import torch
+from torch.func import functional_call
 
 import laplace_toolkit as lt
 from examples.vio_mha.data.degrade import CORRUPTIONS, SWEEP, Degradation, degrade_split, degrade_with
+from examples.vio_mha.evaluate import window_batches
 from examples.vio_mha.laplace_step import MAIN, PAPER, condition_items, sample_conditions
 from examples.vio_mha.models import TINY, build_model
 from examples.vio_mha.pipeline import Data
 from examples.vio_mha.sweep import parse_sets, run_sweep, sweep_cells, sweep_checks
 from examples.vio_mha.train import eval_loader
-from examples.vio_mha.uncertainty import sampled_outputs
 
 from .test_train import sequence
 
@@ -32,6 +33,14 @@ def world():
                           structure="diag", progress=False)
     post.scale, post.prior_precision = 1e3, 1e4
     return data, model, post, replace(MAIN, samples=3)
+
+
+@torch.no_grad()
+def sampled_outputs(post, model, seq, samples, window=10):
+    """Raw outputs (S, F−1, 12) of ``seq`` under ``post.sample(samples, seed=0)``, one parameter set at a time."""
+    batches = list(window_batches(seq, window, 16))
+    return torch.stack([torch.cat([functional_call(model, p, x).flatten(0, 1) for x, _, _ in batches])
+                        for p in post.sample(samples, seed=0)])
 
 
 def _moments(post, model, seqs, hits, samples):
@@ -77,7 +86,9 @@ def test_each_corruption_s_hit_mask_is_what_the_uncertainty_step_summarises(worl
         degraded, found = degrade_split(data.test, name)
         for u in per[name]:
             torch.testing.assert_close(u.hits, found[u.name].interval(name))
-            torch.testing.assert_close(u.outputs, sampled_outputs(post, model, degraded[u.name], 3))
+            raw = sampled_outputs(post, model, degraded[u.name], 3)
+            torch.testing.assert_close(u.samples.mean, raw[..., :6])
+            torch.testing.assert_close(u.samples.noise_variance, raw[..., 6:].exp())
         pooled = torch.cat([u.hits for u in per[name]])
         assert pooled.any() and not pooled.all()
     assert all(u.hits.all() for u in per["nominal"])

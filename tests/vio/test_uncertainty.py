@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+import laplace_toolkit as lt
 from examples.vio_mha.uncertainty import (
     SequenceUncertainty,
     ar1_block_variance,
@@ -14,9 +15,15 @@ from examples.vio_mha.uncertainty import (
 
 
 def item(outputs, hits, noise=None, name="07", condition="vision", targets=None, correlation=None):
+    """An item from network-like outputs (S, F, 12) ``μ, s`` (noise ``e^s``) or (S, F, 6) with a constant
+    ``noise`` (6,)."""
     f = outputs.shape[1]
-    return SequenceUncertainty(name, condition, outputs, torch.zeros(f, 6) if targets is None else targets,
-                               torch.full((6,), 0.01) if noise is None else noise, hits, correlation=correlation)
+    if outputs.shape[-1] == 12:
+        samples = lt.SampledOutputs(outputs[..., :6], outputs[..., 6:].exp())
+    else:
+        samples = lt.SampledOutputs(outputs, (torch.full((6,), 0.01) if noise is None else noise).expand(outputs.shape))
+    return SequenceUncertainty(name, condition, samples, torch.zeros(f, 6) if targets is None else targets, hits,
+                               correlation=correlation)
 
 
 def test_predictive_variance_is_epistemic_plus_the_models_own_noise():
