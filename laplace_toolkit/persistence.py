@@ -25,6 +25,7 @@ from .likelihood import REGISTRY, Likelihood, TrainingResiduals, likelihood_from
 FORMAT_VERSION = 3
 READABLE_VERSIONS = (1, 2, 3)
 BLOCKS: dict[str, Any] = {"diag": DiagonalBlock, "kfac": KroneckerBlock, "full": FullBlock}
+EXPECTED = f"a laplace_toolkit posterior (format {', '.join(map(str, READABLE_VERSIONS))})"
 REQUIRED = ("names", "shapes", "map_params", "blocks", "likelihood", "num_train", "structure", "fisher", "scale",
             "prior_precision")
 
@@ -73,27 +74,37 @@ def save_state(state: dict, path: str | Path) -> None:
         raise
 
 
-def read_state(path: str | Path) -> dict:
-    """The saved state in format 3 (older formats converted), or one ``ValueError`` naming ``path`` for anything
-    that is not a readable posterior."""
-    expected = f"a laplace_toolkit posterior (format {', '.join(map(str, READABLE_VERSIONS))})"
+def load_file(path: str | Path, expected: str) -> Any:
+    """``torch.load(path, weights_only=True)`` onto the CPU, or one ``ValueError`` naming ``path`` and ``expected``
+    for a file that is not readable that way (a missing file raises ``FileNotFoundError``)."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise
     except (RuntimeError, EOFError, pickle.UnpicklingError, OSError, ValueError, KeyError) as err:
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise ValueError(f"{path} is not readable as {expected}: {reason}") from err
+
+
+def read_state(path: str | Path) -> dict:
+    """The saved state in format 3 (older formats converted), or one ``ValueError`` naming ``path`` for anything
+    that is not a readable posterior."""
+    return check_state(load_file(path, EXPECTED), path)
+
+
+def check_state(state: Any, where: str | Path) -> dict:
+    """``state`` in format 3 (older formats converted), or one ``ValueError`` naming ``where`` (a path, or a
+    member of a file) for anything that is not a readable posterior."""
     if not isinstance(state, dict) or "format_version" not in state:
-        raise ValueError(f"{path} holds no laplace_toolkit posterior (expected {expected})")
+        raise ValueError(f"{where} holds no laplace_toolkit posterior (expected {EXPECTED})")
     version = state["format_version"]
     if version not in READABLE_VERSIONS:
         newer = isinstance(version, int) and version > FORMAT_VERSION
-        raise ValueError(f"{path} is posterior format {version!r}; this laplace_toolkit reads "
+        raise ValueError(f"{where} is posterior format {version!r}; this laplace_toolkit reads "
                          f"{READABLE_VERSIONS}" + ("; it was written by a newer release" if newer else ""))
     missing = [k for k in REQUIRED if k not in state]
     if missing:
-        raise ValueError(f"{path} is an incomplete posterior (missing {missing}); expected {expected}")
+        raise ValueError(f"{where} is an incomplete posterior (missing {missing}); expected {EXPECTED}")
     if version < 3:
         state = dict(state)
         if version == 1:
@@ -134,8 +145,13 @@ def posterior_arguments(path: str | Path, model: nn.Module, load_map: bool = Fal
                         likelihood: Likelihood | None = None) -> dict:
     """The keyword arguments of :class:`~laplace_toolkit.Posterior` for the posterior saved in ``path`` beside
     ``model`` (checked by :func:`check_map`); ``likelihood`` replaces the saved one (e.g. one not registered)."""
-    state = read_state(path)
-    check_map(path, model, state, load_map)
+    return arguments_from_state(read_state(path), path, model, load_map, likelihood)
+
+
+def arguments_from_state(state: dict, where: str | Path, model: nn.Module, load_map: bool = False,
+                         likelihood: Likelihood | None = None) -> dict:
+    """:func:`posterior_arguments` for a state already read (by :func:`check_state`; ``where`` names it in errors)."""
+    check_map(where, model, state, load_map)
     device = dict(model.named_parameters())[state["names"][0]].device
     mv = lambda t: t.to(device)  # noqa: E731
     blocks = []
