@@ -2,6 +2,7 @@
 
 from .curvature.blocks import EigendecompositionError
 from .curvature.layers import LayerRule, LinearRule, register_layer
+from .ensemble import LaplaceEnsemble, fit_ensemble, load_ensemble
 from .fit import fit_laplace
 from .gaussian import GaussianLikelihood, HeteroscedasticGaussianLikelihood
 from .likelihood import Likelihood, TrainingResiduals, register_likelihood
@@ -19,6 +20,7 @@ __all__ = [
     "FisherType",
     "GaussianLikelihood",
     "HeteroscedasticGaussianLikelihood",
+    "LaplaceEnsemble",
     "Hyperparameters",
     "LayerRule",
     "Likelihood",
@@ -31,7 +33,9 @@ __all__ = [
     "StudentTLikelihood",
     "TrainingResiduals",
     "TuneResult",
+    "fit_ensemble",
     "fit_laplace",
+    "load_ensemble",
     "load_posterior",
     "region_split",
     "register_likelihood",
