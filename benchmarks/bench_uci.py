@@ -13,8 +13,14 @@ the MAP with its validation residual as the noise. laplace-torch: diag, kron and
 same limit), GLM predictive, its README recipe (Adam on the log marginal likelihood
 over prior precision and noise). Install the bench peers without torchvision (see docs/benchmarks.md).
 
+``--ensemble M``: a Laplace ensemble of M MAP networks per split (the split's own network and M − 1 more,
+trained by the same function from the seeds ``split + 1000·m``), each fitted and tuned with the library's
+defaults (``lt.fit_ensemble(models, train, [val])``, i.e. ``tune(post, val)``), scored by the mixture's own
+density (``ens.nll``, what deep ensembles papers report) and by the Gaussian of its moments.
+
     python benchmarks/bench_uci.py --splits 10
     python benchmarks/bench_uci.py --splits 10 --width 100 --depth 2
+    python benchmarks/bench_uci.py --splits 10 --ensemble 5
 """
 
 from __future__ import annotations
@@ -140,6 +146,19 @@ def ours(model, x, y, val, xt, yt, y_std, seed, strategies: bool = True,
     return out
 
 
+def ensemble(first, x, y, val, xt, yt, y_std, split: int, members: int, width: int,
+             depth: int) -> dict[str, tuple[float, float]]:
+    """The Laplace ensemble of ``first`` and ``members − 1`` more MAP networks (seeds ``split + 1000·m``), each
+    fitted and tuned by ``tune(post, val)``: (mixture NLL, RMSE) and (Gaussian NLL of its moments, RMSE)."""
+    models = [first] + [train(x, y, split + 1000 * m, width=width, depth=depth) for m in range(1, members)]
+    ens = lt.fit_ensemble(models, [(x, y)], [val], tune_kwargs={"seed": split}, progress=False)
+    pred = ens.predict(xt)
+    gaussian, rmse = scores(pred.mean, pred.total_variance, yt, y_std)
+    label = f"Laplace ensemble of {members}, tune(post, val)"
+    return {f"{label}: mixture NLL": (float(ens.nll(xt, yt)) + math.log(y_std), rmse),
+            f"{label}: Gaussian of its moments": (gaussian, rmse)}
+
+
 def laplace_torch(model, x, y, xt, yt, y_std) -> dict[str, tuple[float, float]]:
     try:
         import laplace  # noqa: F401
@@ -163,6 +182,8 @@ def main() -> None:
     parser.add_argument("--depth", type=int, default=1, help="hidden layers")
     parser.add_argument("--no-peer", action="store_true", help="skip laplace-torch")
     parser.add_argument("--no-strategies", action="store_true", help="skip the rows of each tune strategy")
+    parser.add_argument("--ensemble", type=int, default=0, metavar="M",
+                        help="also a Laplace ensemble of M independently trained networks per split (0: off)")
     parser.add_argument("--configs", nargs="+", default=[c[0] for c in CONFIGS], metavar="LABEL",
                         help="our configurations to run (default: all; e.g. --configs defaults)")
     args = parser.parse_args()
@@ -176,6 +197,8 @@ def main() -> None:
             x, y, xv, yv, xt, yt, ys = split_data(x_all, y_all, split)
             model = train(x, y, split, width=args.width, depth=args.depth)
             rows = ours(model, x, y, (xv, yv), xt, yt, float(ys), split, not args.no_strategies, args.configs)
+            if args.ensemble > 0:
+                rows.update(ensemble(model, x, y, (xv, yv), xt, yt, ys, split, args.ensemble, args.width, args.depth))
             if not args.no_peer:
                 rows.update(laplace_torch(model, x, y, xt, yt, ys))
             for k, v in rows.items():
@@ -184,9 +207,10 @@ def main() -> None:
         print(f"\nUCI {name}: {len(x_all)} rows, {args.splits} splits, {args.depth} × {args.width} ReLU "
               f"({params} parameters, {len(x)} training points; {time.perf_counter() - start:.0f} s); "
               f"mean ± standard error")
-        print_two_column_table(results, ("test NLL", "test RMSE"), 44, (16, 16), standard_error=True)
+        width = max(44, *map(len, results))
+        print_two_column_table(results, ("test NLL", "test RMSE"), width, (16, 16), standard_error=True)
         md, de = PUBLISHED[name]
-        print(f"{'published: MC dropout / deep ensembles':<44} {md:>7.2f} / {de:.2f}")
+        print(f"{'published: MC dropout / deep ensembles':<{width}} {md:>7.2f} / {de:.2f}")
 
 
 if __name__ == "__main__":
