@@ -166,8 +166,8 @@ def _check_models(models: list[nn.Module], loader: Iterable) -> None:
     shapes = []
     for model in models:
         with eval_mode(model), torch.no_grad():
-            device = next(model.parameters()).device
-            shapes.append(tuple(call(model, to_device(x, device)).shape))
+            first = next(model.parameters(), None)
+            shapes.append(tuple(call(model, x if first is None else to_device(x, first.device)).shape))
     for i, shape in enumerate(shapes):
         if shape != shapes[0]:
             raise ValueError(f"models[{i}] outputs shape {shape} on the first training batch, models[0] {shapes[0]}: "
