@@ -1,5 +1,6 @@
 """The linearised (GLM) predictive: ``f(x; θ) ≈ f(x; θ*) + J(x)(θ − θ*)``, so the output is Gaussian with
-mean ``f(x; θ*)`` and variance ``diag(J Σ Jᵀ)`` per output element, ``Σ = (N·c·F + τI)⁻¹``.
+mean ``f(x; θ*)`` and variance ``diag(J Σ Jᵀ)`` per output element, ``Σ = (N·c·F + τI)⁻¹``; asked for, the joint
+covariance ``J Σ Jᵀ`` ``[B, K, K]`` of each sample's K output elements.
 
 No P×P matrix and no per-sample Jacobian of all parameters is formed: one forward and one batched backward
 pass over the output's unit vectors give every layer its inputs and output gradients, which are contracted
@@ -18,16 +19,17 @@ from .batches import Inputs, batch_size, call, map_inputs, parameters_at
 from .curvature.blocks import FullBlock
 from .curvature.chunks import samples_per_chunk
 from .curvature.output_jacobians import Linearisation, linearise
-from .predictive import Prediction
+from .predictive import Prediction, check_covariance_size, with_covariance
 
 #: a :class:`~laplace_toolkit.Posterior` (not imported: the posterior module imports this one)
 Posterior = Any
 
 
-def linearise_chunks(posterior: Posterior, inputs: Inputs, chunk_size: int | None = None) -> list[Linearisation]:
+def linearise_chunks(posterior: Posterior, inputs: Inputs, chunk_size: int | None = None,
+                     covariance: bool = False) -> list[Linearisation]:
     """:class:`Linearisation` of ``inputs`` in chunks of ``chunk_size`` samples (default: memory-bounded by the
     curvature code's one policy, :mod:`.curvature.chunks`, with output elements × the largest parameter per
-    sample)."""
+    sample); with the cross terms of ``J Σ Jᵀ`` when ``covariance``."""
     B = batch_size(inputs)
     if chunk_size is None:
         # the largest piece per output element: a weight's gradient, or every parameter's for a full block
@@ -40,7 +42,7 @@ def linearise_chunks(posterior: Posterior, inputs: Inputs, chunk_size: int | Non
         raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
     with parameters_at(posterior.model, posterior.map_params):  # linearised at θ_MAP, whatever the model holds
         return [linearise(posterior.model, posterior.blocks, posterior.names,
-                          map_inputs(lambda t: t[s:s + chunk_size], inputs))
+                          map_inputs(lambda t: t[s:s + chunk_size], inputs), covariance)
                 for s in range(0, B, int(chunk_size))]
 
 
@@ -58,9 +60,40 @@ def glm_variance(posterior: Posterior, chunks: list[Linearisation], scale: float
     return torch.cat([c.variance(Nc, tau) for c in chunks])
 
 
-def predict_glm(posterior: Posterior, inputs: Inputs, chunk_size: int | None = None) -> Prediction:
-    """The linearised predictive of ``posterior`` at ``inputs`` (a :class:`Prediction`)."""
-    chunks = linearise_chunks(posterior, inputs, chunk_size)
+def mean_covariance(likelihood: Any, output: Tensor, covariance: Tensor, mean: Tensor) -> Tensor:
+    """The covariance ``L C Lᵀ`` ``[B, Kt, Kt]`` of the predicted mean from that of the output, ``C`` ``[B, K, K]``,
+    for a likelihood whose mean is linear in the output (``L`` ``[Kt, K]``: its mean of the K unit outputs, e.g.
+    the first half of the last dimension for the heteroscedastic one); ``mean`` ``[B, *target]`` checks it."""
+    B, K = output.shape[0], output[0].numel()
+    unit = torch.eye(K, dtype=output.dtype, device=output.device).reshape(K, *output.shape[1:])
+    L = likelihood.mean(unit).reshape(K, -1).T.to(covariance)  # [Kt, K]
+    if not torch.allclose(mean.reshape(B, -1).to(L), output.reshape(B, -1).to(L) @ L.T):
+        raise NotImplementedError(f"the GLM covariance needs a likelihood whose mean is linear in the model output; "
+                                  f"{type(likelihood).__name__}.mean is not")
+    if L.shape[0] == K and torch.equal(L, torch.eye(K, dtype=L.dtype, device=L.device)):
+        return covariance
+    return L @ covariance @ L.T
+
+
+def glm_covariance(posterior: Posterior, chunks: list[Linearisation]) -> Tensor:
+    """``J Σ Jᵀ`` ``[B, K, K]`` of the chunks' K output elements per sample, at the posterior's (N, τ, σ²)."""
+    Nc = posterior.curvature_scale()
+    return torch.cat([c.covariance(Nc, posterior.prior_precision) for c in chunks])
+
+
+def predict_glm(posterior: Posterior, inputs: Inputs, chunk_size: int | None = None,
+                covariance: bool = False) -> Prediction:
+    """The linearised predictive of ``posterior`` at ``inputs`` (a :class:`Prediction`); with ``covariance``, its
+    ``covariance`` is ``L J Σ Jᵀ Lᵀ`` (``L`` the likelihood's mean, :func:`mean_covariance`) and
+    ``total_covariance`` adds the noise of ``total_variance`` on the diagonal."""
+    if covariance:
+        check_covariance_size(batch_size(inputs), linearise_outputs(posterior, map_inputs(lambda t: t[:1], inputs)),
+                              chunk_size)
+    chunks = linearise_chunks(posterior, inputs, chunk_size, covariance)
     mean = torch.cat([c.mean for c in chunks])
     var = glm_variance(posterior, chunks)
-    return posterior.likelihood.glm_prediction(mean, var, posterior.noise_variance)
+    pred = posterior.likelihood.glm_prediction(mean, var, posterior.noise_variance)
+    if not covariance:
+        return pred
+    cov = mean_covariance(posterior.likelihood, mean, glm_covariance(posterior, chunks), pred.mean)
+    return with_covariance(pred, cov, pred.total_variance - pred.variance)

@@ -237,7 +237,8 @@ class Posterior:
                 yield sampled_outputs(self.model, x, params)
 
     def predict(self, inputs: Inputs, n_samples: int = 30, seed: int | torch.Generator = 0,
-                chunk_size: int | None = None, method: PredictiveMethod | str | None = None) -> Prediction:
+                chunk_size: int | None = None, method: PredictiveMethod | str | None = None,
+                covariance: bool = False) -> Prediction:
         """Predictive mean and variance at ``inputs`` (as in a loader's item), shaped like the target.
 
         ``method="mc"``: Monte-Carlo Bayesian model average over ``n_samples`` parameter sets (the paper's
@@ -246,13 +247,16 @@ class Posterior:
         same seed and chunk size, same result.
         ``method="glm"``: the linearised predictive at θ_MAP, mean ``f(x; θ*)`` and variance ``diag(J Σ Jᵀ)``
         (no sampling; ``chunk_size`` bounds the samples whose Jacobians are held at once).
+        ``covariance=True``: also the joint ``covariance`` / ``total_covariance`` ``[B, K, K]`` of each sample's
+        ``K = prod(target shape)`` elements (row-major, see :class:`Prediction`): ``J Σ Jᵀ`` for the GLM, the
+        sample covariance of the means for MC; over ``B·K²`` of the chunk policy refused unless ``chunk_size``.
         """
         method = PredictiveMethod.check(DEFAULT_METHOD if method is None else method, "method")
         if method == PredictiveMethod.GLM:
             device = self.map_params[self.names[0]].device
             with eval_mode(self.model):
-                return predict_glm(self, to_device(inputs, device), chunk_size)
-        acc = PredictionAccumulator(self.likelihood, self.noise_variance)
+                return predict_glm(self, to_device(inputs, device), chunk_size, bool(covariance))
+        acc = PredictionAccumulator(self.likelihood, self.noise_variance, bool(covariance), chunk_size)
         for outputs in self._chunks(inputs, n_samples, seed, chunk_size):
             acc.add(outputs)
         return acc.prediction()

@@ -1,8 +1,9 @@
 """Monte-Carlo Bayesian model averaging: outputs under sampled parameter sets, and their moments.
 
 ``mean = (1/T) Σ_t f(x; θ_t)``, ``variance = (1/(T−1)) Σ_t (f(x; θ_t) − mean)²`` (epistemic) and
-``total_variance = variance + noise_variance``. Sampled parameters go through
-``torch.func.functional_call``; the model is never written to.
+``total_variance = variance + noise_variance``; asked for, the joint covariance of each sample's
+``K = prod(target shape)`` elements, ``(1/(T−1)) Σ_t (μ_t − mean)(μ_t − mean)ᵀ`` ``[B, K, K]``. Sampled parameters go
+through ``torch.func.functional_call``; the model is never written to.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, vmap
 
 from .batches import Inputs, batch_size, call, concat_outputs, eval_mode  # noqa: F401 (eval_mode re-exported)
+from .curvature.chunks import CHUNK_ELEMENTS
 
 
 class _ReadsSamples(Protocol):
@@ -25,11 +27,16 @@ class _ReadsSamples(Protocol):
 
 @dataclass
 class Prediction:
-    """Predictive moments, each shaped like the model output ``[B, ...]``."""
+    """Predictive moments, each shaped like the target ``[B, ...]``; with ``predict(..., covariance=True)`` also
+    the joint covariances ``[B, K, K]`` of each sample's ``K = prod(target shape)`` elements, flattened
+    row-major (for a sequence ``[B, T, D]`` element (t, d) is ``t·D + d``), whose diagonals are ``variance`` and
+    ``total_variance`` flattened."""
 
     mean: Tensor
     variance: Tensor        # epistemic: variance of the output over parameter samples
     total_variance: Tensor  # variance + the noise variance of the likelihood
+    covariance: Tensor | None = None        # epistemic [B, K, K]: J Σ Jᵀ (GLM), sample covariance (MC)
+    total_covariance: Tensor | None = None  # covariance + the noise of total_variance on the diagonal
 
     @property
     def std(self) -> Tensor:
@@ -38,11 +45,38 @@ class Prediction:
 
 
 def concat_predictions(preds: list[Prediction]) -> Prediction:
-    """Per-batch predictions pooled along dimension 0 like :func:`~laplace_toolkit.batches.concat_outputs`."""
+    """Per-batch predictions pooled along dimension 0 like :func:`~laplace_toolkit.batches.concat_outputs`
+    (covariances only when every batch has one, of the same K)."""
     if len(preds) == 1:
         return preds[0]
-    return Prediction(concat_outputs([p.mean for p in preds]), concat_outputs([p.variance for p in preds]),
-                      concat_outputs([p.total_variance for p in preds]))
+    pooled = Prediction(concat_outputs([p.mean for p in preds]), concat_outputs([p.variance for p in preds]),
+                        concat_outputs([p.total_variance for p in preds]))
+    if all(p.covariance is not None and p.total_covariance is not None for p in preds):
+        if len({p.covariance.shape[1:] for p in preds if p.covariance is not None}) > 1:
+            raise ValueError("the batches' covariances differ in their number of output elements: "
+                             f"{[tuple(p.covariance.shape) for p in preds if p.covariance is not None]}")
+        pooled.covariance = torch.cat([p.covariance for p in preds if p.covariance is not None])
+        pooled.total_covariance = torch.cat([p.total_covariance for p in preds if p.total_covariance is not None])
+    return pooled
+
+
+def check_covariance_size(batch: int, elements: int, chunk_size: int | None) -> None:
+    """Refuse a joint covariance ``[B, K, K]`` of more than :data:`~.curvature.chunks.CHUNK_ELEMENTS` entries
+    (the one chunk policy) unless the caller gave ``chunk_size``."""
+    size = batch * elements ** 2
+    if chunk_size is None and size > CHUNK_ELEMENTS:
+        raise ValueError(
+            f"covariance=True for {batch} samples of {elements} output elements holds B·K² = {size:,} numbers, "
+            f"over the chunk policy's {CHUNK_ELEMENTS:,} (laplace_toolkit.curvature.chunks); predict fewer inputs "
+            "at a time, or pass chunk_size to accept it")
+
+
+def with_covariance(pred: Prediction, covariance: Tensor, noise: Tensor) -> Prediction:
+    """``pred`` with ``covariance`` ``[B, K, K]`` and ``total_covariance = covariance + diag(noise)`` (``noise``
+    ``[B, *target]``, the per-element noise variance of ``total_variance``)."""
+    total = covariance.clone()
+    total.diagonal(dim1=-2, dim2=-1).add_(noise.reshape(covariance.shape[:2]).to(total))
+    return Prediction(pred.mean, pred.variance, pred.total_variance, covariance, total)
 
 
 @dataclass
@@ -98,31 +132,40 @@ def moments(outputs: Tensor) -> tuple[Tensor, Tensor]:
 
 class StreamingMoments:
     """Mean and unbiased variance over parameter-set chunks ``[k, B, ...]`` without holding them all
-    (Chan et al.'s pairwise update of count, mean and sum of squared deviations)."""
+    (Chan et al.'s pairwise update of count, mean and sum of squared deviations); with ``cross``, the
+    covariance ``[B, K, K]`` of each sample's K elements instead of the variance (sums of outer products)."""
 
-    def __init__(self) -> None:
+    def __init__(self, cross: bool = False) -> None:
         self.n = 0
+        self.cross = cross
         self.mean: Tensor | None = None
         self.m2: Tensor | None = None
+
+    def _squares(self, deviations: Tensor) -> Tensor:
+        """``Σ_t d_t²`` (elementwise) or ``Σ_t d_t d_tᵀ`` ``[B, K, K]`` over dimension 0 of ``[t, B, ...]``."""
+        if not self.cross:
+            return (deviations ** 2).sum(0)
+        d = deviations.flatten(2)
+        return torch.einsum("tbk,tbl->bkl", d, d)
 
     def add(self, outputs: Tensor) -> None:
         k = outputs.shape[0]
         mean_b = outputs.mean(0)
-        m2_b = ((outputs - mean_b) ** 2).sum(0)
+        m2_b = self._squares(outputs - mean_b)
         if self.mean is None or self.m2 is None:
             self.n, self.mean, self.m2 = k, mean_b, m2_b
             return
         n = self.n + k
         delta = mean_b - self.mean
         self.mean = self.mean + delta * (k / n)
-        self.m2 = self.m2 + m2_b + delta ** 2 * (self.n * k / n)
+        self.m2 = self.m2 + m2_b + self._squares(delta[None]) * (self.n * k / n)
         self.n = n
 
     def moments(self) -> tuple[Tensor, Tensor]:
-        """Mean and unbiased variance of everything added so far."""
+        """Mean and unbiased variance (covariance with ``cross``) of everything added so far."""
         if self.mean is None or self.m2 is None:
             raise ValueError("no outputs were added")
-        var = self.m2 / (self.n - 1) if self.n > 1 else torch.zeros_like(self.mean)
+        var = self.m2 / (self.n - 1) if self.n > 1 else torch.zeros_like(self.m2)
         return self.mean, var
 
 
@@ -133,16 +176,25 @@ def sampled_moments(likelihood: _ReadsSamples, outputs: Tensor, noise_variance: 
 
 class PredictionAccumulator:
     """The Monte-Carlo predictive over chunks of sampled outputs ``[k, B, ...]``: ``mean = E_θ[μ]``,
-    ``variance = Var_θ[μ]`` (unbiased), ``total_variance = variance + E_θ[noise]``, without holding every chunk."""
+    ``variance = Var_θ[μ]`` (unbiased), ``total_variance = variance + E_θ[noise]``, without holding every chunk;
+    with ``covariance`` also ``Cov_θ[μ]`` ``[B, K, K]`` and ``total_covariance = Cov_θ[μ] + diag(E_θ[noise])``
+    (refused over the chunk policy, :func:`check_covariance_size`, unless ``chunk_size`` is given)."""
 
-    def __init__(self, likelihood: _ReadsSamples, noise_variance: Tensor) -> None:
+    def __init__(self, likelihood: _ReadsSamples, noise_variance: Tensor, covariance: bool = False,
+                 chunk_size: int | None = None) -> None:
         self.likelihood, self.noise_variance = likelihood, noise_variance
         self.means = StreamingMoments()
+        self.cross = StreamingMoments(cross=True) if covariance else None
+        self.chunk_size = chunk_size
         self.noise_sum: Tensor | None = None
 
     def add(self, outputs: Tensor) -> None:
         s = sampled_moments(self.likelihood, outputs, self.noise_variance)
         self.means.add(s.mean)
+        if self.cross is not None:
+            if self.cross.n == 0:
+                check_covariance_size(s.mean.shape[1], s.mean[0, 0].numel(), self.chunk_size)
+            self.cross.add(s.mean)
         total = s.noise_variance.sum(0)
         self.noise_sum = total if self.noise_sum is None else self.noise_sum + total
 
@@ -150,4 +202,6 @@ class PredictionAccumulator:
         """The predictive of everything added so far."""
         mean, var = self.means.moments()
         assert self.noise_sum is not None  # moments() raised otherwise
-        return Prediction(mean, var, var + self.noise_sum / self.means.n)
+        noise = self.noise_sum / self.means.n
+        pred = Prediction(mean, var, var + noise)
+        return pred if self.cross is None else with_covariance(pred, self.cross.moments()[1], noise)

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.func import functional_call, jacrev
 
-from laplace_toolkit.batches import call, map_inputs
+from laplace_toolkit.batches import batch_size, call, map_inputs
+from laplace_toolkit.curvature.blocks import FullBlock, KroneckerBlock
 
 
 def per_sample_jacobians(model: nn.Module, names: list[str], inputs) -> torch.Tensor:
@@ -77,3 +79,54 @@ def backward_vectors(out: torch.Tensor, targets: torch.Tensor, precision, fisher
         return [(out - targets) * sqrt ** 2], [1.0]
     eps = torch.randn((mc_samples, *out.shape), generator=gen, dtype=out.dtype)
     return [eps[s] * sqrt for s in range(mc_samples)], [1.0 / mc_samples] * mc_samples
+
+
+def jacobians_at_map(post, inputs) -> torch.Tensor:
+    """``[B, K, P]``: each sample's flattened output differentiated by ``torch.func.jacrev`` at the posterior's
+    θ_MAP (``functional_call``, row by row, the model in eval mode), over ``post.names`` flattened in order."""
+    params = {n: post.map_params[n] for n in post.names}
+    was = post.model.training
+    post.model.eval()
+    rows = []
+    for i in range(batch_size(inputs)):
+        xi = map_inputs(lambda t: t[i:i + 1], inputs)
+
+        def f(p):
+            return call(lambda *a, **k: functional_call(post.model, p, a, k), xi).reshape(-1)
+        jac = jacrev(f, chunk_size=1)(params)  # {name: [K, *shape]}
+        rows.append(torch.cat([jac[n].reshape(jac[n].shape[0], -1) for n in post.names], 1))
+    post.model.train(was)
+    return torch.stack(rows).detach()
+
+
+def kron_as_dense(block: KroneckerBlock, names: list[str], sizes: dict[str, int]) -> torch.Tensor:
+    """``G ⊗ A`` (row-major ``[W, b]``) permuted into the flattening of ``names`` (weight, then bias)."""
+    out, cols = block.G.shape[0], block.A.shape[0]
+    n_in = sizes[block.weight] // out
+    offset = {n: sum(sizes[m] for m in names[:i]) for i, n in enumerate(names)}
+    index = [offset[block.weight] + i * n_in + j if j < n_in else offset[block.bias] + i
+             for i in range(out) for j in range(cols)]
+    P = sum(sizes.values())
+    dense = torch.zeros(P, P, dtype=block.A.dtype)
+    idx = torch.tensor(index)
+    dense[idx[:, None], idx[None, :]] = torch.kron(block.G, block.A)
+    return dense
+
+
+def dense_posterior_covariance(post) -> torch.Tensor:
+    """``Σ = (N·c·F + τI)⁻¹`` ``[P, P]`` over ``post.names`` flattened in order, the dense ``F`` assembled from
+    each block's stored curvature (a diagonal, ``G ⊗ A``, or the full matrix)."""
+    sizes = {n: post.map_params[n].numel() for n in post.names}
+    P = sum(sizes.values())
+    offset = dict(zip(post.names, torch.tensor([0] + list(sizes.values())).cumsum(0).tolist()))
+    F = torch.zeros(P, P, dtype=torch.float64)
+    for b in post.blocks:
+        if isinstance(b, KroneckerBlock):
+            F = F + kron_as_dense(b, post.names, sizes).double()
+            continue
+        idx = torch.cat([torch.arange(offset[n], offset[n] + sizes[n]) for n in b.names])
+        if isinstance(b, FullBlock):
+            F[idx[:, None], idx[None, :]] += b.F.double()
+        else:
+            F[idx, idx] += torch.cat([b.fisher[n].reshape(-1) for n in b.names]).double()
+    return torch.linalg.inv(post.curvature_scale() * F + post.prior_precision * torch.eye(P, dtype=torch.float64))

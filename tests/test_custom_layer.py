@@ -4,7 +4,7 @@ variance the dense-Jacobian one. Nothing in laplace_toolkit/ knows these layers.
 
 import pytest
 import torch
-from dense import backward_vectors, dense_fisher, flat, per_sample_jacobians
+from dense import backward_vectors, dense_fisher, dense_posterior_covariance, flat, kron_as_dense, per_sample_jacobians
 from torch import nn
 
 import laplace_toolkit as lt
@@ -80,20 +80,6 @@ def _fit(model, loader, structure, fisher):
                           mc_samples=2, seed=3, noise_scale=1.0, progress=False)
 
 
-def _kron_as_dense(block: KroneckerBlock, names: list[str], sizes: dict[str, int]) -> torch.Tensor:
-    """``G ⊗ A`` (row-major ``[W, b]``) permuted into the flattening of ``names`` (weight, then bias)."""
-    out, cols = block.G.shape[0], block.A.shape[0]
-    n_in = sizes[block.weight] // out
-    offset = {n: sum(sizes[m] for m in names[:i]) for i, n in enumerate(names)}
-    index = [offset[block.weight] + i * n_in + j if j < n_in else offset[block.bias] + i
-             for i in range(out) for j in range(cols)]
-    P = sum(sizes.values())
-    dense = torch.zeros(P, P, dtype=block.A.dtype)
-    idx = torch.tensor(index)
-    dense[idx[:, None], idx[None, :]] = torch.kron(block.G, block.A)
-    return dense
-
-
 @pytest.mark.parametrize("layer", [ScaledLinear, FastScaledLinear])
 @pytest.mark.parametrize("positions", [0, 3])
 @pytest.mark.parametrize("fisher", ["exact", "mc", "empirical"])
@@ -123,7 +109,7 @@ def test_custom_layer_kfac_equals_the_dense_fisher_for_one_sample(layer, fisher)
         own = [i for i, n in enumerate(post.names) if n in b.names]
         cols = torch.cat([torch.arange(sum(sizes[m] for m in post.names[:i]),
                                        sum(sizes[m] for m in post.names[:i + 1])) for i in own])
-        got = _kron_as_dense(b, post.names, sizes)[cols[:, None], cols[None, :]]
+        got = kron_as_dense(b, post.names, sizes)[cols[:, None], cols[None, :]]
         torch.testing.assert_close(got, F[cols[:, None], cols[None, :]], rtol=1e-8, atol=1e-12)
 
 
@@ -183,25 +169,53 @@ def test_custom_layer_glm_variance_equals_dense_jacobians(layer, structure, posi
     if structure != "full":
         assert RULES[layer].calls["record"] > before["record"]
     J = per_sample_jacobians(model, post.names, x)  # [B, K, P]
-    sizes = [post.map_params[n].numel() for n in post.names]
-    Sigma = torch.zeros(sum(sizes), sum(sizes), dtype=torch.float64)
-    Nc = post.curvature_scale()
-    if structure == "full":
-        (block,) = post.blocks
-        Sigma = torch.linalg.inv(Nc * block.F + 0.7 * torch.eye(block.F.shape[0], dtype=torch.float64))
-    else:
-        F = torch.zeros_like(Sigma)
-        dsizes = {n: p.numel() for n, p in model.named_parameters()}
-        for b in post.blocks:
-            if isinstance(b, KroneckerBlock):
-                F = F + _kron_as_dense(b, post.names, dsizes)
-            else:
-                d = flat({n: b.fisher_diagonal().get(n, torch.zeros(dsizes[n], dtype=torch.float64))
-                          for n in post.names}, post.names)
-                F = F + torch.diag(d)
-        Sigma = torch.linalg.inv(Nc * F + 0.7 * torch.eye(F.shape[0], dtype=torch.float64))
+    Sigma = dense_posterior_covariance(post)
     dense = torch.einsum("bkp,pq,bkq->bk", J, Sigma, J).reshape(got.shape)
     torch.testing.assert_close(got, dense)
+
+
+@pytest.mark.parametrize("layer", [ScaledLinear, FastScaledLinear])
+@pytest.mark.parametrize("structure", ["diag", "kfac", "full"])
+@pytest.mark.parametrize("positions", [0, 3])
+def test_custom_layer_glm_covariance_equals_dense_jacobians(layer, structure, positions):
+    """The whole ``J Σ Jᵀ`` per sample (cross terms from the rule's default ``jacobian_covariance_piece``, or the
+    linear one) against plain-autograd Jacobians and the dense Σ."""
+    model, loader, x = _problem(layer, positions=positions)
+    post = _fit(model, loader, structure, "exact")
+    post.prior_precision = 0.7
+    got = post.predict(x, method="glm", chunk_size=4, covariance=True)
+    J = per_sample_jacobians(model, post.names, x)  # [B, K, P]
+    dense = torch.einsum("bkp,pq,blq->bkl", J, dense_posterior_covariance(post), J)
+    torch.testing.assert_close(got.covariance, dense)
+    torch.testing.assert_close(torch.diagonal(got.covariance, dim1=1, dim2=2), got.variance.reshape(len(x), -1))
+
+
+class OpaqueScaledLinear(ScaledLinear):
+    """The same layer under a rule with closed forms for the diagonal and its GLM piece but no per-sample gradients."""
+
+
+class OpaqueScaledLinearRule(lt.LayerRule):
+    def record(self, module, args, output):
+        a, to_positions = lt.LinearRule().record(module, args, output)
+        return module.scale * a, to_positions
+
+    def add_squared_gradients(self, module, a, gs, ws, sums):
+        lt.LinearRule().add_squared_gradients(module, a, gs, ws, sums)
+
+    def jacobian_piece(self, module, a, g, roles):
+        return lt.LinearRule().jacobian_piece(module, a, g, roles)
+
+
+lt.register_layer(OpaqueScaledLinear, OpaqueScaledLinearRule())
+
+
+def test_a_rule_without_per_sample_gradients_refuses_the_covariance_by_name():
+    model, loader, x = _problem(OpaqueScaledLinear)
+    post = _fit(model, loader, "diag", "exact")
+    ref = _fit(_problem(ScaledLinear)[0], loader, "diag", "exact")  # same weights (same seed), the full rule
+    torch.testing.assert_close(post.predict(x).variance, ref.predict(x).variance)
+    with pytest.raises(NotImplementedError, match="OpaqueScaledLinearRule of OpaqueScaledLinear.*per_sample_gradients"):
+        post.predict(x, covariance=True)
 
 
 def test_register_layer_refuses_what_is_not_a_module_type_or_a_rule():

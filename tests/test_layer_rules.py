@@ -160,8 +160,9 @@ def _models():
 
 @pytest.mark.parametrize("kind", ["conv", "lstm_mha", "embedding"])
 def test_every_built_in_closed_form_equals_the_default_from_its_per_sample_gradients(kind):
-    """``add_squared_gradients`` and ``jacobian_piece`` of each built-in rule (linear with and without shared
-    positions, conv, norms, embedding with a padding row) against :class:`lt.LayerRule`'s defaults."""
+    """``add_squared_gradients``, ``jacobian_piece`` and ``jacobian_covariance_piece`` of each built-in rule
+    (linear with and without shared positions, conv, norms, embedding with a padding row) against
+    :class:`lt.LayerRule`'s defaults."""
     model, x = next((m, x) for k, m, x in _models() if k == kind)
     seen = set()
     ws = [0.5, 1.0, 2.0]
@@ -179,6 +180,10 @@ def test_every_built_in_closed_form_equals_the_default_from_its_per_sample_gradi
         got = tap.rule.jacobian_piece(tap.module, a, g, tuple(shapes))(variances)
         ref = lt.LayerRule.jacobian_piece(tap.rule, tap.module, a, g, tuple(shapes))(variances)
         torch.testing.assert_close(got, ref, msg=tap.label)
+        cov = tap.rule.jacobian_covariance_piece(tap.module, a, g, tuple(shapes))(variances)  # [B, K, K]
+        cov_ref = lt.LayerRule.jacobian_covariance_piece(tap.rule, tap.module, a, g, tuple(shapes))(variances)
+        torch.testing.assert_close(cov, cov_ref, msg=tap.label)
+        torch.testing.assert_close(torch.diagonal(cov, dim1=1, dim2=2), got.T, msg=tap.label)
     expected = {"conv": {"Conv2dRule", "NormRule", "LinearRule"}, "lstm_mha": {"LinearRule", "NormRule"},
                 "embedding": {"EmbeddingRule", "LinearRule"}}[kind]
     assert seen == expected

@@ -1,4 +1,5 @@
-"""``diag(J Σ Jᵀ)`` of the linearised predictive from taps, without forming a per-sample Jacobian.
+"""``diag(J Σ Jᵀ)`` and the whole ``J Σ Jᵀ`` of the linearised predictive from taps, without forming a per-sample
+Jacobian of all parameters.
 
 For every output element k of a sample n, the row ``J_nk`` of the Jacobian is the per-sample gradient of
 ``e_kᵀ f(x_n)``: one forward pass and one batched backward pass over the unit vectors ``e_k`` give every tap
@@ -10,6 +11,16 @@ Each block's share of ``J Σ Jᵀ`` is then a small contraction (notation of :mo
 - diagonal block: ``Σ_p σ²_p (∂_p e_kᵀ f)²`` from each tap's layer rule (:meth:`~.layers.LayerRule.jacobian_piece`),
   and from ``torch.func`` for the parameters no tap covers;
 - full block: ``Σ_i (J Q)²_i / (N·λ_i + τ)`` with per-sample gradients from ``torch.func``.
+
+The joint covariance of a sample's K output elements adds the cross terms of the same contractions,
+``(J Σ Jᵀ)_kl = Σ_blocks J_bk Σ_b J_blᵀ`` ``[B, K, K]``:
+
+- Kronecker: ``Σ_ij (Q_Gᵀ M_k Q_A)_ij (Q_Gᵀ M_l Q_A)_ij / (N·λ_Gi λ_Aj + τ)``, with one position
+  ``Σ_i g̃_ki g̃_li (D⁻¹ ã²)_i``;
+- diagonal: ``Σ_p σ²_p ĝ_kp ĝ_lp`` from each rule's :meth:`~.layers.LayerRule.jacobian_covariance_piece`;
+- full: ``Σ_i (J Q)_ki (J Q)_li / (N·λ_i + τ)``;
+
+formed only when asked (``linearise(..., covariance=True)``).
 
 Everything that does not depend on (N, τ, σ²) — the layers' inputs and output gradients, rotated into the
 Kronecker eigenbases — is computed once (:func:`linearise`), so a hyperparameter change costs one
@@ -28,15 +39,25 @@ from torch import Tensor, nn
 from ..batches import Inputs, batch_size
 from . import fallback
 from .blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
-from .layers.linear import squared_weighted_sum
+from .layers.base import weighted_gram
+from .layers.linear import gradient_gram, squared_weighted_sum
 from .taps import Tap, attach
 
-Piece = Callable[[float, float], Tensor]  # (N·c, τ) -> [K, B] share of J Σ Jᵀ
+Contraction = Callable[[float, float], Tensor]  # (N·c, τ) -> a share of J Σ Jᵀ
+
+
+@dataclass
+class Piece:
+    """One group of parameters' share of ``J Σ Jᵀ``: ``variance(N·c, τ)`` its diagonal ``[K, B]``,
+    ``covariance(N·c, τ)`` the whole ``[B, K, K]`` (None unless linearised with ``covariance=True``)."""
+
+    variance: Contraction
+    covariance: Contraction | None = None
 
 
 @dataclass
 class Linearisation:
-    """The MAP outputs ``[B, *out]`` and the (N, τ)-free pieces of ``diag(J Σ Jᵀ)`` of one batch."""
+    """The MAP outputs ``[B, *out]`` and the (N, τ)-free pieces of ``J Σ Jᵀ`` of one batch."""
 
     mean: Tensor
     pieces: list[Piece] = field(default_factory=list)
@@ -46,41 +67,68 @@ class Linearisation:
         K = self.mean[0].numel()
         total = self.mean.new_zeros(K, self.mean.shape[0])
         for piece in self.pieces:
-            total = total + piece(curvature_scale, prior).to(total)
+            total = total + piece.variance(curvature_scale, prior).to(total)
         return total.T.reshape(self.mean.shape)
+
+    def covariance(self, curvature_scale: float, prior: float) -> Tensor:
+        """``J Σ Jᵀ`` ``[B, K, K]`` over each sample's ``K = prod(out)`` output elements, flattened row-major."""
+        B, K = self.mean.shape[0], self.mean[0].numel()
+        total = self.mean.new_zeros(B, K, K)
+        for piece in self.pieces:
+            if piece.covariance is None:
+                raise ValueError("this Linearisation holds no cross terms: linearise(..., covariance=True)")
+            total = total + piece.covariance(curvature_scale, prior).to(total)
+        return total
 
 
 def _with_bias(a: Tensor, has_bias: bool) -> Tensor:
     return torch.cat([a, a.new_ones(*a.shape[:-1], 1)], -1) if has_bias else a
 
 
-def _kronecker_piece(block: KroneckerBlock, tap: Tap) -> Piece:
+def _kronecker_piece(block: KroneckerBlock, tap: Tap, covariance: bool) -> Piece:
     a = _with_bias(tap.input(), block.bias is not None).to(block.Q_A) @ block.Q_A  # rotated once: [B, S, in]
     g = tap.output_grads().to(block.Q_A) @ block.Q_G                                # [K, B, S, out]
+    cross = (lambda Nc, tau: gradient_gram(a, g, 1.0 / block._eig_precision(Nc, tau))) if covariance else None
     if a.shape[1] == 1:  # M is an outer product: Σ_ij g̃²_i ã²_j / D_ij
         ga2, aa2 = g[:, :, 0] ** 2, a[:, 0] ** 2
-        return lambda Nc, tau: torch.einsum("kbo,oi,bi->kb", ga2, 1.0 / block._eig_precision(Nc, tau), aa2)
-    return lambda Nc, tau: squared_weighted_sum(a, g, 1.0 / block._eig_precision(Nc, tau))
+        return Piece(lambda Nc, tau: torch.einsum("kbo,oi,bi->kb", ga2, 1.0 / block._eig_precision(Nc, tau), aa2),
+                     cross)
+    return Piece(lambda Nc, tau: squared_weighted_sum(a, g, 1.0 / block._eig_precision(Nc, tau)), cross)
 
 
-def _diagonal_tap_piece(block: DiagonalBlock, tap: Tap) -> Piece:
-    """The tap's rule's share of ``diag(J Σ Jᵀ)``, weighted by the block's variances ``1 / (N·c·F + τ)``."""
-    piece = tap.rule.jacobian_piece(tap.module, tap.input(), tap.output_grads(), tuple(tap.names))
-    names = tap.names
-    return lambda Nc, tau: piece({role: 1.0 / (Nc * block.fisher[n] + tau) for role, n in names.items()})
+def _diagonal_tap_piece(block: DiagonalBlock, tap: Tap, covariance: bool) -> Piece:
+    """The tap's rule's share of ``J Σ Jᵀ``, weighted by the block's variances ``1 / (N·c·F + τ)``."""
+    names, args = tap.names, (tap.module, tap.input(), tap.output_grads(), tuple(tap.names))
+    piece = tap.rule.jacobian_piece(*args)
+    cross = tap.rule.jacobian_covariance_piece(*args) if covariance else None
+
+    def variances(Nc: float, tau: float) -> dict[str, Tensor]:
+        return {role: 1.0 / (Nc * block.fisher[n] + tau) for role, n in names.items()}
+    return Piece(lambda Nc, tau: piece(variances(Nc, tau)),
+                 None if cross is None else lambda Nc, tau: cross(variances(Nc, tau)))
 
 
-def _gradient_piece(block: DiagonalBlock | FullBlock, names: list[str], grads: Tensor) -> Piece:
+def _gradient_piece(block: DiagonalBlock | FullBlock, names: list[str], grads: Tensor, covariance: bool) -> Piece:
     """From per-sample gradients ``[K, B, P]`` over ``names`` (flattened in that order)."""
     if isinstance(block, FullBlock):
-        JQ2 = (grads.to(block.Q) @ block.Q) ** 2
-        return lambda Nc, tau: JQ2 @ (1.0 / (Nc * block.lam + tau))
-    g2 = grads ** 2
-    return lambda Nc, tau: g2 @ torch.cat([(1.0 / (Nc * block.fisher[n] + tau)).reshape(-1) for n in names])
+        rows = grads.to(block.Q) @ block.Q
+
+        def weights(Nc: float, tau: float) -> Tensor:
+            return 1.0 / (Nc * block.lam + tau)
+    else:
+        rows = grads
+
+        def weights(Nc: float, tau: float) -> Tensor:
+            return torch.cat([(1.0 / (Nc * block.fisher[n] + tau)).reshape(-1) for n in names])
+    squares = rows ** 2
+    return Piece(lambda Nc, tau: squares @ weights(Nc, tau),
+                 (lambda Nc, tau: weighted_gram(rows, weights(Nc, tau))) if covariance else None)
 
 
-def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: Inputs) -> Linearisation:
-    """MAP outputs and the pieces of ``diag(J Σ Jᵀ)`` at ``inputs`` (model in eval mode, never written to)."""
+def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: Inputs,
+              covariance: bool = False) -> Linearisation:
+    """MAP outputs and the pieces of ``J Σ Jᵀ`` at ``inputs`` (model in eval mode, never written to); the cross
+    terms only with ``covariance``."""
     owner: dict[str, Block] = {n: b for b in blocks for n in b.names}
     full = [b for b in blocks if isinstance(b, FullBlock)]
     tapped = set() if full else set(names)
@@ -102,9 +150,9 @@ def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: I
                     continue
                 block = owner[next(iter(tap.names.values()))]
                 if isinstance(block, KroneckerBlock) and block.weight == tap.names.get("weight"):
-                    lin.pieces.append(_kronecker_piece(block, tap))
+                    lin.pieces.append(_kronecker_piece(block, tap, covariance))
                 elif isinstance(block, DiagonalBlock):
-                    lin.pieces.append(_diagonal_tap_piece(block, tap))
+                    lin.pieces.append(_diagonal_tap_piece(block, tap, covariance))
                 else:
                     continue
                 covered.update(tap.names.values())
@@ -119,7 +167,7 @@ def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: I
                 if mine:
                     assert not isinstance(block, KroneckerBlock)  # every Kronecker layer is tapped
                     cols = torch.cat([columns[n] for n in mine])
-                    lin.pieces.append(_gradient_piece(block, mine, grads[..., cols]))
+                    lin.pieces.append(_gradient_piece(block, mine, grads[..., cols], covariance))
     if lin.mean.shape[0] != B:
         raise ValueError(f"the model output has {lin.mean.shape[0]} samples for {B} inputs")
     return lin

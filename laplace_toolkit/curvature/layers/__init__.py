@@ -10,7 +10,15 @@ from __future__ import annotations
 from torch import nn
 
 from .attention import AttentionRule
-from .base import JacobianPiece, LayerRule, LinearOp, ToPositions, UnrolledRule
+from .base import (
+    JacobianCovariancePiece,
+    JacobianPiece,
+    LayerRule,
+    LinearOp,
+    ToPositions,
+    UnrolledRule,
+    weighted_gram,
+)
 from .embedding import EmbeddingRule
 from .linear import Conv2dRule, LinearRule
 from .norm import NormRule
@@ -66,6 +74,6 @@ def rule_for(module: nn.Module) -> LayerRule | None:
     return rule if rule is not None and rule.accepts(module) else None
 
 
-__all__ = ["AttentionRule", "Conv2dRule", "EmbeddingRule", "JacobianPiece", "LayerRule", "LinearOp",
-           "LinearRule", "NormRule", "RULES", "RecurrentRule", "ToPositions", "UnrolledRule", "register_layer",
-           "rule_for"]
+__all__ = ["AttentionRule", "Conv2dRule", "EmbeddingRule", "JacobianCovariancePiece", "JacobianPiece", "LayerRule",
+           "LinearOp", "LinearRule", "NormRule", "RULES", "RecurrentRule", "ToPositions", "UnrolledRule",
+           "register_layer", "rule_for", "weighted_gram"]

@@ -20,8 +20,10 @@ Every fast path of the library asks it the same four questions, in this notation
    ``G = Σ_k w_k Σ_{n,s} g gᵀ`` (the expand convention) follow from ``a`` and ``g``.
 4. **The GLM Jacobian piece**: :meth:`LayerRule.jacobian_piece` (``Σ_p σ²_p ĝ_p²`` per vector and
    sample), by default from :meth:`LayerRule.per_sample_gradients`.
+5. **The GLM covariance piece**: :meth:`LayerRule.jacobian_covariance_piece` (``Σ_p σ²_p ĝ_kp ĝ_lp`` per pair
+   of vectors and sample, the cross terms of 4), by default from :meth:`LayerRule.per_sample_gradients`.
 
-Only :meth:`~LayerRule.record` and :meth:`~LayerRule.per_sample_gradients` must be written; the other two
+Only :meth:`~LayerRule.record` and :meth:`~LayerRule.per_sample_gradients` must be written; the others
 have correct defaults that materialise per-sample gradients in memory-bounded chunks and may be overridden
 by a faster closed form.
 """
@@ -39,8 +41,17 @@ from ..chunks import sample_chunks
 ToPositions = Callable[[Tensor], Tensor]
 #: ``{role: variance}`` (each of the parameter's shape) → ``[K, B]``: ``Σ_p σ²_p ĝ_p²`` per vector and sample
 JacobianPiece = Callable[[dict[str, Tensor]], Tensor]
+#: ``{role: variance}`` → ``[B, K, K]``: ``Σ_p σ²_p ĝ_kp ĝ_lp`` per sample and pair of vectors
+JacobianCovariancePiece = Callable[[dict[str, Tensor]], Tensor]
 #: ``linear(key, x, weight, bias)``: ``F.linear`` that records into the tap named ``key`` (unrolled layers)
 LinearOp = Callable[[str, Tensor, Tensor, "Tensor | None"], Tensor]
+
+
+def weighted_gram(U: Tensor, w: Tensor) -> Tensor:
+    """``Σ_p w_p U_kp U_lp`` ``[B, K, K]`` for rows ``U`` ``[K, B, P]`` and weights ``w`` ``[P]`` (or ``[B, P]``, one
+    set per sample): the share of ``J Σ Jᵀ`` of parameters with (rotated) Jacobian rows ``U`` and variances ``w``."""
+    rows = U.transpose(0, 1)  # [B, K, P]
+    return (rows * w.to(rows).unsqueeze(-2)) @ rows.transpose(1, 2)
 
 
 class LayerRule:
@@ -94,6 +105,27 @@ class LayerRule:
             out = g.new_zeros(K, B)
             for r, sq in squares.items():
                 out = out + sq @ variances[r].reshape(-1).to(sq)
+            return out
+        return piece
+
+    def jacobian_covariance_piece(self, module: nn.Module, a: Tensor, g: Tensor,
+                                  roles: Sequence[str]) -> JacobianCovariancePiece:
+        """The layer's share of the whole ``J Σ Jᵀ`` for a diagonal ``Σ``: a function of ``{role: σ²}`` returning
+        ``Σ_p σ²_p ĝ_kp ĝ_lp`` ``[B, K, K]`` (its diagonal is :meth:`jacobian_piece`); ``g`` holds one vector per
+        output element. The default holds the per-sample gradients ``[K, B, P]``."""
+        K, B = g.shape[:2]
+        try:
+            grads = self.per_sample_gradients(module, a, g)
+        except NotImplementedError:
+            raise NotImplementedError(
+                f"the layer rule {type(self).__name__} of {type(module).__name__} gives no cross terms of the GLM "
+                "covariance: implement its per_sample_gradients or jacobian_covariance_piece") from None
+        rows = {r: grads[r].reshape(K, B, -1) for r in roles}
+
+        def piece(variances: dict[str, Tensor]) -> Tensor:
+            out = g.new_zeros(B, K, K)
+            for r, u in rows.items():
+                out = out + weighted_gram(u, variances[r].reshape(-1))
             return out
         return piece
 

@@ -12,7 +12,7 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from .base import JacobianPiece, LayerRule, ToPositions
+from .base import JacobianCovariancePiece, JacobianPiece, LayerRule, ToPositions, weighted_gram
 
 
 def _row_sums(module: nn.Embedding, idx: Tensor, g: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -66,4 +66,16 @@ class EmbeddingRule(LayerRule):
         def piece(variances: dict[str, Tensor]) -> Tensor:
             per_pair = (sq * variances["weight"].reshape(module.num_embeddings, -1)[rows]).sum(-1)  # [K, U]
             return g.new_zeros(K, B).index_add_(1, samples, per_pair)
+        return piece
+
+    def jacobian_covariance_piece(self, module: nn.Module, a: Tensor, g: Tensor,
+                                  roles: Sequence[str]) -> JacobianCovariancePiece:
+        assert isinstance(module, nn.Embedding)
+        rows, samples, summed = _row_sums(module, a, g)
+        rows_grad = self._padding_zeroed(module, rows, summed)  # [K, U, D]
+        K, B = g.shape[:2]
+
+        def piece(variances: dict[str, Tensor]) -> Tensor:
+            per_pair = weighted_gram(rows_grad, variances["weight"].reshape(module.num_embeddings, -1)[rows])
+            return g.new_zeros(B, K, K).index_add_(0, samples, per_pair)  # [U, K, K] summed per sample
         return piece

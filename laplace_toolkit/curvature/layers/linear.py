@@ -2,7 +2,8 @@
 
 The per-sample weight gradient is ``ĝ_W = Σ_s g_s a_sᵀ`` ``[out, in]`` and the bias's ``ĝ_b = Σ_s g_s``. With
 one position it is an outer product, so ``Σ_n ĝ_W²`` is one matrix product ``(g²)ᵀ a²`` and the GLM piece
-``Σ_ij σ²_ij g²_i a²_j`` is one contraction; with shared positions the per-sample gradients are formed in
+``Σ_ij σ²_ij g²_i a²_j`` is one contraction, and its cross terms ``Σ_i g_ki g_li (σ² a²)_i`` another; with
+shared positions the per-sample gradients are formed in
 chunks (:mod:`..chunks`).
 """
 
@@ -15,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..chunks import sample_chunks
-from .base import JacobianPiece, LayerRule, ToPositions
+from .base import JacobianCovariancePiece, JacobianPiece, LayerRule, ToPositions, weighted_gram
 
 
 def _rows(t: Tensor) -> Tensor:
@@ -34,6 +35,17 @@ def squared_weighted_sum(a: Tensor, g: Tensor, W: Tensor) -> Tensor:
     w = W.reshape(-1)
     return torch.cat([(weight_gradients(a[c], g[:, c]) ** 2).flatten(2) @ w
                       for c in sample_chunks(B, K * out * a.shape[-1])], 1)
+
+
+def gradient_gram(a: Tensor, g: Tensor, W: Tensor) -> Tensor:
+    """``Σ_ij W_ij ĝ_kij ĝ_lij`` ``[B, K, K]`` with ``ĝ = Σ_s g_s a_sᵀ``, for ``W`` ``[out, in]``, in memory-bounded
+    chunks; with one position ``ĝ = g aᵀ`` and this is ``Σ_i g_ki g_li (W a²)_i``, formed without ``ĝ``."""
+    K, B, S, out = g.shape
+    if S == 1:
+        return weighted_gram(g[:, :, 0], (a[:, 0] ** 2) @ W.T)
+    w = W.reshape(-1)
+    return torch.cat([weighted_gram(weight_gradients(a[c], g[:, c]).flatten(2), w)
+                      for c in sample_chunks(B, K * out * a.shape[-1])])
 
 
 def linear_squared(a: Tensor, gs: Tensor, ws: Sequence[float], W: Tensor, b: Tensor | None) -> None:
@@ -95,6 +107,19 @@ class LinearRule(LayerRule):
                              else squared_weighted_sum(a, g, var_w))
             if with_b:
                 out = out + g2 @ variances["bias"]
+            return out
+        return piece
+
+    def jacobian_covariance_piece(self, module: nn.Module, a: Tensor, g: Tensor,
+                                  roles: Sequence[str]) -> JacobianCovariancePiece:
+        gb = g.sum(2)  # [K, B, out]: the bias's ĝ
+
+        def piece(variances: dict[str, Tensor]) -> Tensor:
+            out = g.new_zeros(g.shape[1], g.shape[0], g.shape[0])
+            if "weight" in roles:
+                out = out + gradient_gram(a, g, variances["weight"].reshape(g.shape[-1], a.shape[-1]).to(g))
+            if "bias" in roles:
+                out = out + weighted_gram(gb, variances["bias"])
             return out
         return piece
 
