@@ -13,7 +13,8 @@ floor is from one invocation under the same load. A case and its laplace-torch c
 ``--rounds`` rounds, alternating which goes first, and their ratio is that of the medians over all
 rounds. Floors: one forward+backward pass over the training data (``fwd+bwd``), 30 plain forward passes
 over the test inputs (``30 fwd``), one forward plus one batched backward over the output's unit vectors
-(``output Jacobian``, the GLM predictive's floor) and one validation predict (``val predict``).
+(``output Jacobian``, the GLM predictive's floor), one validation predict (``val predict``) and the diagonal GLM
+predictive of the same posterior (``GLM diag``, the floor of ``predict(..., covariance=True)``).
 """
 
 from __future__ import annotations
@@ -111,6 +112,9 @@ def make_case(name: str) -> Case:
             post = _fit(model, loader, structure=parts[4])
             if kind == "glm":
                 return Case(lambda: post.predict(Xt, method="glm"), lambda: W.output_jacobian(model, Xt), check)
+            if kind == "glmcov":  # the D×D covariance against the diagonal GLM predictive of the same posterior
+                return Case(lambda: post.predict(Xt, method="glm", covariance=True),
+                            lambda: post.predict(Xt, method="glm"), check)
             return Case(lambda: post.predict(Xt, n_samples=30, method="mc"), f30, check)
         if what == "sample":
             post = _fit(model, loader, structure=parts[3])
@@ -182,6 +186,8 @@ ROWS: list[tuple[str, str, str | None, str, tuple[str, float] | None]] = [
     ("MLP predict(n_samples=30, method='mc'), diag", "mlp.ours.predict.mc.diag", "mlp.peer.predict.mc.diag",
      "30 fwd", ("floor", 1.2)),
     ("MLP predict, GLM (the default), KFAC", "mlp.ours.predict.glm.kfac", None, "output Jacobian", None),
+    ("MLP predict, GLM 6×6 covariance, KFAC", "mlp.ours.predict.glmcov.kfac", None, "GLM diag", ("floor", 2.0)),
+    ("MLP predict, GLM 6×6 covariance, diag", "mlp.ours.predict.glmcov.diag", None, "GLM diag", ("floor", 2.0)),
     ("MLP sample(30) KFAC (floor: sample(30) diag)", "mlp.ours.sample.kfac", None, "sample diag", None),
     ("MLP tuning trial, default sampler", "mlp.ours.trial.default", None, "val predict", ("trial", 1.2)),
     ("seq diag fisher=mc fit", "seq.ours.fit.diag.mc", "seq.peer.fit.diag.mc", "fwd+bwd", ("floor", 3.0)),

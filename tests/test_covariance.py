@@ -152,3 +152,17 @@ def test_loader_predictions_pool_the_covariance():
     torch.testing.assert_close(parts.covariance, whole.covariance)
     torch.testing.assert_close(parts.total_covariance, whole.total_covariance)
     assert post.predict(x).covariance is None
+
+
+class _ExpMean(lt.GaussianLikelihood):
+    """A likelihood whose predicted mean ``e^f`` is not linear in the output."""
+
+    def mean(self, output):
+        return torch.exp(output)
+
+
+def test_a_mean_not_linear_in_the_output_is_refused_for_the_glm_covariance():
+    model, x, y = _problem("mlp")
+    post = lt.fit_laplace(model, [(x, y)], likelihood=_ExpMean(), structure="diag", progress=False)
+    with pytest.raises(NotImplementedError, match="_ExpMean.mean is not"):
+        post.predict(x, method="glm", covariance=True)
