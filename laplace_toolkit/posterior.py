@@ -272,25 +272,26 @@ class Posterior:
         return SampledOutputs(torch.cat([o.mean for o in outs]), torch.cat([o.noise_variance for o in outs]))
 
     def predict_with(self, inputs: Inputs, params: dict[str, Tensor], chunk_size: int | None = None,
-                     noise_scale: float | None = None) -> Prediction:
+                     noise_scale: float | None = None, covariance: bool = False) -> Prediction:
         """The Bayesian model average for given stacked parameter sets ``{name: [T, *shape]}`` (the noise at
-        ``noise_scale``, default the posterior's)."""
+        ``noise_scale``, default the posterior's; ``covariance`` as in :meth:`predict`)."""
         device = self.map_params[self.names[0]].device
         with eval_mode(self.model):
             outputs = sampled_outputs(self.model, to_device(inputs, device), params, chunk_size)
         acc = PredictionAccumulator(self.likelihood, self.noise_variance_at(
-            self.hyperparameters.replace(noise_scale=noise_scale).noise_scale))
+            self.hyperparameters.replace(noise_scale=noise_scale).noise_scale), bool(covariance), chunk_size)
         acc.add(outputs)
         return acc.prediction()
 
     def predict_loader(self, loader: Iterable, n_samples: int = 30, seed: int = 0,
                        progress: bool = False, method: PredictiveMethod | str | None = None,
-                       chunk_size: int | None = None) -> tuple[Prediction, Tensor]:
+                       chunk_size: int | None = None, covariance: bool = False) -> tuple[Prediction, Tensor]:
         """Predict over a whole loader; returns (prediction, targets), pooled like :func:`concat_outputs`.
 
         ``"mc"``: one set of parameter samples for every batch; with ``chunk_size`` the samples are streamed
         per batch (re-drawn from ``seed``, so every batch sees the same parameter sets) and memory holds
         ``chunk_size`` of them at a time. ``"glm"``: ``chunk_size`` bounds the samples linearised at once.
+        ``covariance``: each batch's as in :meth:`predict`, pooled (batches of one number of output elements).
         """
         method = PredictiveMethod.check(DEFAULT_METHOD if method is None else method, "method")
         stacked = method == PredictiveMethod.MC and chunk_size is None
@@ -299,9 +300,9 @@ class Posterior:
         for i, item in enumerate(tqdm(loader, desc="predict", disable=not progress, leave=False)):
             x, y = split_batch(item, i)
             if params is not None:
-                preds.append(self.predict_with(x, params))
+                preds.append(self.predict_with(x, params, covariance=covariance))
             else:
-                preds.append(self.predict(x, n_samples, seed, chunk_size, method))
+                preds.append(self.predict(x, n_samples, seed, chunk_size, method, covariance))
             targets.append(y)
         if not preds:
             raise ValueError("the loader yielded no batch")

@@ -146,12 +146,13 @@ def test_covariance_over_the_chunk_policy_is_refused_unless_chunk_size(monkeypat
 
 def test_loader_predictions_pool_the_covariance():
     post, x = _fit("mlp", "kfac")
-    whole = post.predict(x, covariance=True)
-    parts = lt.predictive.concat_predictions([post.predict(x[:3], covariance=True), post.predict(x[3:],
-                                                                                                 covariance=True)])
-    torch.testing.assert_close(parts.covariance, whole.covariance)
-    torch.testing.assert_close(parts.total_covariance, whole.total_covariance)
-    assert post.predict(x).covariance is None
+    loader = [(x[:3], x[:3]), (x[3:], x[3:])]
+    for method in ("glm", "mc"):
+        whole = post.predict(x, method=method, covariance=True)
+        pooled, _ = post.predict_loader(loader, method=method, covariance=True)
+        torch.testing.assert_close(pooled.covariance, whole.covariance)
+        torch.testing.assert_close(pooled.total_covariance, whole.total_covariance)
+        assert post.predict_loader(loader, method=method)[0].covariance is None
 
 
 class _ExpMean(lt.GaussianLikelihood):
