@@ -110,6 +110,12 @@ def parameters_at(model: nn.Module, params: dict[str, Tensor]) -> Iterator[None]
         yield
 
 
+def frozen_parameters(model: nn.Module, params: dict[str, Tensor]) -> dict[str, Tensor]:
+    """``params`` ({name: tensor}) and detached stand-ins for every other parameter of ``model``: a graph built
+    from a call with them never reaches the model's own parameters (their ``.grad`` stays untouched)."""
+    return {**{n: p.detach() for n, p in model.named_parameters()}, **params}
+
+
 @contextmanager
 def eval_mode(model: nn.Module) -> Iterator[None]:
     """Put every module in eval mode and restore each module's own flag on exit."""

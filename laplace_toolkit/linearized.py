@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .batches import Inputs, batch_size, call, map_inputs, parameters_at
+from .batches import Inputs, batch_size, call, frozen_parameters, map_inputs, parameters_at
 from .curvature.blocks import FullBlock
 from .curvature.chunks import samples_per_chunk
 from .curvature.output_jacobians import Linearisation, linearise
@@ -26,10 +26,11 @@ Posterior = Any
 
 
 def linearise_chunks(posterior: Posterior, inputs: Inputs, chunk_size: int | None = None,
-                     covariance: bool = False) -> list[Linearisation]:
+                     covariance: bool = False, differentiable: bool = False) -> list[Linearisation]:
     """:class:`Linearisation` of ``inputs`` in chunks of ``chunk_size`` samples (default: memory-bounded by the
     curvature code's one policy, :mod:`.curvature.chunks`, with output elements × the largest parameter per
-    sample); with the cross terms of ``J Σ Jᵀ`` when ``covariance``."""
+    sample); with the cross terms of ``J Σ Jᵀ`` when ``covariance``; differentiable in ``inputs`` with
+    ``differentiable`` (every parameter a detached stand-in, so no gradient reaches the model's own)."""
     B = batch_size(inputs)
     if chunk_size is None:
         # the largest piece per output element: a weight's gradient, or every parameter's for a full block
@@ -40,9 +41,10 @@ def linearise_chunks(posterior: Posterior, inputs: Inputs, chunk_size: int | Non
         chunk_size = samples_per_chunk(k * widest)
     elif int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
-    with parameters_at(posterior.model, posterior.map_params):  # linearised at θ_MAP, whatever the model holds
+    at = frozen_parameters(posterior.model, posterior.map_params) if differentiable else posterior.map_params
+    with parameters_at(posterior.model, at):  # linearised at θ_MAP, whatever the model holds
         return [linearise(posterior.model, posterior.blocks, posterior.names,
-                          map_inputs(lambda t: t[s:s + chunk_size], inputs), covariance)
+                          map_inputs(lambda t: t[s:s + chunk_size], inputs), covariance, differentiable)
                 for s in range(0, B, int(chunk_size))]
 
 
@@ -82,14 +84,15 @@ def glm_covariance(posterior: Posterior, chunks: list[Linearisation]) -> Tensor:
 
 
 def predict_glm(posterior: Posterior, inputs: Inputs, chunk_size: int | None = None,
-                covariance: bool = False) -> Prediction:
+                covariance: bool = False, differentiable: bool = False) -> Prediction:
     """The linearised predictive of ``posterior`` at ``inputs`` (a :class:`Prediction`); with ``covariance``, its
     ``covariance`` is ``L J Σ Jᵀ Lᵀ`` (``L`` the likelihood's mean, :func:`mean_covariance`) and
-    ``total_covariance`` adds the noise of ``total_variance`` on the diagonal."""
+    ``total_covariance`` adds the noise of ``total_variance`` on the diagonal; with ``differentiable`` every
+    moment carries its autograd graph to ``inputs`` (:func:`linearise_chunks`)."""
     if covariance:
         check_covariance_size(batch_size(inputs), linearise_outputs(posterior, map_inputs(lambda t: t[:1], inputs)),
                               chunk_size)
-    chunks = linearise_chunks(posterior, inputs, chunk_size, covariance)
+    chunks = linearise_chunks(posterior, inputs, chunk_size, covariance, differentiable)
     mean = torch.cat([c.mean for c in chunks])
     var = glm_variance(posterior, chunks)
     pred = posterior.likelihood.glm_prediction(mean, var, posterior.noise_variance)

@@ -224,21 +224,21 @@ class Posterior:
 
     # -- prediction ------------------------------------------------------------------------------
     def _chunks(self, inputs: Inputs, n_samples: int, seed: int | torch.Generator,
-                chunk_size: int | None) -> Iterator[Tensor]:
+                chunk_size: int | None, differentiable: bool = False) -> Iterator[Tensor]:
         """The model's outputs ``[k, B, ...]`` at ``inputs`` under ``n_samples`` parameter sets, ``chunk_size``
-        sets at a time (all at once for None)."""
+        sets at a time (all at once for None); with their graph to ``inputs`` when ``differentiable``."""
         device = self.map_params[self.names[0]].device
         x = to_device(inputs, device)
         with eval_mode(self.model):
             if chunk_size is None:
-                yield sampled_outputs(self.model, x, self.sample_stacked(n_samples, seed))
+                yield sampled_outputs(self.model, x, self.sample_stacked(n_samples, seed), None, differentiable)
                 return
             for params in self.sample_chunks(n_samples, chunk_size, seed):
-                yield sampled_outputs(self.model, x, params)
+                yield sampled_outputs(self.model, x, params, None, differentiable)
 
     def predict(self, inputs: Inputs, n_samples: int = 30, seed: int | torch.Generator = 0,
                 chunk_size: int | None = None, method: PredictiveMethod | str | None = None,
-                covariance: bool = False) -> Prediction:
+                covariance: bool = False, differentiable: bool = False) -> Prediction:
         """Predictive mean and variance at ``inputs`` (as in a loader's item), shaped like the target.
 
         ``method="mc"``: Monte-Carlo Bayesian model average over ``n_samples`` parameter sets (the paper's
@@ -250,14 +250,16 @@ class Posterior:
         ``covariance=True``: also the joint ``covariance`` / ``total_covariance`` ``[B, K, K]`` of each sample's
         ``K = prod(target shape)`` elements (row-major, see :class:`Prediction`): ``J Σ Jᵀ`` for the GLM, the
         sample covariance of the means for MC; over ``B·K²`` of the chunk policy refused unless ``chunk_size``.
+        ``differentiable=True``: every moment carries gradients to the input tensors (same values; MC at the
+        seed's fixed parameter sets; the graph holds every chunk), see docs/api.md, "Differentiable predictive".
         """
         method = PredictiveMethod.check(DEFAULT_METHOD if method is None else method, "method")
         if method == PredictiveMethod.GLM:
             device = self.map_params[self.names[0]].device
             with eval_mode(self.model):
-                return predict_glm(self, to_device(inputs, device), chunk_size, bool(covariance))
+                return predict_glm(self, to_device(inputs, device), chunk_size, bool(covariance), bool(differentiable))
         acc = PredictionAccumulator(self.likelihood, self.noise_variance, bool(covariance), chunk_size)
-        for outputs in self._chunks(inputs, n_samples, seed, chunk_size):
+        for outputs in self._chunks(inputs, n_samples, seed, chunk_size, bool(differentiable)):
             acc.add(outputs)
         return acc.prediction()
 

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, vmap
 
-from .batches import Inputs, batch_size, call, concat_outputs, eval_mode  # noqa: F401 (eval_mode re-exported)
+from .batches import Inputs, batch_size, call, concat_outputs, eval_mode, frozen_parameters  # noqa: F401
 from .curvature.chunks import CHUNK_ELEMENTS
 
 
@@ -106,13 +106,17 @@ def _vmappable(model: nn.Module, inputs: Inputs) -> bool:
 
 
 def sampled_outputs(model: nn.Module, inputs: Inputs, params: dict[str, Tensor],
-                    chunk_size: int | None = None) -> Tensor:
-    """``[T, B, ...]`` outputs for ``T`` parameter sets ``params`` ({name: [T, *shape]})."""
+                    chunk_size: int | None = None, differentiable: bool = False) -> Tensor:
+    """``[T, B, ...]`` outputs for ``T`` parameter sets ``params`` ({name: [T, *shape]}); without gradients
+    unless ``differentiable``, then a smooth function of ``inputs`` at the fixed sets (every other parameter of
+    the model a detached stand-in, so no gradient reaches the model's own)."""
     def run(p: dict[str, Tensor]) -> Tensor:
         return call(lambda *a, **k: functional_call(model, p, a, k), inputs)
 
     T = next(iter(params.values())).shape[0]
-    with torch.no_grad():
+    if differentiable:
+        params = {n: p if n in params else p.expand(T, *p.shape) for n, p in frozen_parameters(model, params).items()}
+    with torch.enable_grad() if differentiable else torch.no_grad():
         if _vmappable(model, inputs):
             try:
                 return vmap(run, chunk_size=chunk_size)(params)

@@ -79,8 +79,11 @@ def _flat_grads(grads: dict[str, Tensor], names: list[str], lead: int) -> Tensor
     return torch.cat([grads[n].reshape(*grads[n].shape[:lead], -1) for n in names], dim=-1)
 
 
-def per_sample_gradients(model: nn.Module, names: list[str], inputs: Inputs, vectors: Tensor) -> Tensor:
-    """``[K, B, P]``: ``∂(v_knᵀ f(x_n)) / ∂θ`` per vector k and sample n, flattened over ``names`` in order."""
+def per_sample_gradients(model: nn.Module, names: list[str], inputs: Inputs, vectors: Tensor,
+                         keep_graph: bool = False) -> Tensor:
+    """``[K, B, P]``: ``∂(v_knᵀ f(x_n)) / ∂θ`` per vector k and sample n, flattened over ``names`` in order;
+    with ``keep_graph`` differentiable in ``inputs`` (else detached)."""
+    done = (lambda t: t) if keep_graph else (lambda t: t.detach())
     named = dict(model.named_parameters())
     params = {n: named[n].detach() for n in names}
     try:
@@ -96,7 +99,7 @@ def per_sample_gradients(model: nn.Module, names: list[str], inputs: Inputs, vec
                 pullback = vjp(f, params)[1]
                 return _flat_grads(vmap(pullback)(v)[0], names, 1)  # [K, P]
 
-            return vmap(one, in_dims=(0, 1), out_dims=1)(inputs, vectors).detach()
+            return done(vmap(one, in_dims=(0, 1), out_dims=1)(inputs, vectors))
     except (RuntimeError, NotImplementedError, ValueError):
         pass
     plist = [named[n] for n in names]
@@ -106,8 +109,9 @@ def per_sample_gradients(model: nn.Module, names: list[str], inputs: Inputs, vec
         y = call(model, _slice(inputs, slice(i, i + 1)))
         per_k = []
         for k in range(K):
-            gs = torch.autograd.grad(y, plist, vectors[k, i:i + 1], retain_graph=True, allow_unused=True)
+            gs = torch.autograd.grad(y, plist, vectors[k, i:i + 1], retain_graph=True, create_graph=keep_graph,
+                                     allow_unused=True)
             per_k.append(torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
                                     for g, p in zip(gs, plist)]))
         rows.append(torch.stack(per_k))
-    return torch.stack(rows, dim=1).detach()
+    return done(torch.stack(rows, dim=1))

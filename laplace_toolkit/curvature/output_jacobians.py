@@ -126,19 +126,20 @@ def _gradient_piece(block: DiagonalBlock | FullBlock, names: list[str], grads: T
 
 
 def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: Inputs,
-              covariance: bool = False) -> Linearisation:
+              covariance: bool = False, differentiable: bool = False) -> Linearisation:
     """MAP outputs and the pieces of ``J Σ Jᵀ`` at ``inputs`` (model in eval mode, never written to); the cross
-    terms only with ``covariance``."""
+    terms only with ``covariance``; with ``differentiable`` the outputs and every piece keep their autograd graph
+    to ``inputs`` (the taps' ``keep_graph``: the backward over the unit vectors runs with ``create_graph``)."""
     owner: dict[str, Block] = {n: b for b in blocks for n in b.names}
     full = [b for b in blocks if isinstance(b, FullBlock)]
     tapped = set() if full else set(names)
-    with attach(model, tapped) as taps:
+    with attach(model, tapped, differentiable) as taps:
         output = taps.forward(model, inputs)
         B = batch_size(inputs)
         K = output[0].numel()
         eye = torch.eye(K, dtype=output.dtype, device=output.device).reshape(K, 1, *output.shape[1:])
         vectors = eye.expand(K, *output.shape)
-        lin = Linearisation(output.detach())
+        lin = Linearisation(output if differentiable else output.detach())
         covered: set[str] = set()
         if not full:
             taps.backward(output, vectors)
@@ -159,7 +160,7 @@ def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: I
         del output
         rest = [n for n in names if n not in covered]
         if rest:
-            grads = fallback.per_sample_gradients(model, rest, inputs, vectors)  # [K, B, P_rest]
+            grads = fallback.per_sample_gradients(model, rest, inputs, vectors, differentiable)  # [K, B, P_rest]
             sizes = [dict(model.named_parameters())[n].numel() for n in rest]
             columns = dict(zip(rest, torch.arange(grads.shape[-1], device=grads.device).split(sizes)))
             for block in blocks:

@@ -44,6 +44,7 @@ class Tap:
         self.batched: dict[int, Tensor] | None = None  # call index -> [K, B, S, out]
         self.grads: list[dict[int, Tensor]] = []  # per backward vector: call index -> [B, S_call, out]
         self.bypassed = False  # the op ran through a forward no tap sees (its parameters need the fallback)
+        self.keep_graph = False  # record inputs and output gradients with their autograd graph (TapSet.keep_graph)
 
     def clear(self) -> None:
         self.inputs, self.outputs, self.versions, self.grads = [], [], [], []
@@ -54,14 +55,14 @@ class Tap:
     def record(self, a: Tensor, out: Tensor, to_bso: Callable[[Tensor], Tensor]) -> None:
         """Store the input ``a`` ([B, S, in]) and hook ``out``; ``to_bso`` maps its gradient to [B, S, out]."""
         i = len(self.inputs)
-        self.inputs.append(a.detach())
+        self.inputs.append(a if self.keep_graph else a.detach())
         self.outputs.append(out)
         self.versions.append(out._version)
         self.transforms.append(to_bso)
 
         def hook(g: Tensor) -> None:
             if self.grads and not self.muted:
-                self.grads[-1][i] = to_bso(g.detach())
+                self.grads[-1][i] = to_bso(g if self.keep_graph else g.detach())
 
         out.register_hook(hook)
 
@@ -92,12 +93,15 @@ class Tap:
 
 
 class TapSet:
-    """The taps of one model; ``attach`` installs them, ``recording`` switches them on."""
+    """The taps of one model; ``attach`` installs them, ``recording`` switches them on. With ``keep_graph`` the
+    taps keep the autograd graph of what they record and the backward passes build one (``create_graph``), so
+    everything computed from them is differentiable in the model's inputs (the differentiable GLM predictive)."""
 
-    def __init__(self) -> None:
+    def __init__(self, keep_graph: bool = False) -> None:
         self.taps: list[Tap] = []
         self.recording = False
         self.covered: set[str] = set()
+        self.keep_graph = keep_graph
 
     def clear(self) -> None:
         for t in self.taps:
@@ -138,7 +142,8 @@ class TapSet:
                 t.muted = True
             try:
                 grads = torch.autograd.grad(output, [o for _, _, o in calls], vectors, retain_graph=True,
-                                            allow_unused=True, is_grads_batched=True)
+                                            create_graph=self.keep_graph, allow_unused=True,
+                                            is_grads_batched=True)
             except RuntimeError:
                 grads = None  # an op without a batching rule for its backward: one pass per vector
             finally:
@@ -156,7 +161,8 @@ class TapSet:
         anchors = [a for a in candidates if a is not None]
         for k in range(K):
             self.new_vector()
-            torch.autograd.grad(output, anchors, vectors[k], retain_graph=True, allow_unused=True)
+            torch.autograd.grad(output, anchors, vectors[k], retain_graph=True, create_graph=self.keep_graph,
+                                allow_unused=True)
 
     def linear(self, inner: dict[str, Tap], key: str, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         """``F.linear`` that records into ``inner[key]`` when recording (the linear maps of unrolled layers)."""
@@ -168,6 +174,7 @@ class TapSet:
         return out
 
     def add(self, tap: Tap) -> Tap:
+        tap.keep_graph = self.keep_graph
         self.taps.append(tap)
         self.covered.update(tap.names.values())
         return tap
@@ -206,15 +213,15 @@ def _remover(m: nn.Module) -> Callable[[], None]:
 
 
 @contextmanager
-def attach(model: nn.Module, selected: set[str]) -> Iterator[TapSet]:
+def attach(model: nn.Module, selected: set[str], keep_graph: bool = False) -> Iterator[TapSet]:
     """Install a tap on every module of ``model`` whose rule (:func:`~.layers.rule_for`) covers it; remove
     them on exit.
 
     A hook rule records through a forward hook; an unrolled rule (``nn.LSTM``, ``nn.GRU``,
     ``nn.MultiheadAttention``) gets its equivalent forward for the duration, one linear tap per map. The
-    model's parameters are never touched.
+    model's parameters are never touched. ``keep_graph``: see :class:`TapSet`.
     """
-    taps = TapSet()
+    taps = TapSet(keep_graph)
     undo: list[Callable[[], None]] = []
     try:
         for name, m in model.named_modules():
