@@ -5,6 +5,7 @@ likelihood; the values against ``predict`` without the keyword (bit for bit); th
 
 import pytest
 import torch
+from torch import nn
 
 import laplace_toolkit as lt
 from tests.models import mlp
@@ -13,14 +14,24 @@ MOMENTS = ("mean", "variance", "total_variance")
 N_SAMPLES = 8  # MC: the seed fixes the parameter sets, so a few suffice for a smooth function of x
 
 
+class InplaceTanh(nn.Module):
+    """``tanh`` in place: the layer output it overwrites sends the taps' backward one vector at a time."""
+
+    def forward(self, x):
+        return x.tanh_()
+
+
 def _problem(kind: str, structure: str, subset=None):
     """A fitted float64 posterior and its inputs: ``[B, 3]`` → ``[B, 2]``, a sequence ``[B, 4, 3]`` → ``[B, 4, 2]``
-    (weights shared over steps), or heteroscedastic ``[B, 3]`` → ``[B, 4]`` (μ, s)."""
+    (weights shared over steps), heteroscedastic ``[B, 3]`` → ``[B, 4]`` (μ, s), or ``inplace`` (the MLP with
+    an in-place activation)."""
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(1)
     r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
     het = kind == "heteroscedastic"
     model = mlp(d_out=4 if het else 2)
+    if kind == "inplace":
+        model[1] = InplaceTanh()
     x = r(6, 4, 3) if kind == "sequence" else r(6, 3)
     y = r(*x.shape[:-1], 2)
     likelihood = lt.HeteroscedasticGaussianLikelihood() if het else lt.GaussianLikelihood(torch.tensor([2.0, 0.5]))
@@ -56,7 +67,7 @@ def _check_against_finite_differences(post, method, x, **kw):
             assert abs(fd) > 1e-6, f"{m}: the finite difference is ~0 ({fd}), the check would be empty"
 
 
-CASES = [(k, s) for k in ("mlp", "sequence", "heteroscedastic") for s in ("diag", "kfac", "full")]
+CASES = [(k, s) for k in ("mlp", "sequence", "heteroscedastic", "inplace") for s in ("diag", "kfac", "full")]
 
 
 @pytest.mark.parametrize("method", ["glm", "mc"])
