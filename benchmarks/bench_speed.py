@@ -14,7 +14,9 @@ floor is from one invocation under the same load. A case and its laplace-torch c
 rounds. Floors: one forward+backward pass over the training data (``fwd+bwd``), 30 plain forward passes
 over the test inputs (``30 fwd``), one forward plus one batched backward over the output's unit vectors
 (``output Jacobian``, the GLM predictive's floor), one validation predict (``val predict``) and the diagonal GLM
-predictive of the same posterior (``GLM diag``, the floor of ``predict(..., covariance=True)``).
+predictive of the same posterior (``GLM diag``, the floor of ``predict(..., covariance=True)``); the plain GLM / MC
+predict of the same posterior (``GLM predict``, ``MC predict``) is the floor of the UCB's input gradient by
+``predict(..., differentiable=True)``.
 """
 
 from __future__ import annotations
@@ -58,6 +60,13 @@ def _unit_fit(model, loader, **kw):
     import laplace_toolkit as lt
 
     return _fit(model, loader, likelihood=lt.GaussianLikelihood(), **kw)
+
+
+def _ucb_gradient(post, X, method: str):
+    """The acquisition step of Bayesian optimisation: ``∂ Σ (mean + 2·std) / ∂X`` (``differentiable=True``)."""
+    x = X.clone().requires_grad_(True)
+    pred = post.predict(x, method=method, differentiable=True)
+    return torch.autograd.grad((pred.mean + 2 * pred.std).sum(), x)[0]
 
 
 def _peer_fit(model, loader, structure: str, stochastic: bool):
@@ -115,6 +124,9 @@ def make_case(name: str) -> Case:
             if kind == "glmcov":  # the D×D covariance against the diagonal GLM predictive of the same posterior
                 return Case(lambda: post.predict(Xt, method="glm", covariance=True),
                             lambda: post.predict(Xt, method="glm"), check)
+            if kind in ("glmdiff", "mcdiff"):  # the UCB gradient against the plain predict of the same posterior
+                method = kind.removesuffix("diff")
+                return Case(lambda: _ucb_gradient(post, Xt, method), lambda: post.predict(Xt, method=method), check)
             return Case(lambda: post.predict(Xt, n_samples=30, method="mc"), f30, check)
         if what == "sample":
             post = _fit(model, loader, structure=parts[3])
@@ -188,6 +200,8 @@ ROWS: list[tuple[str, str, str | None, str, tuple[str, float] | None]] = [
     ("MLP predict, GLM (the default), KFAC", "mlp.ours.predict.glm.kfac", None, "output Jacobian", None),
     ("MLP predict, GLM 6×6 covariance, KFAC", "mlp.ours.predict.glmcov.kfac", None, "GLM diag", ("floor", 2.0)),
     ("MLP predict, GLM 6×6 covariance, diag", "mlp.ours.predict.glmcov.diag", None, "GLM diag", ("floor", 2.0)),
+    ("MLP UCB input gradient, GLM, KFAC", "mlp.ours.predict.glmdiff.kfac", None, "GLM predict", None),
+    ("MLP UCB input gradient, MC, KFAC", "mlp.ours.predict.mcdiff.kfac", None, "MC predict", None),
     ("MLP sample(30) KFAC (floor: sample(30) diag)", "mlp.ours.sample.kfac", None, "sample diag", None),
     ("MLP tuning trial, default sampler", "mlp.ours.trial.default", None, "val predict", ("trial", 1.2)),
     ("seq diag fisher=mc fit", "seq.ours.fit.diag.mc", "seq.peer.fit.diag.mc", "fwd+bwd", ("floor", 3.0)),
