@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 import laplace_toolkit as lt
-from tests.models import mlp
+from tests.models import ConvBN, Custom, RecurrentAttention, mlp
 
 MOMENTS = ("mean", "variance", "total_variance")
 N_SAMPLES = 8  # MC: the seed fixes the parameter sets, so a few suffice for a smooth function of x
@@ -75,6 +75,24 @@ CASES = [(k, s) for k in ("mlp", "sequence", "heteroscedastic", "inplace") for s
 def test_gradients_to_the_inputs_equal_finite_differences(kind, structure, method):
     post, x = _problem(kind, structure)
     _check_against_finite_differences(post, method, x)
+
+
+@pytest.mark.parametrize("kind, structure", [pytest.param("lstm_mha", "kfac", marks=pytest.mark.slow),  # ~8 s
+                                             ("conv", "kfac"), ("fallback", "diag")])
+def test_glm_gradients_through_other_layer_rules_equal_finite_differences(kind, structure):
+    """The unrolled LSTM and attention, a convolution shared over positions with BatchNorm, and a parameter
+    outside any module (the ``torch.func`` fallback): each rule's GLM piece differentiable as it stands."""
+    g = torch.Generator().manual_seed(1)
+    r = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    torch.manual_seed(0)
+    model, x = {"lstm_mha": (RecurrentAttention, (5, 4, 3)), "conv": (ConvBN, (6, 2, 8, 8)),
+                "fallback": (Custom, (6, 3))}[kind]
+    model, x = model().double(), r(*x)
+    with torch.no_grad():
+        y = r(*model(x).shape)
+    post = lt.fit_laplace(model, [(x[:3], y[:3]), (x[3:], y[3:])], likelihood=lt.GaussianLikelihood(),
+                          structure=structure, fisher="exact", progress=False)
+    _check_against_finite_differences(post, "glm", x)
 
 
 @pytest.mark.parametrize("method", ["glm", "mc"])
