@@ -254,6 +254,9 @@ class Posterior:
         seed's fixed parameter sets; the graph holds every chunk), see docs/api.md, "Differentiable predictive".
         """
         method = PredictiveMethod.check(DEFAULT_METHOD if method is None else method, "method")
+        if differentiable and torch.is_inference_mode_enabled():
+            raise RuntimeError("differentiable=True: no autograd graph can be built under torch.inference_mode(); "
+                               "call predict outside it")
         if differentiable and not torch.is_grad_enabled():  # the graph, even under the caller's no_grad
             with torch.enable_grad():
                 return self.predict(inputs, n_samples, seed, chunk_size, method, covariance, True)

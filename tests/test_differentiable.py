@@ -125,6 +125,13 @@ def test_values_equal_predict_and_the_model_is_untouched(kind, structure, method
     assert all(getattr(again, m).requires_grad for m in MOMENTS)
 
 
+@pytest.mark.parametrize("method", ["glm", "mc"])
+def test_inference_mode_is_refused_by_name(method):
+    post, x = _problem("mlp", "diag")
+    with torch.inference_mode(), pytest.raises(RuntimeError, match="differentiable=True.*inference_mode"):
+        post.predict(x, method=method, differentiable=True)
+
+
 def test_glm_covariance_gradient_equals_finite_differences():
     post, x = _problem("sequence", "kfac")
     w = torch.randn(x.shape[0], 8, 8, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
