@@ -12,9 +12,11 @@ mixed in) as a power law in the predicted motion and a log-linear map of the sen
 
 an odometer's error growing with the distance and angle it measures, and with what the sensors failed to
 deliver. Per output it minimises the penalised
-Gaussian NLL ``mean ½(s + r² e^{−s}) + ½ρ_d ‖w_d‖²`` over the standardised features (convex; L-BFGS), with
-ε = c · mean|μ| and ρ_d chosen by leave-one-sequence-out validation (a sequence's degraded copies
-``name|preset`` are left out together). The head's input h was measured as a feature too
+Gaussian NLL ``mean ½(s + r² e^{−s}) + ½ρ_d ‖w_d^motion‖² + ½ρ'_d ‖w_d^sensors‖²`` over the standardised
+features (convex; L-BFGS), with ε = c · mean|μ| and the pair (ρ_d, ρ'_d) chosen by leave-one-sequence-out
+validation (a sequence's degraded copies ``name|preset`` are left out together). Two penalties, because one
+would be set by the group that overfits: on the demo's world tz's motion gains do not generalise across
+sequences while its repeated-frame gain does. The head's input h was measured as a feature too
 (``benchmarks/bench_vio_noise_head.py``, docs/vio.md): it generalised worse.
 """
 
@@ -30,7 +32,7 @@ PENALTIES = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 #: ε = c · mean|μ| per output; c chosen among these by held-out NLL
 FLOOR_FRACTIONS = (1e-3, 1e-2, 1e-1)
 #: what the refit reads (``history["noise_head"]["inputs"]``; a checkpoint fitted on less is refitted)
-NOISE_INPUTS = "motion+sensors"
+NOISE_INPUTS = "motion+sensors, penalised apart"
 
 
 @torch.no_grad()
@@ -57,9 +59,13 @@ def sensor_fit_data(loader) -> torch.Tensor:
     return torch.cat([sensor_features(images).flatten(0, -2) for (images, _), _ in loader]).double()
 
 
-def fit_log_variance(x: torch.Tensor, squares: torch.Tensor, penalty: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """``argmin_{w, b} mean_i ½(s_i + r²_i e^{−s_i}) + ½ penalty ‖w‖²`` with ``s = x w + b``, per output (convex).
-    x (n, k), squares (n, D) → w (k, D), b (D,)."""
+Penalty = float | torch.Tensor
+
+
+def fit_log_variance(x: torch.Tensor, squares: torch.Tensor, penalty: Penalty) -> tuple[torch.Tensor, torch.Tensor]:
+    """``argmin_{w, b} mean_i ½(s_i + r²_i e^{−s_i}) + ½ Σ_j ρ_j w_j²`` with ``s = x w + b``, per output (convex);
+    ``penalty`` ρ one number or one per feature (k,). x (n, k), squares (n, D) → w (k, D), b (D,)."""
+    rho = torch.as_tensor(penalty, dtype=x.dtype).expand(x.shape[1])[:, None]
     w = torch.zeros(x.shape[1], squares.shape[1], dtype=x.dtype, requires_grad=True)
     b = squares.mean(0).clamp_min(1e-30).log().requires_grad_(True)
     opt = torch.optim.LBFGS([w, b], max_iter=500, tolerance_grad=1e-10, line_search_fn="strong_wolfe")
@@ -67,7 +73,7 @@ def fit_log_variance(x: torch.Tensor, squares: torch.Tensor, penalty: float) -> 
     def objective():
         opt.zero_grad()
         s = x @ w + b
-        loss = (0.5 * (s + squares * torch.exp(-s))).mean(0).sum() + 0.5 * penalty * (w ** 2).sum()
+        loss = (0.5 * (s + squares * torch.exp(-s))).mean(0).sum() + 0.5 * (rho * w ** 2).sum()
         loss.backward()
         return loss
 
@@ -83,8 +89,9 @@ def sequence_groups(loader: WindowLoader) -> torch.Tensor:
 
 
 def held_out_nll(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor, penalties=PENALTIES) -> torch.Tensor:
-    """(P, D): per penalty and output, ``Σ ½(s + r² e^{−s})`` over every frame, each group of ``groups`` (n,)
-    predicted by :func:`fit_log_variance` fitted without it. x (n, k) standardised, squares (n, D)."""
+    """(P, D): per penalty (a number or one per feature) and output, ``Σ ½(s + r² e^{−s})`` over every frame,
+    each group of ``groups`` (n,) predicted by :func:`fit_log_variance` fitted without it.
+    x (n, k) standardised, squares (n, D)."""
     scores = []
     for rho in penalties:
         held = torch.zeros(squares.shape[1], dtype=x.dtype)
@@ -106,9 +113,9 @@ def choose_penalties(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tenso
     return [float(penalties[i]) for i in held_out_nll(x, squares, groups, penalties).argmin(0).tolist()]
 
 
-def fit_per_output(x: torch.Tensor, squares: torch.Tensor, penalties: list[float]) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`fit_log_variance` of each output d at its own penalty ``penalties[d]``. x (n, k), squares (n, D) →
-    w (k, D), b (D,)."""
+def fit_per_output(x: torch.Tensor, squares: torch.Tensor, penalties: list) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`fit_log_variance` of each output d at its own penalty ``penalties[d]`` (a number or one per
+    feature). x (n, k), squares (n, D) → w (k, D), b (D,)."""
     w = torch.empty(x.shape[1], squares.shape[1], dtype=x.dtype)
     b = torch.empty(squares.shape[1], dtype=x.dtype)
     for d, rho in enumerate(penalties):
@@ -141,16 +148,20 @@ def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tens
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
     """The power law ``s = c₀ + G [log(|μ| + ε), sensors]`` fitted to squared residuals (module docstring):
     ε = c·mean|μ| with the fraction c whose best penalties give the least :func:`held_out_nll` summed over
-    the outputs, and those penalties; with one group (nothing to validate on), the largest c and penalty.
+    the outputs; per output d a penalty ρ_d on the motion gains and, with ``sensors``, its own ρ'_d on the
+    sensor gains (the pair with the least held-out NLL: a sensor signal is kept where the motion's gains
+    overfit); with one group (nothing to validate on), the largest c and penalties.
     mu, squares (n, 6), groups (n,), sensors (n, k) or None → ε (6,), G (6, 6 + k), c₀ (6,),
-    ``{"floor_fraction", "penalties"}``."""
+    ``{"floor_fraction", "penalties", "sensor_penalties"}`` (the last None without sensors)."""
 
     def features(floor: torch.Tensor) -> torch.Tensor:
         f = motion_features(mu, floor)
         return f if sensors is None else torch.cat([f, sensors.to(f)], 1)
 
+    D, k = squares.shape[1], 0 if sensors is None else sensors.shape[1]
+    strongest = float(max(penalties))
     if len(groups.unique()) < 2:
-        c, chosen = float(max(fractions)), [float(max(penalties))] * squares.shape[1]
+        c, per_output = float(max(fractions)), [torch.full((6 + k,), strongest, dtype=mu.dtype)] * D
     else:
         best = None
         for fraction in fractions:
@@ -158,14 +169,18 @@ def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tens
             scores = held_out_nll(x, squares, groups, penalties)  # (P, D)
             total = float(scores.min(0).values.sum())
             if best is None or total < best[0]:
-                best = (total, fraction, scores)
-        _, c, scores = best
-        chosen = [float(penalties[i]) for i in scores.argmin(0).tolist()]
+                best = (total, fraction, x)
+        _, c, x = best
+        pairs = [(float(a), float(b)) for a in penalties for b in (penalties if k else (a,))]
+        vectors = [torch.tensor([a] * 6 + [b] * k, dtype=mu.dtype) for a, b in pairs]
+        per_output = [vectors[i] for i in held_out_nll(x, squares, groups, vectors).argmin(0).tolist()]
     floor = c * mu.abs().mean(0)
     x, mean, std = _standardise(features(floor))
-    w, b = fit_per_output(x, squares, chosen)
+    w, b = fit_per_output(x, squares, per_output)
     gain = (w / std[:, None]).T  # x w + b with x = (f − mean) / std is G f + c₀
-    return floor, gain, b - (mean / std) @ w, {"floor_fraction": float(c), "penalties": chosen}
+    return floor, gain, b - (mean / std) @ w, {
+        "floor_fraction": float(c), "penalties": [float(v[0]) for v in per_output],
+        "sensor_penalties": [float(v[6]) for v in per_output] if k else None}
 
 
 def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=PENALTIES, fractions=FLOOR_FRACTIONS,
@@ -173,7 +188,7 @@ def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=PENALTIES
     """Refit ``model``'s noise on ``loader``'s frames as a power law in its predicted motion and a log-linear
     map of the sensor features (:func:`fit_motion_noise`): sets ``noise_floor`` ε, ``noise_gain`` G,
     ``sensor_gain`` H and the head's log-variance rows (weights 0, biases from c₀). Returns
-    ``{"floor_fraction": c, "penalties": ρ (6,), "inputs": NOISE_INPUTS}``."""
+    ``{"floor_fraction": c, "penalties": ρ (6,), "sensor_penalties": ρ' (6,), "inputs": NOISE_INPUTS}``."""
     if not model.predicts_variance:
         raise ValueError(f"{model.name} predicts no variance to fit")
     _, mu, squares = noise_fit_data(model, loader, device)

@@ -191,8 +191,29 @@ def test_a_noise_that_quadruples_on_repeated_frames_is_recovered_from_the_sensor
     scale = torch.ones(n, 6, dtype=torch.float64) * 0.01
     scale[:, 2] *= 1 + repeated  # std ×2: variance ×4
     r = scale * torch.randn(n, 6, generator=gen, dtype=torch.float64)
-    floor, gain, constant, _ = fit_motion_noise(mu, r ** 2, torch.arange(n) % 4, fractions=(0.1,), sensors=sensors)
+    floor, gain, constant, chosen = fit_motion_noise(mu, r ** 2, torch.arange(n) % 4, fractions=(0.1,),
+                                                     sensors=sensors)
     assert gain.shape == (6, 9)
+    assert len(chosen["sensor_penalties"]) == 6 and chosen["sensor_penalties"][2] <= 0.1
     rise = gain[:, 6]  # d s / d repeated
     assert rise[2] == pytest.approx(math.log(4), abs=0.25)
     assert rise[[0, 1, 3, 4, 5]].abs().max() < 0.2
+
+
+def test_the_sensor_gains_have_their_own_penalty_so_overfitting_motion_gains_do_not_erase_them():
+    """Synthetic truth: the variance is 4× on repeated frames; the log-motion features carry a relation that
+    flips sign from one sequence to the next (the fit cannot carry it to a held-out sequence). One shared
+    penalty must be strong to stop the motion gains, which also flattens the repeated-frame gain; with a
+    penalty of their own the sensor gains keep it (log 4), and the motion gains are shrunk."""
+    gen = torch.Generator().manual_seed(2)
+    n, groups = 3000, torch.arange(3000) // 500
+    mu = 10.0 ** (torch.rand(n, 6, generator=gen, dtype=torch.float64) * 2 - 2)
+    repeated = (torch.rand(n, generator=gen) < 0.15).double()
+    sensors = torch.stack([repeated, torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)], 1)
+    sign = torch.where(groups % 2 == 0, 1.0, -1.0).double()
+    log_motion = torch.log(mu + 0.1 * mu.mean(0))
+    s_true = sign[:, None] * 1.5 * (log_motion - log_motion.mean(0)) + math.log(4) * repeated[:, None]
+    r = 0.01 * (s_true / 2).exp() * torch.randn(n, 6, generator=gen, dtype=torch.float64)
+    _, gain, _, chosen = fit_motion_noise(mu, r ** 2, groups, fractions=(0.1,), sensors=sensors)
+    assert float(gain[:, 6].mean()) == pytest.approx(math.log(4), abs=0.25) and float(gain[:, 6].min()) > 0.8
+    assert min(chosen["penalties"]) > max(chosen["sensor_penalties"])
