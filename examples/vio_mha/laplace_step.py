@@ -33,7 +33,7 @@ from .data.degrade import Degradation, degrade_split, degrade_with
 from .evaluate import window_batches
 from .plots import plot_calibration, plot_error_boxes, plot_uncertain_trajectory
 from .train import eval_loader, mixed_eval_loader
-from .uncertainty import SequenceUncertainty, fit_noise_correlation, sample_sequence, summarise
+from .uncertainty import NoiseCorrelation, SequenceUncertainty, fit_noise_correlation, sample_sequence, summarise
 
 POSE_LABELS = ("tx", "ty", "tz", "rx (pitch)", "ry (yaw)", "rz (roll)")
 CONDITIONS = ("nominal", "occlusion", "noise_blur", "missing_images", "vision")
@@ -117,12 +117,12 @@ def fit_and_tune(data, model, config: UncertaintyConfig, progress: bool = True) 
 
 
 @torch.no_grad()
-def noise_correlation(model, post: lt.Posterior, data, config: UncertaintyConfig) -> torch.Tensor:
-    """The noise's AR(1) coefficient across frames per output (6,), :func:`uncertainty.fit_noise_correlation`
-    of the MAP residuals standardised by the noise, on the nominal validation sequences (zeros when the
-    configuration adds no noise)."""
+def noise_correlation(model, post: lt.Posterior, data, config: UncertaintyConfig) -> NoiseCorrelation:
+    """The noise's correlation across frames, :func:`uncertainty.fit_noise_correlation` of the MAP residuals
+    standardised by the noise, on the nominal validation sequences (none when the configuration adds no
+    noise)."""
     if config.noise == "none":
-        return torch.zeros(6, dtype=torch.float64)
+        return NoiseCorrelation.independent()
     model.eval()
     z = []
     for seq in data.val.values():
@@ -133,7 +133,7 @@ def noise_correlation(model, post: lt.Posterior, data, config: UncertaintyConfig
 
 
 def condition_items(post: lt.Posterior, model, config: UncertaintyConfig, test: dict, hits: dict[str, torch.Tensor],
-                    condition: str, correlation: torch.Tensor | None = None,
+                    condition: str, correlation: NoiseCorrelation | None = None,
                     samples: int | None = None) -> list[SequenceUncertainty]:
     """Every sequence of ``test`` (already degraded) as a :class:`SequenceUncertainty` with its hit intervals
     ``hits[name]`` (F−1,); ``samples`` posterior samples (default ``config.samples``)."""
@@ -147,7 +147,7 @@ def condition_items(post: lt.Posterior, model, config: UncertaintyConfig, test: 
 
 
 def sample_conditions(data, model, post: lt.Posterior, config: UncertaintyConfig,
-                      correlation: torch.Tensor | None = None) -> dict[str, list[SequenceUncertainty]]:
+                      correlation: NoiseCorrelation | None = None) -> dict[str, list[SequenceUncertainty]]:
     """Per condition, every test sequence's :class:`SequenceUncertainty` (hits: the intervals the condition's
     corruption touched, ``Hits.interval("any")``; nominal: all)."""
     out = {}
@@ -162,7 +162,7 @@ def sample_conditions(data, model, post: lt.Posterior, config: UncertaintyConfig
 
 
 def degraded_items(data, model, post: lt.Posterior, config: UncertaintyConfig, degradation: Degradation,
-                   seed_name: str, correlation: torch.Tensor | None = None, samples: int | None = None
+                   seed_name: str, correlation: NoiseCorrelation | None = None, samples: int | None = None
                    ) -> list[SequenceUncertainty]:
     """:func:`condition_items` of the test sequences under ``degradation`` (seeded as ``seed_name``)."""
     test, found = degrade_with(data.test, degradation, seed_name)
@@ -184,7 +184,7 @@ def summaries(per: dict[str, list[SequenceUncertainty]]) -> dict[str, dict]:
 
 def run_uncertainty(data, model, out: Path, config: UncertaintyConfig | None = None, progress: bool = True) -> dict:
     """Fit, tune and sample one configuration; figures, ``uncertainty.json`` and ``posterior.pt`` under
-    ``out``. The report's ``noise_correlation`` is the AR(1) coefficient its sampled paths use."""
+    ``out``. The report's ``noise_correlation`` is what its sampled paths use (``rho``, ``bias`` per output)."""
     config = config or UncertaintyConfig()
     out.mkdir(parents=True, exist_ok=True)
     post, info = fit_and_tune(data, model, config, progress)
@@ -210,7 +210,7 @@ def run_uncertainty(data, model, out: Path, config: UncertaintyConfig | None = N
     _save(plot_calibration(mean, var, tgt, title=f"{config.name}: calibration, nominal test sequences"),
           out / "calibration.png")
     report = {"config": asdict(config), "num_params": post.num_params, "likelihood": type(post.likelihood).__name__,
-              **info, "noise_correlation": correlation.tolist(), "summary": summary, "labels": list(POSE_LABELS)}
+              **info, "noise_correlation": correlation.to_json(), "summary": summary, "labels": list(POSE_LABELS)}
     (out / "uncertainty.json").write_text(json.dumps(report, indent=1))
     post.save(out / "posterior.pt")
     return report
@@ -240,12 +240,15 @@ def uncertainty_markdown(report: dict) -> str:
            "evidence+nll": "τ by the evidence plus the log likelihood of nominal held-out windows"}.get(
         c["objective"], f"N and τ by validation {c['objective']} on nominal held-out windows in {c['trials']} trials")
     variance = "epistemic variance only" if c.get("noise") == "none" else "epistemic + noise variance"
+    corr = report.get("noise_correlation") or {"rho": [0.0] * 6, "bias": [0.0] * 6}
+    if isinstance(corr, list):  # a report written before the bias share existed: ρ alone
+        corr = {"rho": corr, "bias": [0.0] * len(corr)}
     lines = [f"**{c['name']}** — `{c['model']}` (checkpoint `{c.get('checkpoint', c['model'])}`, posterior fitted on "
              f"{c.get('training', 'mixed')} training windows), {report['likelihood']}, {structure} Laplace "
              f"({c['fisher']} Fisher) over {report['num_params']:,} parameters, MC predictive with the {variance}; "
              f"{how}: N = {tuned['N']:.3g}, τ = {tuned['prior_precision']:.3g} (fit {report['fit_seconds']:.1f} s, "
-             f"tuning {report['tune_seconds']:.1f} s). Noise correlation across frames (AR(1), sampled paths): "
-             f"{_fmt(report.get('noise_correlation', [0.0] * 6))}.", "",
+             f"tuning {report['tune_seconds']:.1f} s). Noise correlation across frames in the sampled paths: AR(1) "
+             f"ρ {_fmt(corr['rho'])}, persistent bias share β {_fmt(corr['bias'])}.", "",
              "Per output (tx ty tz pitch yaw roll), on the intervals the condition hit; ratios are RMS degraded / "
              "RMS nominal on the same intervals, z = sqrt(mean e²/var):", "",
              "| condition | hit intervals | error ratio | std ratio | epistemic std ratio | z_rms "

@@ -4,8 +4,8 @@ A posterior's S parameter samples (``Posterior.sample_outputs``) give, per relat
 the predicted mean; the noise is the model's own ``e^s`` (``mha_nll``) or the learned constant noise, or none
 (an epistemic-only configuration). The predictive variance is ``epistemic + noise``. Sampled trajectories
 compose, per parameter sample, the sampled relative poses ``μ_θ + sqrt(noise_θ)·ε``, where ε is correlated
-across frames (an AR(1) per output, :func:`fit_noise_correlation`), which gives a position spread along
-the path.
+across frames (per output an AR(1) plus a bias that persists along the path, :class:`NoiseCorrelation`,
+fitted by :func:`fit_noise_correlation`), which gives a position spread along the path.
 
 Every per-interval measure is a root mean square over the intervals a corruption hit (``Hits.interval``),
 compared with the same intervals undegraded (:func:`summarise`):
@@ -31,8 +31,28 @@ from .data.windows import SequenceTensors
 from .evaluate import window_batches
 from .geometry import integrate
 
-#: frames per block whose summed standardised residual fits the noise correlation
-CORRELATION_BLOCK = 40
+#: the two block lengths whose summed standardised residuals fit the noise correlation: a short one, and the
+#: longest the validation sequences hold (half the longest, up to this many frames)
+SHORT_BLOCK, LONG_BLOCK = 10, 200
+
+
+@dataclass(frozen=True)
+class NoiseCorrelation:
+    """How one output's standardised noise is correlated along a sampled path, per output (6,):
+    ``ε_t = sqrt(1 − β)·a_t + sqrt(β)·b`` with a an AR(1) of coefficient ``rho`` and unit variance, and b ~ N(0, 1)
+    drawn once per path, a bias that persists along it (``bias`` = β, its share of the variance); Var ε_t = 1."""
+
+    rho: Tensor
+    bias: Tensor
+
+    @classmethod
+    def independent(cls, outputs: int = 6) -> "NoiseCorrelation":
+        """No correlation across frames (ρ = β = 0)."""
+        zero = torch.zeros(outputs, dtype=torch.float64)
+        return cls(zero, zero.clone())
+
+    def to_json(self) -> dict[str, list[float]]:
+        return {"rho": self.rho.tolist(), "bias": self.bias.tolist()}
 
 
 def sample_sequence(posterior: lt.Posterior, seq: SequenceTensors, n_samples: int = 30, window: int = 10,
@@ -65,31 +85,56 @@ def ar1_block_variance(rho: float, length: int) -> float:
     return float(1 + 2 * np.sum((1 - k / length) * rho ** k))
 
 
-def fit_noise_correlation(z: list[Tensor], block: int = CORRELATION_BLOCK) -> Tensor:
-    """Per output, the AR(1) coefficient ρ ∈ [0, 0.999] whose :func:`ar1_block_variance` equals the mean
-    of ``(Σ z)² / L`` over non-overlapping blocks of L = ``block`` frames of the standardised residuals
-    ``z`` (one (T, D) tensor per sequence, ``r / sqrt(var)``); ρ = 0 where that mean is ≤ 1. A bias that
-    persists over a block counts as correlation, as it does along a path. Sequences shorter than two blocks
-    shorten L to half the longest sequence (at least 2)."""
+def correlated_normal(shape: tuple[int, ...], correlation: NoiseCorrelation, gen: torch.Generator) -> Tensor:
+    """Standard normal noise (..., T, D) correlated along T as :class:`NoiseCorrelation` says, per output d:
+    ``sqrt(1 − β_d)·a + sqrt(β_d)·b``, a from :func:`ar1_normal`, b (..., 1, D) one draw per path."""
+    a = ar1_normal(shape, correlation.rho, gen)
+    b = torch.randn((*shape[:-2], 1, shape[-1]), generator=gen, dtype=torch.float64)
+    beta = correlation.bias.double()
+    return (1 - beta).sqrt() * a + beta.sqrt() * b
+
+
+def block_variance(rho: float, bias: float, length: int) -> float:
+    """``Var(Σ_{t<L} ε_t) / L`` of :class:`NoiseCorrelation`'s noise: ``(1 − β)·ar1_block_variance(ρ, L) + β·L``."""
+    return (1 - bias) * ar1_block_variance(rho, length) + bias * length
+
+
+def _block_target(z: list[Tensor], length: int) -> Tensor:
+    """Mean of ``(Σ z)² / L`` over the non-overlapping blocks of L frames, per output (D,)."""
+    sums = [s[i:i + length].sum(0) for s in z for i in range(0, len(s) - length + 1, length)]
+    return (torch.stack(sums).double() ** 2).mean(0) / length
+
+
+#: the grids :func:`fit_noise_correlation` searches
+_RHO_GRID = np.linspace(0.0, 0.999, 400)
+_BIAS_GRID = np.linspace(0.0, 0.9, 181)
+
+
+def fit_noise_correlation(z: list[Tensor], short: int = SHORT_BLOCK, long: int = LONG_BLOCK) -> NoiseCorrelation:
+    """Per output, the (ρ, β) of :class:`NoiseCorrelation` whose :func:`block_variance` best matches, in log, the
+    mean of ``(Σ z)² / L`` over non-overlapping blocks of the standardised residuals ``z`` (one (T, D) tensor
+    per sequence, ``r / sqrt(var)``) at two lengths: ``short`` and the longest the sequences hold (half the
+    longest sequence, at most ``long``). The short block fixes the AR(1)'s reach, the long one the bias that
+    persists along a path, which an AR(1) alone cannot give (its block variance stops growing at
+    ``(1 + ρ)/(1 − ρ)``). With too short sequences for two lengths, the AR(1) alone at the one length they hold
+    (half the longest sequence, at least 2)."""
     if not z:
-        return torch.zeros(6, dtype=torch.float64)
-    block = max(2, min(block, max(len(s) for s in z) // 2))
-    sums = [s[i:i + block].sum(0) for s in z for i in range(0, len(s) - block + 1, block)]
-    target = (torch.stack(sums).double() ** 2).mean(0) / block
-    out = []
-    for t in target.tolist():
-        lo, hi = 0.0, 0.999
-        if t <= 1:
-            out.append(0.0)
-            continue
-        if ar1_block_variance(hi, block) <= t:
-            out.append(hi)
-            continue
-        for _ in range(60):
-            mid = (lo + hi) / 2
-            lo, hi = (mid, hi) if ar1_block_variance(mid, block) < t else (lo, mid)
-        out.append((lo + hi) / 2)
-    return torch.tensor(out, dtype=torch.float64)
+        return NoiseCorrelation.independent()
+    longest = max(2, min(long, max(len(s) for s in z) // 2))
+    lengths = [longest] if longest < 2 * short else [short, longest]
+    targets = np.stack([_block_target(z, n).numpy() for n in lengths])  # (L, D)
+    ar1 = np.array([[ar1_block_variance(r, n) for r in _RHO_GRID] for n in lengths])  # (L, R)
+    biases = _BIAS_GRID if len(lengths) == 2 else np.zeros(1)
+    n = np.array(lengths, dtype=np.float64)
+    # model (B, L, R): (1 − β)·AR1 + β·L
+    model = (1 - biases)[:, None, None] * ar1[None] + biases[:, None, None] * n[None, :, None]
+    rho, bias = [], []
+    for d in range(targets.shape[1]):
+        err = ((np.log(model) - np.log(np.maximum(targets[:, d], 1e-12))[None, :, None]) ** 2).sum(1)  # (B, R)
+        i, j = np.unravel_index(np.argmin(err), err.shape)
+        rho.append(_RHO_GRID[j])
+        bias.append(biases[i])
+    return NoiseCorrelation(torch.tensor(rho, dtype=torch.float64), torch.tensor(bias, dtype=torch.float64))
 
 
 @dataclass
@@ -98,8 +143,8 @@ class SequenceUncertainty:
 
     ``samples``: the sampled relative poses and their noise variance, each (S, F−1, 6) (zero noise for an
     epistemic-only configuration, :func:`sample_sequence`); ``hits`` (F−1,): the intervals the condition's
-    corruption touched (all True when nominal); ``correlation`` (6,): the noise's AR(1) coefficient across
-    frames in the sampled trajectories (None: independent).
+    corruption touched (all True when nominal); ``correlation``: the noise's correlation across frames in
+    the sampled trajectories (None: independent).
     """
 
     name: str
@@ -108,17 +153,17 @@ class SequenceUncertainty:
     targets: Tensor
     hits: Tensor
     seed: int = 0
-    correlation: Tensor | None = None
+    correlation: NoiseCorrelation | None = None
     _trajectories: np.ndarray | None = field(default=None, init=False, repr=False)
 
     @property
     def trajectories(self) -> np.ndarray:
-        """Sampled trajectories (S, F, 4, 4): ``integrate(μ_θ + sqrt(noise_θ)·ε)``, ε from :func:`ar1_normal`."""
+        """Sampled trajectories (S, F, 4, 4): ``integrate(μ_θ + sqrt(noise_θ)·ε)``, ε from
+        :func:`correlated_normal`."""
         if self._trajectories is None:
             gen = torch.Generator().manual_seed(self.seed)
-            rho = torch.zeros(6) if self.correlation is None else self.correlation
             noise = self.samples.noise_variance.double()
-            eps = ar1_normal(tuple(noise.shape), rho, gen)
+            eps = correlated_normal(tuple(noise.shape), self.correlation or NoiseCorrelation.independent(), gen)
             self._trajectories = integrate(self.samples.mean.double() + noise.sqrt() * eps).numpy()
         return self._trajectories
 

@@ -6,9 +6,12 @@ import torch
 
 import laplace_toolkit as lt
 from examples.vio_mha.uncertainty import (
+    NoiseCorrelation,
     SequenceUncertainty,
     ar1_block_variance,
     ar1_normal,
+    block_variance,
+    correlated_normal,
     fit_noise_correlation,
     summarise,
 )
@@ -138,14 +141,41 @@ def test_block_variance_is_the_sum_of_the_ar1_covariance_and_the_fit_recovers_rh
         assert ar1_block_variance(rho, length) == pytest.approx(dense.sum() / length)
     truth = torch.tensor([0.0, 0.3, 0.7, 0.9, 0.0, 0.8])
     z = list(ar1_normal((60, 400, 6), truth, torch.Generator().manual_seed(1)).unbind(0))
-    fitted = fit_noise_correlation(z, block=20)
-    np.testing.assert_allclose(fitted.numpy(), truth.numpy(), atol=0.08)
-    assert fitted.min() >= 0 and fitted.max() <= 0.999
+    fitted = fit_noise_correlation(z)
+    np.testing.assert_allclose(fitted.rho.numpy(), truth.numpy(), atol=0.08)
+    np.testing.assert_allclose(fitted.bias.numpy(), 0.0, atol=0.03)  # an AR(1) holds no persistent bias
+    assert fitted.rho.min() >= 0 and fitted.rho.max() <= 0.999
 
 
-def test_short_sequences_shorten_the_block_instead_of_dropping_the_correlation():
-    """Validation sequences of 30 frames hold no 40-frame block: L becomes 15 and ρ is still recovered."""
+def test_a_persistent_bias_has_the_dense_block_variance_and_the_stated_correlations():
+    """Cov(ε_s, ε_t) = (1 − β) ρ^|s−t| + β: its dense block sum against ``block_variance``, and the sampled
+    noise's variance and correlations at lags 1 and 150 against it."""
+    for rho, beta, length in ((0.5, 0.1, 20), (0.9, 0.3, 60)):
+        i = np.arange(length)
+        dense = (1 - beta) * rho ** np.abs(i[:, None] - i[None, :]) + beta
+        assert block_variance(rho, beta, length) == pytest.approx(dense.sum() / length)
+    c = NoiseCorrelation(torch.tensor([0.0, 0.5, 0.9]), torch.tensor([0.2, 0.0, 0.4]))
+    e = correlated_normal((3000, 200, 3), c, torch.Generator().manual_seed(4)).numpy()
+    np.testing.assert_allclose(e.var((0, 1)), 1.0, atol=0.05)
+    rho, beta = c.rho.numpy(), c.bias.numpy()
+    np.testing.assert_allclose((e[:, 1:] * e[:, :-1]).mean((0, 1)), (1 - beta) * rho + beta, atol=0.04)
+    np.testing.assert_allclose((e[:, 150:] * e[:, :-150]).mean((0, 1)), (1 - beta) * rho ** 150 + beta, atol=0.04)
+
+
+def test_the_fit_recovers_a_persistent_bias_an_ar1_alone_would_miss():
+    truth = NoiseCorrelation(torch.tensor([0.3, 0.6, 0.0, 0.8, 0.5, 0.0]),
+                             torch.tensor([0.1, 0.05, 0.2, 0.1, 0.0, 0.0]))
+    z = list(correlated_normal((400, 300, 6), truth, torch.Generator().manual_seed(5)).unbind(0))
+    fitted = fit_noise_correlation(z)
+    np.testing.assert_allclose(fitted.bias.numpy(), truth.bias.numpy(), atol=0.03)
+    np.testing.assert_allclose(fitted.rho.numpy(), truth.rho.numpy(), atol=0.1)
+
+
+def test_short_sequences_fit_the_ar1_alone_at_the_length_they_hold():
+    """Validation sequences of 30 frames hold no two block lengths (10 and 15 < 2·10): the AR(1) alone at
+    L = 15, ρ still recovered, β = 0."""
     truth = torch.tensor([0.8] * 6)
     z = list(ar1_normal((400, 30, 6), truth, torch.Generator().manual_seed(2)).unbind(0))
-    fitted = fit_noise_correlation(z, block=40)
-    np.testing.assert_allclose(fitted.numpy(), truth.numpy(), atol=0.1)
+    fitted = fit_noise_correlation(z)
+    np.testing.assert_allclose(fitted.rho.numpy(), truth.numpy(), atol=0.1)
+    assert fitted.bias.abs().max() == 0
