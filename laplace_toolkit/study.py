@@ -58,6 +58,31 @@ def _open_study(storage, study_name: str | None, sampler, pruner, attempts: int 
     raise AssertionError("unreachable")
 
 
+class _NonFinite(Exception):
+    """A validation batch gave a non-finite running objective: the trial stops there."""
+
+
+def non_finite_value(trial: optuna.Trial, study: optuna.Study, initial: float) -> float:
+    """The value a trial whose objective is NaN or inf is recorded with: the worst finite value of the study so
+    far (its completed trials and the starting point), so the sampler learns that the region is bad (a failed
+    trial teaches it nothing, and it would propose the same region again). NaN (the trial fails) while no
+    finite value exists. The trial carries the user attribute ``non_finite = True``."""
+    trial.set_user_attr("non_finite", True)
+    seen = [t.value for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+            if t.value is not None and math.isfinite(t.value)]
+    seen += [initial] if math.isfinite(initial) else []
+    return max(seen) if seen else math.nan
+
+
+def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial:
+    """The completed trial of least value, among those whose objective was finite."""
+    trials = [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+              if not t.user_attrs.get("non_finite") and t.value is not None]
+    if not trials:
+        raise RuntimeError("no tuning trial gave a finite objective; the posterior keeps its (N, tau)")
+    return min(trials, key=lambda t: float(t.value))  # type: ignore[arg-type]
+
+
 class Evaluator(Protocol):
     """What a study needs of :class:`laplace_toolkit.validation.ValidationEvaluator`: the posterior and the
     objective at (N, τ)."""
@@ -73,7 +98,8 @@ def run_study(evaluator: Evaluator, fn: Callable, n_trials: int,
               pruner: optuna.pruners.BasePruner | None,
               timeout: float | None, progress: bool, heartbeat_interval: int | None, grace_period: int | None,
               max_retry: int) -> tuple[optuna.Study, float, str]:
-    """Minimise ``fn`` over log-uniform (N, τ); the first trial of a new study is the posterior's current pair.
+    """Minimise ``fn`` over log-uniform (N, τ) in ``n_trials`` trials; the first trial of a new study is the
+    posterior's current pair (its value the start's, computed once).
     ``sampler`` may be a function of the seconds one evaluation took (the start's, timed). Returns
     ``(study, value at the start, the sampler's class name)``; the posterior is left as it was."""
     post = evaluator.posterior
@@ -86,25 +112,41 @@ def run_study(evaluator: Evaluator, fn: Callable, n_trials: int,
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = _open_study(storage, study_name, sampler, pruner or optuna.pruners.NopPruner(),
                         heartbeat_interval=heartbeat_interval, grace_period=grace_period, max_retry=max_retry)
-    if not study.trials and s_lo <= start[0] <= s_hi and p_lo <= start[1] <= p_hi:
-        study.enqueue_trial({"log10_scale": math.log10(start[0]), "log10_prior": math.log10(start[1])})
+    floats = optuna.distributions.FloatDistribution
+    distributions: dict[str, optuna.distributions.BaseDistribution] = {
+        "log10_scale": floats(math.log10(s_lo), math.log10(s_hi)),
+        "log10_prior": floats(math.log10(p_lo), math.log10(p_hi))}
+    runs = n_trials
+    if not study.trials and s_lo <= start[0] <= s_hi and p_lo <= start[1] <= p_hi and math.isfinite(initial):
+        # the start is the first trial, recorded with the value already computed rather than evaluated again
+        study.add_trial(optuna.trial.create_trial(
+            params={"log10_scale": math.log10(start[0]), "log10_prior": math.log10(start[1])},
+            distributions=distributions, value=initial, user_attrs={"start": True}))
+        runs -= 1
 
     def run(trial: optuna.Trial) -> float:
         log_n = trial.suggest_float("log10_scale", math.log10(s_lo), math.log10(s_hi))
         log_t = trial.suggest_float("log10_prior", math.log10(p_lo), math.log10(p_hi))
 
         def report(value: float, step: int) -> None:
-            if math.isfinite(value):
-                trial.report(value, step)
-                if trial.should_prune():
-                    raise optuna.TrialPruned()
+            if not math.isfinite(value):
+                raise _NonFinite  # the rest of the validation set cannot make it finite again
+            trial.report(value, step)
+            if trial.should_prune():
+                raise optuna.TrialPruned()
 
         trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
-        value = evaluator.evaluate(10.0 ** log_n, 10.0 ** log_t, fn, report)
-        return value if math.isfinite(value) else float("nan")  # NaN → the trial is recorded as failed
+        try:
+            value = evaluator.evaluate(10.0 ** log_n, 10.0 ** log_t, fn, report)
+        except _NonFinite:
+            value = math.nan
+        if math.isfinite(value):
+            return value
+        return non_finite_value(trial, study, initial)
 
-    study.optimize(run, n_trials=n_trials, timeout=timeout, show_progress_bar=progress,
-                   catch=(FloatingPointError, ValueError))
+    if runs > 0:
+        study.optimize(run, n_trials=runs, timeout=timeout, show_progress_bar=progress,
+                       catch=(FloatingPointError, ValueError))
     if not any(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials):
         raise RuntimeError("no tuning trial completed; the posterior keeps its (N, tau)")
     return study, initial, type(sampler).__name__

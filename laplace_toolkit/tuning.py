@@ -29,7 +29,7 @@ from torch import Tensor
 
 from .evidence import SearchBox, maximise_evidence, widened_noise_range
 from .posterior import DEFAULT_METHOD, Posterior
-from .study import run_study
+from .study import best_trial, run_study
 from .validation import OBJECTIVES, Objective, ValidationEvaluator, objective_function
 
 __all__ = ["GP_MIN_EVALUATION_SECONDS", "OBJECTIVES", "TuneResult", "ValidationEvaluator", "default_sampler", "tune"]
@@ -201,10 +201,11 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
             next worker.
         max_retry: how many times such a trial is retried.
 
-    The first Optuna trial of a new study is the posterior's current (N, τ). NaN or inf objective values
-    mark a trial as failed; the study goes on. ``TuneResult.value`` is the minimised objective (−log Z,
-    −log Z − log p(D_val) or −log p(D_val) for the deterministic strategies; ``TuneResult.objective`` names
-    the strategy that set it).
+    The first Optuna trial of a new study is the posterior's current (N, τ). A trial whose objective turns NaN
+    or inf stops at that validation batch and is recorded with the worst finite value so far (user attribute
+    ``non_finite``), so the sampler avoids the region; it is never the tuned result. ``TuneResult.value`` is
+    the minimised objective (−log Z, −log Z − log p(D_val) or −log p(D_val) for the deterministic strategies;
+    ``TuneResult.objective`` names the strategy that set it).
     """
     s_lo, s_hi = _check_range("scale_range", scale_range)
     p_lo, p_hi = _check_range("prior_range", prior_range)
@@ -235,7 +236,7 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     study, initial, sampler_name = run_study(evaluator, fn, n_trials, (s_lo, s_hi), (p_lo, p_hi), storage,
                                              study_name, choose, pruner, timeout, progress, heartbeat_interval,
                                              grace_period, max_retry)
-    best = study.best_trial
+    best = best_trial(study)
     posterior.scale = 10.0 ** best.params["log10_scale"]
     posterior.prior_precision = 10.0 ** best.params["log10_prior"]
     assert best.value is not None  # a completed trial

@@ -102,18 +102,14 @@ def test_two_processes_share_one_postgresql_study(tmp_path):
         _two_workers(tmp_path, url)
 
 
-def test_nan_and_inf_trials_fail_and_the_study_goes_on():
+def test_nan_and_inf_trials_get_the_worst_finite_value_and_stop_at_the_first_bad_batch():
     post, val = problem()
-
-    def fragile(pred, y):
-        v = float(((pred.mean - y) ** 2 / pred.total_variance).mean())
-        return float("nan") if post_scale_big(pred) else v
-
     calls = {"n": 0}
 
-    def post_scale_big(pred):
+    def fragile(pred, y):
         calls["n"] += 1
-        return calls["n"] % 3 == 0
+        v = float(((pred.mean - y) ** 2 / pred.total_variance).mean())
+        return float("nan") if calls["n"] % 3 == 0 else v
 
     def inf_sometimes(pred, y):
         calls["n"] += 1
@@ -121,11 +117,35 @@ def test_nan_and_inf_trials_fail_and_the_study_goes_on():
 
     for obj in (fragile, inf_sometimes):
         r = lt.tune(post, val, n_trials=9, objective=obj, progress=False)
-        states = [t.state for t in r.study.trials]
-        assert len(states) == 9
-        assert optuna.trial.TrialState.FAIL in states
-        assert optuna.trial.TrialState.COMPLETE in states
-        assert math.isfinite(r.value)
+        trials = r.study.trials
+        assert len(trials) == 9 and trials[0].user_attrs.get("start")
+        assert all(t.state == optuna.trial.TrialState.COMPLETE for t in trials)
+        bad = [t for t in trials if t.user_attrs.get("non_finite")]
+        good = [t for t in trials if not t.user_attrs.get("non_finite")]
+        assert bad and good
+        for t in bad:  # the worst finite value recorded before it (the start's included)
+            before = [u.value for u in good if u.number < t.number]
+            assert t.value == pytest.approx(max(before), rel=1e-12)
+        best = min(good, key=lambda t: t.value)
+        assert r.value == pytest.approx(best.value, rel=1e-12)
+        assert math.log10(post.scale) == pytest.approx(best.params["log10_scale"], abs=1e-12)
+
+
+def test_a_non_finite_batch_stops_the_trial_there():
+    post, val = problem()
+    x, y = torch.cat([b[0] for b in val]), torch.cat([b[1] for b in val])
+    val = [(x[i:i + 10], y[i:i + 10]) for i in range(0, len(x), 10)]  # 4 batches
+    seen: list[int] = []
+
+    def nan_from_the_first_batch(pred, y):  # called on the running prefix after each batch, then on the whole
+        seen.append(len(y))
+        return float("nan") if len(seen) > 1 else 1.0  # the start's evaluation (one call) is finite
+
+    r = lt.tune(post, val, n_trials=3, objective=nan_from_the_first_batch, progress=False)
+    # the start: one call; each of the 2 further trials stops after its first batch's report
+    assert len(seen) == 1 + 2
+    assert all(t.user_attrs.get("non_finite") for t in r.study.trials[1:])
+    assert r.value == 1.0
 
 
 def test_bad_ranges_and_objectives():
@@ -246,7 +266,8 @@ def test_a_killed_worker_s_trial_is_failed_and_retried_by_the_next(tmp_path):
     retried = [t for t in trials if t.system_attrs.get("failed_trial") == running[0].number]
     assert len(retried) == 1 and retried[0].state == optuna.trial.TrialState.COMPLETE
     assert retried[0].params == running[0].params
-    assert sum(s == optuna.trial.TrialState.COMPLETE for s in states) == 2
+    # the start (recorded by the first worker when it made the study), the retried trial and one new one
+    assert sum(s == optuna.trial.TrialState.COMPLETE for s in states) == 3
 
 
 def test_default_sampler_follows_the_cost_of_an_evaluation(monkeypatch):
