@@ -6,7 +6,7 @@ from .ensemble import LaplaceEnsemble, fit_ensemble, load_ensemble
 from .fit import fit_laplace
 from .gaussian import GaussianLikelihood, HeteroscedasticGaussianLikelihood
 from .likelihood import Likelihood, TrainingResiduals, register_likelihood
-from .options import FisherType, PredictiveMethod, Structure
+from .options import FisherType, GLMVariance, PredictiveMethod, Structure
 from .posterior import Hyperparameters, Posterior, load_posterior
 from .predictive import Prediction, SampledOutputs
 from .splits import region_split
@@ -18,6 +18,7 @@ __version__ = "0.1.0"
 __all__ = [
     "EigendecompositionError",
     "FisherType",
+    "GLMVariance",
     "GaussianLikelihood",
     "HeteroscedasticGaussianLikelihood",
     "LaplaceEnsemble",

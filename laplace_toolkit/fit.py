@@ -18,6 +18,9 @@ from .subset import Subset, select_parameters
 #: ``structure="auto"`` takes the dense ``"full"`` posterior up to this many Bayesian parameters (its
 #: eigendecomposition takes a few seconds on 2 cores), ``"kfac"`` above (docs/tuning.md has the measurements)
 AUTO_FULL_MAX_PARAMS = 4096
+#: ``fisher="auto"`` takes the exact Fisher for a ``"full"`` posterior only up to this many output elements per
+#: sample (its cost is one backward vector per element), ``"mc"`` above (docs/api.md, "Dense outputs")
+AUTO_EXACT_MAX_OUTPUTS = 256
 
 
 def fit_laplace(model: nn.Module, train_loader: Iterable,
@@ -41,7 +44,8 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         structure: ``"auto"`` (default: ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters,
             ``"kfac"`` above), ``"full"`` (dense ``N·F + τI``), ``"kfac"`` (Kronecker factors for Linear /
             Conv2d, diagonal elsewhere) or ``"diag"`` (the paper's).
-        fisher: ``"auto"`` (default: ``"exact"`` for a ``"full"`` posterior, ``"mc"`` otherwise), ``"mc"``
+        fisher: ``"auto"`` (default: ``"exact"`` for a ``"full"`` posterior of at most
+            :data:`AUTO_EXACT_MAX_OUTPUTS` output elements per sample, ``"mc"`` otherwise), ``"mc"``
             (sampled targets, the true Fisher, the paper's), ``"empirical"`` or ``"exact"`` (GGN ``JᵀΛJ``, one
             backward vector per output element).
         subset: Bayesian parameters: None (all), names / prefixes or a predicate ``(name, p) -> bool``.
@@ -78,13 +82,15 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         params = dict(model.named_parameters())
         structure = Structure.FULL if sum(params[n].numel() for n in names) <= AUTO_FULL_MAX_PARAMS \
             else Structure.KFAC
+    exact_max = None
     if fisher == "auto":  # measured: the exact GGN helps a dense posterior, MC is as good for KFAC and cheaper
         fisher = FisherType.EXACT if structure == Structure.FULL else FisherType.MC
+        exact_max = AUTO_EXACT_MAX_OUTPUTS  # the exact Fisher costs one backward vector per output element
     with eval_mode(model):
         est = estimate(model, train_loader, likelihood, names, structure, fisher, mc_samples, seed,
-                       progress)
+                       progress, exact_max)
     residuals = TrainingResiduals(est.residual_variance, est.num_rows, est.evidence_statistics)
-    return Posterior(model, est.blocks, likelihood, est.num_samples, residuals, structure, fisher, scale=scale,
+    return Posterior(model, est.blocks, likelihood, est.num_samples, residuals, structure, est.fisher, scale=scale,
                      prior_precision=prior_precision, noise_scale=noise_scale)
 
 

@@ -15,10 +15,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from . import sampled_glm
 from .batches import Inputs, batch_size, call, frozen_parameters, map_inputs, parameters_at
 from .curvature.blocks import FullBlock
 from .curvature.chunks import samples_per_chunk
 from .curvature.output_jacobians import Linearisation, linearise
+from .options import GLMVariance
 from .predictive import Prediction, check_covariance_size, with_covariance
 
 #: a :class:`~laplace_toolkit.Posterior` (not imported: the posterior module imports this one)
@@ -84,19 +86,30 @@ def glm_covariance(posterior: Posterior, chunks: list[Linearisation]) -> Tensor:
 
 
 def predict_glm(posterior: Posterior, inputs: Inputs, chunk_size: int | None = None,
-                covariance: bool = False, differentiable: bool = False) -> Prediction:
+                covariance: bool = False, differentiable: bool = False, variance: GLMVariance | str = "auto",
+                n_samples: int = 30, seed: int | torch.Generator = 0) -> Prediction:
     """The linearised predictive of ``posterior`` at ``inputs`` (a :class:`Prediction`); with ``covariance``, its
     ``covariance`` is ``L J Σ Jᵀ Lᵀ`` (``L`` the likelihood's mean, :func:`mean_covariance`) and
     ``total_covariance`` adds the noise of ``total_variance`` on the diagonal; with ``differentiable`` every
-    moment carries its autograd graph to ``inputs`` (:func:`linearise_chunks`)."""
+    moment carries its autograd graph to ``inputs`` (:func:`linearise_chunks`). ``variance``: ``"exact"``,
+    ``"sampled"`` (:mod:`.sampled_glm`, ``n_samples`` JVPs from ``seed``, ``chunk_size`` of them at a time) or
+    ``"auto"`` (:func:`.sampled_glm.choose` by the output elements per sample)."""
+    K = linearise_outputs(posterior, map_inputs(lambda t: t[:1], inputs))
     if covariance:
-        check_covariance_size(batch_size(inputs), linearise_outputs(posterior, map_inputs(lambda t: t[:1], inputs)),
-                              chunk_size)
-    chunks = linearise_chunks(posterior, inputs, chunk_size, covariance, differentiable)
-    mean = torch.cat([c.mean for c in chunks])
-    var = glm_variance(posterior, chunks)
-    pred = posterior.likelihood.glm_prediction(mean, var, posterior.noise_variance)
-    if not covariance:
+        check_covariance_size(batch_size(inputs), K, chunk_size)
+    if sampled_glm.choose(variance, K) == GLMVariance.SAMPLED:
+        if differentiable:
+            raise ValueError(f"differentiable=True needs glm_variance='exact' ({K} output elements per sample; "
+                             f"'auto' samples above {sampled_glm.GLM_EXACT_MAX_OUTPUTS}), got {variance!r}")
+        mean, var, cov = sampled_glm.sampled_moments(posterior, inputs, n_samples, seed, chunk_size, covariance)
+        pred = posterior.likelihood.glm_prediction(mean, var, posterior.noise_variance)
+        pred.variance_samples = int(n_samples)
+    else:
+        chunks = linearise_chunks(posterior, inputs, chunk_size, covariance, differentiable)
+        mean = torch.cat([c.mean for c in chunks])
+        pred = posterior.likelihood.glm_prediction(mean, glm_variance(posterior, chunks), posterior.noise_variance)
+        cov = glm_covariance(posterior, chunks) if covariance else None
+    if cov is None:
         return pred
-    cov = mean_covariance(posterior.likelihood, mean, glm_covariance(posterior, chunks), pred.mean)
-    return with_covariance(pred, cov, pred.total_variance - pred.variance)
+    return with_covariance(pred, mean_covariance(posterior.likelihood, mean, cov, pred.mean),
+                           pred.total_variance - pred.variance)

@@ -57,3 +57,12 @@ class PredictiveMethod(Option):
     """The linearised predictive: mean ``f(x; θ*)``, variance ``diag(J Σ Jᵀ)``, no sampling."""
     MC = "mc"
     """Monte-Carlo model averaging over parameter sets drawn from the posterior."""
+
+
+class GLMVariance(Option):
+    """How the linearised predictive computes its variance ``diag(J Σ Jᵀ)``."""
+
+    EXACT = "exact"
+    """In closed form from each block, one backward vector per output element (cost grows with their number)."""
+    SAMPLED = "sampled"
+    """``(1/S) Σ_s (J δ_s)²`` over S posterior deviations, one JVP each: unbiased, relative error ``sqrt(2/S)``."""

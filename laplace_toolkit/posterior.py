@@ -22,7 +22,7 @@ from .batches import Inputs, concat_outputs, eval_mode, split_batch, to_device
 from .curvature.blocks import Block
 from .likelihood import Likelihood, TrainingResiduals
 from .linearized import predict_glm
-from .options import FisherType, PredictiveMethod, Structure
+from .options import FisherType, GLMVariance, PredictiveMethod, Structure
 from .predictive import (
     Prediction,
     PredictionAccumulator,
@@ -238,7 +238,8 @@ class Posterior:
 
     def predict(self, inputs: Inputs, n_samples: int = 30, seed: int | torch.Generator = 0,
                 chunk_size: int | None = None, method: PredictiveMethod | str | None = None,
-                covariance: bool = False, differentiable: bool = False) -> Prediction:
+                covariance: bool = False, differentiable: bool = False,
+                glm_variance: GLMVariance | str = "auto") -> Prediction:
         """Predictive mean and variance at ``inputs`` (as in a loader's item), shaped like the target.
 
         ``method="mc"``: Monte-Carlo Bayesian model average over ``n_samples`` parameter sets (the paper's
@@ -246,7 +247,9 @@ class Posterior:
         stream, so memory holds ``chunk_size`` sets, not ``n_samples`` (a 60-million-parameter model);
         same seed and chunk size, same result.
         ``method="glm"``: the linearised predictive at θ_MAP, mean ``f(x; θ*)`` and variance ``diag(J Σ Jᵀ)``
-        (no sampling; ``chunk_size`` bounds the samples whose Jacobians are held at once).
+        (``chunk_size`` bounds the samples whose Jacobians are held at once); ``glm_variance="sampled"``:
+        ``(1/S) Σ_s (J δ_s)²`` by ``S = n_samples`` JVPs (``chunk_size`` at a time), ``"auto"`` above
+        :data:`~laplace_toolkit.sampled_glm.GLM_EXACT_MAX_OUTPUTS` output elements (docs/api.md, "Dense outputs").
         ``covariance=True``: also the joint ``covariance`` / ``total_covariance`` ``[B, K, K]`` of each sample's
         ``K = prod(target shape)`` elements (row-major, see :class:`Prediction`): ``J Σ Jᵀ`` for the GLM, the
         sample covariance of the means for MC; over ``B·K²`` of the chunk policy refused unless ``chunk_size``.
@@ -259,11 +262,12 @@ class Posterior:
                                "call predict outside it")
         if differentiable and not torch.is_grad_enabled():  # the graph, even under the caller's no_grad
             with torch.enable_grad():
-                return self.predict(inputs, n_samples, seed, chunk_size, method, covariance, True)
+                return self.predict(inputs, n_samples, seed, chunk_size, method, covariance, True, glm_variance)
         if method == PredictiveMethod.GLM:
             device = self.map_params[self.names[0]].device
             with eval_mode(self.model):
-                return predict_glm(self, to_device(inputs, device), chunk_size, bool(covariance), bool(differentiable))
+                return predict_glm(self, to_device(inputs, device), chunk_size, bool(covariance), bool(differentiable),
+                                   glm_variance, n_samples, seed)
         acc = PredictionAccumulator(self.likelihood, self.noise_variance, bool(covariance), chunk_size)
         for outputs in self._chunks(inputs, n_samples, seed, chunk_size, bool(differentiable)):
             acc.add(outputs)

@@ -37,6 +37,7 @@ class Prediction:
     total_variance: Tensor  # variance + the noise variance of the likelihood
     covariance: Tensor | None = None        # epistemic [B, K, K]: J Σ Jᵀ (GLM), sample covariance (MC)
     total_covariance: Tensor | None = None  # covariance + the noise of total_variance on the diagonal
+    variance_samples: int | None = None     # the draws behind a sampled variance (None: exact, the GLM's)
 
     @property
     def std(self) -> Tensor:
@@ -51,6 +52,8 @@ def concat_predictions(preds: list[Prediction]) -> Prediction:
         return preds[0]
     pooled = Prediction(concat_outputs([p.mean for p in preds]), concat_outputs([p.variance for p in preds]),
                         concat_outputs([p.total_variance for p in preds]))
+    if len({p.variance_samples for p in preds}) == 1:
+        pooled.variance_samples = preds[0].variance_samples
     if all(p.covariance is not None and p.total_covariance is not None for p in preds):
         if len({p.covariance.shape[1:] for p in preds if p.covariance is not None}) > 1:
             raise ValueError("the batches' covariances differ in their number of output elements: "
@@ -62,8 +65,15 @@ def concat_predictions(preds: list[Prediction]) -> Prediction:
 
 def check_covariance_size(batch: int, elements: int, chunk_size: int | None) -> None:
     """Refuse a joint covariance ``[B, K, K]`` of more than :data:`~.curvature.chunks.CHUNK_ELEMENTS` entries
-    (the one chunk policy) unless the caller gave ``chunk_size``."""
+    (the one chunk policy) unless the caller gave ``chunk_size``, and always one whose single sample's ``K²``
+    exceeds it."""
     size = batch * elements ** 2
+    if elements ** 2 > CHUNK_ELEMENTS:
+        raise ValueError(
+            f"covariance=True for {elements:,} output elements per sample: one sample's K×K covariance holds "
+            f"K² = {elements ** 2:,} numbers, over the chunk policy's {CHUNK_ELEMENTS:,} "
+            "(laplace_toolkit.curvature.chunks), whatever chunk_size is; predict the variance only "
+            "(covariance=False), or a model of fewer outputs (a crop of the map)")
     if chunk_size is None and size > CHUNK_ELEMENTS:
         raise ValueError(
             f"covariance=True for {batch} samples of {elements} output elements holds B·K² = {size:,} numbers, "
@@ -76,7 +86,7 @@ def with_covariance(pred: Prediction, covariance: Tensor, noise: Tensor) -> Pred
     ``[B, *target]``, the per-element noise variance of ``total_variance``)."""
     total = covariance.clone()
     total.diagonal(dim1=-2, dim2=-1).add_(noise.reshape(covariance.shape[:2]).to(total))
-    return Prediction(pred.mean, pred.variance, pred.total_variance, covariance, total)
+    return Prediction(pred.mean, pred.variance, pred.total_variance, covariance, total, pred.variance_samples)
 
 
 @dataclass
@@ -207,5 +217,5 @@ class PredictionAccumulator:
         mean, var = self.means.moments()
         assert self.noise_sum is not None  # moments() raised otherwise
         noise = self.noise_sum / self.means.n
-        pred = Prediction(mean, var, var + noise)
+        pred = Prediction(mean, var, var + noise, variance_samples=self.means.n)
         return pred if self.cross is None else with_covariance(pred, self.cross.moments()[1], noise)

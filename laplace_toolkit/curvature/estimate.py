@@ -40,6 +40,7 @@ class Estimate:
     residual_variance: Tensor  # [D]: mean squared residual of the predicted mean per output
     num_rows: int = 0          # residual rows behind residual_variance (samples × positions)
     evidence_statistics: Tensor = field(default_factory=lambda: torch.zeros(0))  # [S]: Σ of the likelihood's
+    fisher: str = "mc"         # the Fisher type the passes used (see ``exact_max_outputs``)
 
 
 def _rank_world() -> tuple[int, int]:
@@ -81,9 +82,11 @@ def _all_reduce_counts(count: int, n_elem: int, sq_sum: Tensor | None) -> tuple[
 
 def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: list[str],
              structure: str = "diag", fisher: str = "mc", mc_samples: int = 1, seed: int = 0,
-             progress: bool = True) -> Estimate:
+             progress: bool = True, exact_max_outputs: int | None = None) -> Estimate:
     """Run the passes and return the curvature of the parameters ``names`` (model in eval mode), accumulated by
-    the structure's accumulator (:data:`.accumulators.ACCUMULATORS`)."""
+    the structure's accumulator (:data:`.accumulators.ACCUMULATORS`); an ``"exact"`` Fisher of a model with
+    more than ``exact_max_outputs`` output elements per sample (read from the first batch) takes ``"mc"``
+    instead, whose ``mc_samples`` backward vectors do not grow with them."""
     device = dict(model.named_parameters())[names[0]].device
     rank, world = _rank_world()
     # MC draws seeded per rank (rank 0 keeps the single-process stream): shards see independent draws
@@ -98,6 +101,9 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
             inputs, targets = split_batch(item, index)
             inputs, targets = to_device(inputs, device), targets.to(device)
             output = taps.forward(model, inputs)
+            if index == 0 and fisher == "exact" and exact_max_outputs is not None \
+                    and output[0].numel() > exact_max_outputs:
+                fisher = "mc"
             expected = likelihood.target_shape(output)
             if targets.shape != expected:
                 raise ValueError(
@@ -121,7 +127,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
         if count == 0 or sq_sum is None:
             raise ValueError("the training loader yielded no batch")
         blocks = acc.blocks(count)
-    return Estimate(blocks, count, *_residuals(sq_sum, n_elem, width, dtype))
+    return Estimate(blocks, count, *_residuals(sq_sum, n_elem, width, dtype), fisher=str(fisher))
 
 
 def residual_variance(model: nn.Module, loader: Iterable, progress: bool = True) -> Tensor:
