@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from . import sampled_glm
-from .batches import Inputs, batch_size, call, frozen_parameters, map_inputs, parameters_at
+from .batches import Inputs, batch_size, frozen_parameters, map_inputs, parameters_at
 from .curvature.blocks import FullBlock
 from .curvature.chunks import samples_per_chunk
 from .curvature.output_jacobians import Linearisation, linearise
@@ -38,8 +38,7 @@ def linearise_chunks(posterior: Posterior, inputs: Inputs, chunk_size: int | Non
         # the largest piece per output element: a weight's gradient, or every parameter's for a full block
         full = any(isinstance(b, FullBlock) for b in posterior.blocks)
         widest = posterior.num_params if full else max(posterior.map_params[n].numel() for n in posterior.names)
-        one = map_inputs(lambda t: t[:1], inputs)
-        k = linearise_outputs(posterior, one)
+        k = sampled_glm.output_elements(posterior, inputs)
         chunk_size = samples_per_chunk(k * widest)
     elif int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
@@ -48,12 +47,6 @@ def linearise_chunks(posterior: Posterior, inputs: Inputs, chunk_size: int | Non
         return [linearise(posterior.model, posterior.blocks, posterior.names,
                           map_inputs(lambda t: t[s:s + chunk_size], inputs), covariance, differentiable)
                 for s in range(0, B, int(chunk_size))]
-
-
-def linearise_outputs(posterior: Posterior, one_sample: Inputs) -> int:
-    """Output elements of one sample (a forward pass without gradients)."""
-    with torch.no_grad():
-        return int(call(posterior.model, one_sample)[0].numel())
 
 
 def glm_variance(posterior: Posterior, chunks: list[Linearisation], scale: float | None = None,
@@ -94,7 +87,7 @@ def predict_glm(posterior: Posterior, inputs: Inputs, chunk_size: int | None = N
     moment carries its autograd graph to ``inputs`` (:func:`linearise_chunks`). ``variance``: ``"exact"``,
     ``"sampled"`` (:mod:`.sampled_glm`, ``n_samples`` JVPs from ``seed``, ``chunk_size`` of them at a time) or
     ``"auto"`` (:func:`.sampled_glm.choose` by the output elements per sample)."""
-    K = linearise_outputs(posterior, map_inputs(lambda t: t[:1], inputs))
+    K = sampled_glm.output_elements(posterior, inputs)
     if covariance:
         check_covariance_size(batch_size(inputs), K, chunk_size)
     if sampled_glm.choose(variance, K) == GLMVariance.SAMPLED:

@@ -15,10 +15,10 @@ at the cost of S JVPs (about 2–3 forward passes each), whatever K is; with ``c
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torch.func import functional_call, jvp, vmap
 
 from . import sampling
@@ -54,6 +54,7 @@ def output_deviations(posterior: Posterior, inputs: Inputs, deviations: dict[str
         pair = jvp(f, (at,), (d,))
         return pair[0], pair[1]
 
+    deviations = {n: d.to(at[n]) for n, d in deviations.items()}
     with torch.no_grad():
         try:
             means, tangents = vmap(push)(deviations)
@@ -65,40 +66,78 @@ def output_deviations(posterior: Posterior, inputs: Inputs, deviations: dict[str
         return pairs[0][0], torch.stack([t for _, t in pairs])
 
 
-def draws_per_chunk(inputs: Inputs, output_elements: int) -> int:
-    """Deviations pushed at once by default: the chunk policy over the tangent outputs ``B·K`` per draw."""
-    return samples_per_chunk(batch_size(inputs) * output_elements)
+def output_elements(posterior: Posterior, inputs: Inputs) -> int:
+    """Output elements K of one sample (a forward pass of the first, without gradients)."""
+    return one_sample_sizes(posterior, inputs)[0]
 
 
-def sampled_moments(posterior: Posterior, inputs: Inputs, n_samples: int, seed: int | torch.Generator = 0,
-                    chunk_size: int | None = None, covariance: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
-    """``(f(x; θ*), v̂ = (1/S) Σ_s (J δ_s)², Ĉ = (1/S) Σ_s (J δ_s)(J δ_s)ᵀ or None)`` over ``S = n_samples``
-    deviations drawn ``chunk_size`` at a time (default :func:`draws_per_chunk`) from one generator: ``[B, *out]``,
-    ``[B, *out]``, ``[B, K, K]``."""
-    if int(n_samples) < 1:
-        raise ValueError(f"n_samples must be at least 1 for the sampled GLM variance, got {n_samples}")
-    with torch.no_grad():
-        one = call(posterior.model, map_inputs(lambda t: t[:1], inputs))[0].numel()
-    step = draws_per_chunk(inputs, one) if chunk_size is None else int(chunk_size)
-    if step < 1:
-        raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
-    g = sampling.generator(seed)
-    Nc, tau = posterior.curvature_scale(), posterior.prior_precision
+def one_sample_sizes(posterior: Posterior, inputs: Inputs) -> tuple[int, int]:
+    """``(K, A)``: output elements of one sample and the elements of every module's output in its forward pass
+    (the first sample, without gradients)."""
+    total = [0]
+
+    def count(module: nn.Module, args: Any, out: Any) -> None:
+        total[0] += sum(t.numel() for t in (out if isinstance(out, (tuple, list)) else [out]) if isinstance(t, Tensor))
+    leaves = [m for m in posterior.model.modules() if not list(m.children())]
+    handles = [m.register_forward_hook(count) for m in leaves]
+    try:
+        with torch.no_grad():
+            K = int(call(posterior.model, map_inputs(lambda t: t[:1], inputs))[0].numel())
+    finally:
+        for h in handles:
+            h.remove()
+    return K, max(total[0], K)
+
+
+def draws_per_chunk(posterior: Posterior, inputs: Inputs) -> int:
+    """Deviations pushed at once by default: the chunk policy over ``2·B·A`` elements per draw (every module's
+    output and its tangent, :func:`one_sample_sizes`)."""
+    return samples_per_chunk(2 * batch_size(inputs) * one_sample_sizes(posterior, inputs)[1])
+
+
+def pushed_moments(posterior: Posterior, inputs: Inputs, chunks: Iterable[dict[str, Tensor]],
+                   covariance: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
+    """``(f(x; θ*), v̂ = (1/S) Σ_s (J δ_s)², Ĉ = (1/S) Σ_s (J δ_s)(J δ_s)ᵀ or None)`` over the deviations of
+    ``chunks`` (each ``{name: [k, *shape]}``, S in all): ``[B, *out]``, ``[B, *out]``, ``[B, K, K]``."""
     mean: Tensor | None = None
     squares: Tensor | None = None
     cross: Tensor | None = None
     done = 0
-    while done < int(n_samples):
-        k = min(step, int(n_samples) - done)
-        dev = sampling.deviations(posterior.blocks, posterior.names, sampling.block_noise(posterior.blocks, k, g),
-                                  Nc, tau)
+    for dev in chunks:
         mean, t = output_deviations(posterior, inputs, dev)
-        sq = (t ** 2).sum(0)
-        squares = sq if squares is None else squares + sq
+        squares = (t ** 2).sum(0) if squares is None else squares + (t ** 2).sum(0)
         if covariance:
             flat = t.flatten(2)
             c = torch.einsum("sbk,sbl->bkl", flat, flat)
             cross = c if cross is None else cross + c
-        done += k
-    assert mean is not None and squares is not None
+        done += t.shape[0]
+    if mean is None or squares is None:
+        raise ValueError("no deviations to push")
     return mean, squares / done, None if cross is None else cross / done
+
+
+def slices(deviations: dict[str, Tensor], step: int) -> Iterator[dict[str, Tensor]]:
+    """Fixed deviations ``{name: [S, *shape]}`` in chunks of ``step`` along S."""
+    S = next(iter(deviations.values())).shape[0]
+    for start in range(0, S, step):
+        yield {n: d[start:start + step] for n, d in deviations.items()}
+
+
+def sampled_moments(posterior: Posterior, inputs: Inputs, n_samples: int, seed: int | torch.Generator = 0,
+                    chunk_size: int | None = None, covariance: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
+    """:func:`pushed_moments` of ``S = n_samples`` deviations drawn ``chunk_size`` at a time (default
+    :func:`draws_per_chunk`) from one generator, at the posterior's (N, τ, σ²)."""
+    if int(n_samples) < 1:
+        raise ValueError(f"n_samples must be at least 1 for the sampled GLM variance, got {n_samples}")
+    step = draws_per_chunk(posterior, inputs) if chunk_size is None else int(chunk_size)
+    if step < 1:
+        raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
+    g = sampling.generator(seed)
+    Nc, tau = posterior.curvature_scale(), posterior.prior_precision
+
+    def chunks() -> Iterator[dict[str, Tensor]]:
+        for start in range(0, int(n_samples), step):
+            k = min(step, int(n_samples) - start)
+            yield sampling.deviations(posterior.blocks, posterior.names, sampling.block_noise(posterior.blocks, k, g),
+                                      Nc, tau)
+    return pushed_moments(posterior, inputs, chunks(), covariance)

@@ -13,10 +13,10 @@ from typing import Callable, Iterable
 import torch
 from torch import Tensor
 
-from . import metrics
+from . import metrics, sampled_glm
 from .batches import check_finite, concat_outputs, eval_mode, input_tensors, split_batch, to_device
 from .linearized import glm_variance, linearise_chunks
-from .options import PredictiveMethod
+from .options import GLMVariance, PredictiveMethod
 from .posterior import DEFAULT_METHOD, Posterior
 from .predictive import Prediction
 
@@ -68,10 +68,13 @@ class ValidationEvaluator:
             raise ValueError("the validation loader yielded no batch")
         self.targets = concat_outputs([y for _, y in self.batches])
         self.method = PredictiveMethod.check(method, "method")
-        if method == "glm":  # Jacobians do not depend on (N, τ): computed once, re-contracted per trial
-            with eval_mode(posterior.model):
-                self.linearised = [linearise_chunks(posterior, x) for x, _ in self.batches]
-        else:
+        # the GLM's exact pieces do not depend on (N, τ): computed once, re-contracted per trial; its sampled
+        # variance (many output elements, :mod:`.sampled_glm`) re-pushes the fixed draws per trial, as MC re-runs them
+        with eval_mode(posterior.model):
+            self.sampled = method == "mc" or sampled_glm.choose(
+                "auto", sampled_glm.output_elements(posterior, self.batches[0][0])) == GLMVariance.SAMPLED
+            self.linearised = [] if self.sampled else [linearise_chunks(posterior, x) for x, _ in self.batches]
+        if self.sampled:
             self.noise = posterior.noise(n_samples, seed)
 
     def predictions(self, scale: float, prior_precision: float,
@@ -79,7 +82,7 @@ class ValidationEvaluator:
         """One :class:`Prediction` per validation batch, for the given (N, τ, σ²) (σ² default: the posterior's)."""
         post = self.posterior
         s2 = post.noise_scale if noise_scale is None else noise_scale
-        if self.method == "glm":
+        if not self.sampled:
             noise = post.noise_variance_at(s2)
             for chunks in self.linearised:
                 mean = torch.cat([c.mean for c in chunks])
@@ -87,6 +90,13 @@ class ValidationEvaluator:
                 yield post.likelihood.glm_prediction(mean, var, noise)
             return
         dev = post.deviations(self.noise, scale, prior_precision, s2)
+        if self.method == "glm":
+            with eval_mode(post.model):
+                for x, _ in self.batches:
+                    mean, var, _ = sampled_glm.pushed_moments(
+                        post, x, sampled_glm.slices(dev, sampled_glm.draws_per_chunk(post, x)))
+                    yield post.likelihood.glm_prediction(mean, var, post.noise_variance_at(s2))
+            return
         mp = post.map_params
         params = {k: mp[k] + d.to(mp[k]) for k, d in dev.items()}
         for x, _ in self.batches:

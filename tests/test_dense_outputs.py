@@ -154,3 +154,22 @@ def test_covariance_of_one_sample_over_the_chunk_policy_is_refused():
     x = torch.randn(1, 1, side, side, dtype=torch.float64)
     with pytest.raises(ValueError, match=r"one sample's K×K covariance holds K² = .* whatever chunk_size is"):
         post.predict(x, covariance=True, chunk_size=1)
+
+
+def test_tuning_evaluates_the_sampled_variance_with_fixed_draws():
+    """The validation objective of a dense-output posterior: the sampled GLM at the trial's (N, τ, σ²) from draws
+    fixed once, the same as ``predict`` from that seed in one chunk; exact at or below the threshold."""
+    from laplace_toolkit.validation import ValidationEvaluator
+
+    side = int(math.isqrt(sampled_glm.GLM_EXACT_MAX_OUTPUTS))
+    post, x = problem(side + 2, "kfac")
+    y = torch.zeros_like(x)
+    ev = ValidationEvaluator(post, [(x, y)], n_samples=6, seed=3)
+    assert ev.sampled
+    post.prior_precision, post.noise_scale = 3.0, 0.5
+    got = next(iter(ev.predictions(post.scale, 3.0, 0.5)))
+    want = post.predict(x, n_samples=6, seed=3, glm_variance="sampled", chunk_size=6)
+    torch.testing.assert_close(got.variance, want.variance)
+    torch.testing.assert_close(got.total_variance, want.total_variance)
+    small, xs = problem(side, "kfac")
+    assert not ValidationEvaluator(small, [(xs, torch.zeros_like(xs))]).sampled
