@@ -187,13 +187,16 @@ def run_worker(name: str, repeats: int, threads: int) -> dict:
     return json.loads(lines[-1])
 
 
-#: (label, our case, laplace-torch's case or None, floor name, target: (against, bound) or None)
+#: (label, our case, laplace-torch's case or None, floor name, target: (against, bound) or None); ``against`` is
+#: "peer", "floor", "trial", or an earlier row's case (its median time)
 ROWS: list[tuple[str, str, str | None, str, tuple[str, float] | None]] = [
     ("MLP diag fisher=exact fit", "mlp.ours.fit.diag.exact", "mlp.peer.fit.diag.exact", "fwd+bwd", ("peer", 0.7)),
     ("MLP diag fisher=mc fit", "mlp.ours.fit.diag.mc", "mlp.peer.fit.diag.mc", "fwd+bwd", ("floor", 1.3)),
     ("MLP diag fisher=empirical fit", "mlp.ours.fit.diag.empirical", None, "fwd+bwd", None),
     ("MLP KFAC fisher=exact fit", "mlp.ours.fit.kfac.exact", "mlp.peer.fit.kron.exact", "fwd+bwd", ("peer", 0.5)),
     ("MLP KFAC fisher=mc fit", "mlp.ours.fit.kfac.mc", "mlp.peer.fit.kron.mc", "fwd+bwd", ("peer", 0.5)),
+    ("MLP EKFAC fisher=exact fit", "mlp.ours.fit.ekfac.exact", None, "fwd+bwd", ("mlp.ours.fit.kfac.exact", 3.0)),
+    ("MLP EKFAC fisher=mc fit", "mlp.ours.fit.ekfac.mc", None, "fwd+bwd", ("mlp.ours.fit.kfac.mc", 3.0)),
     ("MLP default fit (fit_laplace(model, loader))", "mlp.ours.fit.default.default", None, "fwd+bwd", None),
     ("MLP predict(n_samples=30, method='mc'), diag", "mlp.ours.predict.mc.diag", "mlp.peer.predict.mc.diag",
      "30 fwd", ("floor", 1.2)),
@@ -234,6 +237,7 @@ def main(argv=None) -> None:
           f"torch {torch.__version__}, device cpu ({gpu})")
     print(f"{'case':<50} {'ours':>9} {'/ floor':>16} {'laplace-torch':>14} {'ours/peer':>9}  target")
     checks: dict[str, set[float]] = {}
+    timed: dict[str, float] = {}
     for label, ours, peer, floor_name, target in ROWS:
         if not ours.startswith(args.only):
             continue
@@ -256,6 +260,7 @@ def main(argv=None) -> None:
             print(f"{label:<50} error: {o}")
             continue
         t, fl = _median(o, "times"), _median(o, "floors")
+        timed[ours] = t
         line = f"{label:<50} {t * 1e3:7.1f}ms {t / fl:6.2f}× {floor_name:<8}"
         p = merged.get(peer) if peer else None
         ratio = None
@@ -272,6 +277,9 @@ def main(argv=None) -> None:
             if against == "peer":
                 value = ratio
                 text = f"≤ {bound}× laplace-torch"
+            elif against in timed or "." in against:  # an earlier row of this invocation
+                value = t / timed[against] if against in timed else None
+                text = f"≤ {bound}× {against}"
             elif against == "trial":
                 value = t / (bound * fl + 5e-3) * bound  # ≤ bound·floor + 5 ms ⇔ value ≤ bound
                 text = f"≤ {bound}× {floor_name} + 5 ms"

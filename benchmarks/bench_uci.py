@@ -52,6 +52,9 @@ CONFIGS = [
     ("full mc glm", {"structure": "full", "fisher": "mc"}, "glm"),
     ("kfac mc glm", {"structure": "kfac", "fisher": "mc"}, "glm"),
     ("kfac exact glm", {"structure": "kfac", "fisher": "exact"}, "glm"),
+    ("ekfac mc glm", {"structure": "ekfac", "fisher": "mc"}, "glm"),
+    ("ekfac exact glm", {"structure": "ekfac", "fisher": "exact"}, "glm"),
+    ("diag mc glm", {"structure": "diag", "fisher": "mc"}, "glm"),
     ("diag mc mc (paper)", {"structure": "diag", "fisher": "mc"}, "mc"),
 ]
 #: the default posterior tuned by each strategy of ``tune`` with validation data: (label, tune keywords)

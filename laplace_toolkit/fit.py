@@ -40,7 +40,8 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
             ratios).
         structure: ``"auto"`` (default: ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters,
             ``"kfac"`` above), ``"full"`` (dense ``N·F + τI``), ``"kfac"`` (Kronecker factors for Linear /
-            Conv2d, diagonal elsewhere) or ``"diag"`` (the paper's).
+            Conv2d / recurrent / attention weights, diagonal elsewhere), ``"ekfac"`` (KFAC's eigenbasis with the
+            Fisher's own eigenvalues in it, a second pass over the data) or ``"diag"`` (the paper's).
         fisher: ``"auto"`` (default: ``"exact"`` for a ``"full"`` posterior, ``"mc"`` otherwise), ``"mc"``
             (sampled targets, the true Fisher, the paper's), ``"empirical"`` or ``"exact"`` (GGN ``JᵀΛJ``, one
             backward vector per output element).

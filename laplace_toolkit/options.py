@@ -35,6 +35,11 @@ class Structure(Option):
     """One variance per parameter: ``F`` diagonal (the paper's)."""
     KFAC = "kfac"
     """``F ≈ G ⊗ A`` per Linear / Conv2d layer (Kronecker factors), diagonal for every other parameter."""
+    EKFAC = "ekfac"
+    """KFAC's eigenbasis ``Q_G ⊗ Q_A`` with the eigenvalues replaced by the Fisher's exact second moments in that
+    basis (George et al., 2018), ``Λ_ij = mean_n Σ_k w_k (Q_Gᵀ ĝ_nk Q_A)²_ij`` over the per-sample gradients
+    ``ĝ_nk`` of ``[W, b]`` for the backward vectors of the Fisher; every other parameter diagonal as in KFAC.
+    A second pass over the data; never farther from the layer's Fisher (Frobenius) than KFAC."""
     FULL = "full"
     """The dense ``P × P`` Fisher of all Bayesian parameters (small models or a subset)."""
 

@@ -8,6 +8,7 @@ from torch.func import functional_call, jacrev
 
 from laplace_toolkit.batches import batch_size, call, map_inputs
 from laplace_toolkit.curvature.blocks import FullBlock, KroneckerBlock
+from laplace_toolkit.curvature.eigencorrected import EigenCorrectedBlock
 
 
 def per_sample_jacobians(model: nn.Module, names: list[str], inputs) -> torch.Tensor:
@@ -99,23 +100,33 @@ def jacobians_at_map(post, inputs) -> torch.Tensor:
     return torch.stack(rows).detach()
 
 
-def kron_as_dense(block: KroneckerBlock, names: list[str], sizes: dict[str, int]) -> torch.Tensor:
-    """``G ⊗ A`` (row-major ``[W, b]``) permuted into the flattening of ``names`` (weight, then bias)."""
+def kron_index(block: KroneckerBlock, names: list[str], sizes: dict[str, int]) -> torch.Tensor:
+    """``[out·in(+1)]``: the position in the flattening of ``names`` of each entry of the row-major ``[W, b]``."""
     out, cols = block.G.shape[0], block.A.shape[0]
     n_in = sizes[block.weight] // out
     offset = {n: sum(sizes[m] for m in names[:i]) for i, n in enumerate(names)}
-    index = [offset[block.weight] + i * n_in + j if j < n_in else offset[block.bias] + i
-             for i in range(out) for j in range(cols)]
+    return torch.tensor([offset[block.weight] + i * n_in + j if j < n_in else offset[block.bias] + i
+                         for i in range(out) for j in range(cols)])
+
+
+def kron_as_dense(block: KroneckerBlock, names: list[str], sizes: dict[str, int]) -> torch.Tensor:
+    """The block's layer Fisher (row-major ``[W, b]``) permuted into the flattening of ``names`` (weight, then
+    bias): ``G ⊗ A``, or ``(Q_G⊗Q_A) diag(Λ) (Q_G⊗Q_A)ᵀ`` for an eigenvalue-corrected block."""
+    if isinstance(block, EigenCorrectedBlock):
+        Q = torch.kron(block.Q_G, block.Q_A)
+        layer = Q @ torch.diag(block.eigenvalues.reshape(-1)) @ Q.T
+    else:
+        layer = torch.kron(block.G, block.A)
     P = sum(sizes.values())
     dense = torch.zeros(P, P, dtype=block.A.dtype)
-    idx = torch.tensor(index)
-    dense[idx[:, None], idx[None, :]] = torch.kron(block.G, block.A)
+    idx = kron_index(block, names, sizes)
+    dense[idx[:, None], idx[None, :]] = layer
     return dense
 
 
 def dense_posterior_covariance(post) -> torch.Tensor:
     """``Σ = (N·c·F + τI)⁻¹`` ``[P, P]`` over ``post.names`` flattened in order, the dense ``F`` assembled from
-    each block's stored curvature (a diagonal, ``G ⊗ A``, or the full matrix)."""
+    each block's stored curvature (a diagonal, ``G ⊗ A`` or its eigenvalue-corrected form, or the full matrix)."""
     sizes = {n: post.map_params[n].numel() for n in post.names}
     P = sum(sizes.values())
     offset = dict(zip(post.names, torch.tensor([0] + list(sizes.values())).cumsum(0).tolist()))

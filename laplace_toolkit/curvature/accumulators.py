@@ -9,6 +9,8 @@ then ``add_rest`` (``torch.func`` per-sample gradients for what no tap covers). 
 - :class:`DiagonalAccumulator` (``"diag"``): ``diag F`` from the layer rules' squared gradients;
 - :class:`KroneckerAccumulator` (``"kfac"``): Kronecker factors ``A ⊗ G`` for every layer whose rule is a linear map,
   the diagonal for the rest;
+- ``"ekfac"``: the Kronecker accumulator, then a second pass for the corrected eigenvalues
+  (:class:`.eigencorrected.EigenvalueAccumulator`);
 - :class:`DenseAccumulator` (``"full"``): the dense ``F`` from ``torch.func`` per-sample gradients.
 """
 
@@ -159,4 +161,4 @@ class DenseAccumulator:
 
 #: the accumulator of each structure
 ACCUMULATORS: dict[str, type[DiagonalAccumulator] | type[DenseAccumulator]] = {
-    "diag": DiagonalAccumulator, "kfac": KroneckerAccumulator, "full": DenseAccumulator}
+    "diag": DiagonalAccumulator, "kfac": KroneckerAccumulator, "ekfac": KroneckerAccumulator, "full": DenseAccumulator}

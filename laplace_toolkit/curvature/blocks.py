@@ -109,7 +109,16 @@ class KroneckerBlock:
         return {self.weight: M[..., :-1].reshape(*lead, *self.weight_shape), self.bias: M[..., -1]}
 
     def _eig_precision(self, scale: float, prior: float) -> Tensor:
+        """The precision's eigenvalues ``[out, in(+1)]`` in the basis ``Q_G ⊗ Q_A``: ``N·λ_G λ_Aᵀ + τ``."""
         return scale * self.lam_G[:, None] * self.lam_A[None, :] + prior
+
+    def rotated(self, a: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
+        """A layer's inputs ``a`` ``[B, S, in]`` (the bias's constant 1 appended) and output gradients ``g``
+        ``[K, B, S, out]`` in the eigenbases, ``(ã Q_A, g Q_G)``: then ``Σ_s g̃_s ã_sᵀ = Q_Gᵀ ĝ Q_A`` is the
+        per-sample gradient ``ĝ`` of ``[W, b]`` in the Kronecker eigenbasis."""
+        if self.bias is not None:
+            a = torch.cat([a, a.new_ones(*a.shape[:-1], 1)], -1)
+        return a.to(self.Q_A) @ self.Q_A, g.to(self.Q_A) @ self.Q_G
 
     def fisher_diagonal(self) -> dict[str, Tensor]:
         """Diagonal of ``G ⊗ A``: ``diag(G)_i · diag(A)_j``."""

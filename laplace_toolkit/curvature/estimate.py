@@ -14,7 +14,7 @@ types differ only in their vectors, ``F = mean_n Σ_k w_k J_nᵀ v_nk v_nkᵀ J_
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Iterable, Iterator
 
 import torch
 from torch import Tensor, nn
@@ -22,12 +22,15 @@ from tqdm.auto import tqdm
 
 from ..batches import batch_size, call, check_finite, input_tensors, split_batch, to_device
 from ..likelihood import Likelihood
-from .accumulators import ACCUMULATORS, FULL_MAX_PARAMS
+from .accumulators import ACCUMULATORS, FULL_MAX_PARAMS, DenseAccumulator, DiagonalAccumulator
 from .blocks import Block
-from .taps import attach
+from .eigencorrected import EigenvalueAccumulator
+from .taps import TapSet, attach
+
+Accumulator = DiagonalAccumulator | DenseAccumulator | EigenvalueAccumulator
 
 FISHER_TYPES = ("mc", "empirical", "exact")
-STRUCTURES = ("diag", "kfac", "full")
+STRUCTURES = ("diag", "kfac", "ekfac", "full")
 __all__ = ["FISHER_TYPES", "FULL_MAX_PARAMS", "STRUCTURES", "Estimate", "estimate", "residual_variance"]
 
 
@@ -79,49 +82,80 @@ def _all_reduce_counts(count: int, n_elem: int, sq_sum: Tensor | None) -> tuple[
     return int(counts[0]), int(counts[1]), sq_sum
 
 
+@dataclass
+class _Pass:
+    """What one pass over the data counted: samples, residual rows and the float64 sums of :func:`_batch_statistics`."""
+
+    count: int = 0
+    rows: int = 0
+    sums: Tensor | None = None
+    width: int = 1
+    dtype: torch.dtype = torch.float32
+
+
+def _run_pass(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: list[str], taps: TapSet,
+              acc: Accumulator, fisher: str, mc_samples: int, seed: int, rank: int, desc: str, progress: bool) -> _Pass:
+    """One pass: every batch's forward with the taps recording, its backward vectors, and the accumulator's two
+    steps (:mod:`.accumulators`). MC draws are seeded per rank (rank 0 keeps the single-process stream)."""
+    device = dict(model.named_parameters())[names[0]].device
+    generator = torch.Generator().manual_seed(seed + 1_000_003 * rank)
+    done = _Pass()
+    for index, item in enumerate(tqdm(loader, desc=desc, disable=not progress, unit="batch", leave=False)):
+        inputs, targets = split_batch(item, index)
+        inputs, targets = to_device(inputs, device), targets.to(device)
+        output = taps.forward(model, inputs)
+        expected = likelihood.target_shape(output)
+        if targets.shape != expected:
+            raise ValueError(
+                f"targets of batch {index} have shape {tuple(targets.shape)} but the model output "
+                f"has shape {tuple(output.shape)}; {type(likelihood).__name__} expects targets of shape "
+                f"{tuple(expected)}"
+            )
+        targets = targets.to(output.dtype)
+        stats, rows, done.width = _batch_statistics(likelihood, output.detach(), targets, index, inputs)
+        done.sums = stats if done.sums is None else done.sums + stats
+        done.rows += rows
+        done.dtype = output.dtype
+        vectors, ws = likelihood.backward_vectors(output.detach(), targets, fisher, mc_samples, generator)
+        acc.add_taps(taps, output, vectors, ws)
+        del output  # the forward graph, before the fallback's own passes
+        acc.add_rest(taps, inputs, vectors, ws)
+        done.count += batch_size(inputs)
+    return done
+
+
 def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: list[str],
              structure: str = "diag", fisher: str = "mc", mc_samples: int = 1, seed: int = 0,
              progress: bool = True) -> Estimate:
     """Run the passes and return the curvature of the parameters ``names`` (model in eval mode), accumulated by
-    the structure's accumulator (:data:`.accumulators.ACCUMULATORS`)."""
-    device = dict(model.named_parameters())[names[0]].device
+    the structure's accumulator (:data:`.accumulators.ACCUMULATORS`). ``"ekfac"`` takes a second pass (the same
+    MC seed) once the Kronecker factors are known (:class:`.eigencorrected.EigenvalueAccumulator`)."""
+    if structure == "ekfac" and isinstance(loader, Iterator):
+        raise ValueError("structure='ekfac' reads the training data twice (Kronecker factors, then the corrected "
+                         "eigenvalues), but train_loader is a one-shot iterator; pass a list or a DataLoader")
     rank, world = _rank_world()
-    # MC draws seeded per rank (rank 0 keeps the single-process stream): shards see independent draws
-    generator = torch.Generator().manual_seed(seed + 1_000_003 * rank)
-    count, n_elem = 0, 0
-    sq_sum: Tensor | None = None
     with attach(model, set(names)) as taps:
         acc = ACCUMULATORS[structure](model, names, taps)
-        bar = tqdm(loader, desc=f"Fisher ({structure}, {fisher})", disable=not progress,
-                   unit="batch", leave=False)
-        for index, item in enumerate(bar):
-            inputs, targets = split_batch(item, index)
-            inputs, targets = to_device(inputs, device), targets.to(device)
-            output = taps.forward(model, inputs)
-            expected = likelihood.target_shape(output)
-            if targets.shape != expected:
-                raise ValueError(
-                    f"targets of batch {index} have shape {tuple(targets.shape)} but the model output "
-                    f"has shape {tuple(output.shape)}; {type(likelihood).__name__} expects targets of shape "
-                    f"{tuple(expected)}"
-                )
-            targets = targets.to(output.dtype)
-            stats, rows, width = _batch_statistics(likelihood, output.detach(), targets, index, inputs)
-            sq_sum = stats if sq_sum is None else sq_sum + stats
-            n_elem += rows
-            dtype = output.dtype
-            vectors, ws = likelihood.backward_vectors(output.detach(), targets, fisher, mc_samples, generator)
-            acc.add_taps(taps, output, vectors, ws)
-            del output  # the forward graph, before the fallback's own passes
-            acc.add_rest(taps, inputs, vectors, ws)
-            count += batch_size(inputs)
+        run = _run_pass(model, loader, likelihood, names, taps, acc, fisher, mc_samples, seed, rank,
+                        f"Fisher ({structure}, {fisher})", progress)
         if world > 1:
-            count, n_elem, sq_sum = _all_reduce_counts(count, n_elem, sq_sum)
+            run.count, run.rows, run.sums = _all_reduce_counts(run.count, run.rows, run.sums)
             acc.all_reduce()
-        if count == 0 or sq_sum is None:
+        if run.count == 0 or run.sums is None:
             raise ValueError("the training loader yielded no batch")
-        blocks = acc.blocks(count)
-    return Estimate(blocks, count, *_residuals(sq_sum, n_elem, width, dtype))
+        blocks = acc.blocks(run.count)
+        if structure == "ekfac":
+            correct = EigenvalueAccumulator(blocks, taps)
+            again = _run_pass(model, loader, likelihood, names, taps, correct, fisher, mc_samples, seed, rank,
+                              f"EKFAC eigenvalues ({fisher})", progress)
+            if world > 1:
+                again.count = _all_reduce_counts(again.count, again.rows, again.sums)[0]
+                correct.all_reduce()
+            if again.count != run.count:
+                raise ValueError(f"structure='ekfac': the training loader yielded {run.count} samples on the first "
+                                 f"pass and {again.count} on the second; it must yield the same data every pass")
+            blocks = correct.blocks(run.count)
+    return Estimate(blocks, run.count, *_residuals(run.sums, run.rows, run.width, run.dtype))
 
 
 def residual_variance(model: nn.Module, loader: Iterable, progress: bool = True) -> Tensor:

@@ -7,7 +7,8 @@ its input ``a`` ``[B, S, in]`` and output gradients ``g`` ``[K, B, S, out]``, ex
 Each block's share of ``J Σ Jᵀ`` is then a small contraction (notation of :mod:`.kernels`):
 
 - Kronecker block (``Σ = (Q_G⊗Q_A)(N·λ_G λ_Aᵀ + τ)⁻¹(Q_G⊗Q_A)ᵀ``): ``Σ_ij (Q_Gᵀ M Q_A)²_ij / (N·λ_Gi λ_Aj + τ)``,
-  ``M = Σ_s g_s ãᵀ_s``; with one position, ``M`` is an outer product and this is ``g̃² (1/D) ã²ᵀ``;
+  ``M = Σ_s g_s ãᵀ_s``; with one position, ``M`` is an outer product and this is ``g̃² (1/D) ã²ᵀ``; an
+  eigenvalue-corrected block (EKFAC) is the same with its ``D = N·Λ + τ``;
 - diagonal block: ``Σ_p σ²_p (∂_p e_kᵀ f)²`` from each tap's layer rule (:meth:`~.layers.LayerRule.jacobian_piece`),
   and from ``torch.func`` for the parameters no tap covers;
 - full block: ``Σ_i (J Q)²_i / (N·λ_i + τ)`` with per-sample gradients from ``torch.func``.
@@ -81,13 +82,8 @@ class Linearisation:
         return total
 
 
-def _with_bias(a: Tensor, has_bias: bool) -> Tensor:
-    return torch.cat([a, a.new_ones(*a.shape[:-1], 1)], -1) if has_bias else a
-
-
 def _kronecker_piece(block: KroneckerBlock, tap: Tap, covariance: bool) -> Piece:
-    a = _with_bias(tap.input(), block.bias is not None).to(block.Q_A) @ block.Q_A  # rotated once: [B, S, in]
-    g = tap.output_grads().to(block.Q_A) @ block.Q_G                                # [K, B, S, out]
+    a, g = block.rotated(tap.input(), tap.output_grads())  # rotated once: [B, S, in(+1)], [K, B, S, out]
     cross = (lambda Nc, tau: gradient_gram(a, g, 1.0 / block._eig_precision(Nc, tau))) if covariance else None
     if a.shape[1] == 1:  # M is an outer product: Σ_ij g̃²_i ã²_j / D_ij
         ga2, aa2 = g[:, :, 0] ** 2, a[:, 0] ** 2
