@@ -60,7 +60,8 @@ def _dense_output_covariance(post, x):
 
 # the full block's contraction is the same for every model; the LSTM's full Fisher alone takes 20 s to fit
 CASES = [(k, s) for k in ("mlp", "sequence", "conv", "lstm_mha", "embedding", "fallback")
-         for s in ("diag", "kfac", "full") if (k, s) != ("lstm_mha", "full")]
+         for s in ("diag", "kfac", "full") if (k, s) != ("lstm_mha", "full")] + \
+    [(k, "ekfac") for k in ("sequence", "conv", "lstm_mha", "embedding")]  # EKFAC: weights shared over positions
 
 
 @pytest.mark.parametrize("kind, structure", CASES)
@@ -75,7 +76,7 @@ def test_glm_covariance_equals_dense_jacobians(kind, structure):
     assert pred.covariance.shape == (B, pred.mean[0].numel(), pred.mean[0].numel())
 
 
-@pytest.mark.parametrize("structure", ["diag", "kfac", "full"])
+@pytest.mark.parametrize("structure", ["diag", "kfac", "ekfac", "full"])
 @pytest.mark.parametrize("kind", ["mlp", "sequence"])
 def test_heteroscedastic_glm_covariance_is_the_means_block_plus_the_lognormal_noise(kind, structure):
     post, x = _fit(kind, structure, heteroscedastic=True)
