@@ -16,7 +16,8 @@ from .posterior import Posterior
 from .subset import Subset, select_parameters
 
 #: ``structure="auto"`` takes the dense ``"full"`` posterior up to this many Bayesian parameters (its
-#: eigendecomposition takes a few seconds on 2 cores), ``"kfac"`` above (docs/tuning.md has the measurements)
+#: eigendecomposition takes a few seconds on 2 cores), ``"kfac"`` above: ``"ekfac"`` measured level with it on the
+#: over-parameterised UCI networks at about twice the fit cost (docs/tuning.md has the measurements)
 AUTO_FULL_MAX_PARAMS = 4096
 
 
