@@ -16,7 +16,8 @@ from .posterior import Posterior
 from .subset import Subset, select_parameters
 
 #: ``structure="auto"`` takes the dense ``"full"`` posterior up to this many Bayesian parameters (its
-#: eigendecomposition takes a few seconds on 2 cores), ``"kfac"`` above (docs/tuning.md has the measurements)
+#: eigendecomposition takes a few seconds on 2 cores), ``"kfac"`` above: ``"ekfac"`` measured level with it on the
+#: over-parameterised UCI networks at about twice the fit cost (docs/tuning.md has the measurements)
 AUTO_FULL_MAX_PARAMS = 4096
 #: ``fisher="auto"`` takes the exact Fisher for a ``"full"`` posterior only up to this many output elements per
 #: sample (its cost is one backward vector per element), ``"mc"`` above (docs/api.md, "Dense outputs")
@@ -43,7 +44,8 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
             ratios).
         structure: ``"auto"`` (default: ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters,
             ``"kfac"`` above), ``"full"`` (dense ``N·F + τI``), ``"kfac"`` (Kronecker factors for Linear /
-            Conv2d, diagonal elsewhere) or ``"diag"`` (the paper's).
+            Conv2d / recurrent / attention weights, diagonal elsewhere), ``"ekfac"`` (KFAC's eigenbasis with the
+            Fisher's own eigenvalues in it, a second pass over the data) or ``"diag"`` (the paper's).
         fisher: ``"auto"`` (default: ``"exact"`` for a ``"full"`` posterior of at most
             :data:`AUTO_EXACT_MAX_OUTPUTS` output elements per sample, ``"mc"`` otherwise), ``"mc"``
             (sampled targets, the true Fisher, the paper's), ``"empirical"`` or ``"exact"`` (GGN ``JᵀΛJ``, one
