@@ -8,8 +8,10 @@ the validation split of our NLL tuning (laplace-torch's marginal likelihood need
 
 Ours: the defaults and the main alternatives (structure, Fisher, predictive), each tuned by ``tune(post)`` (τ
 and the noise by the evidence) and by ``tune(post, val)`` (the evidence plus the validation log likelihood),
-and the paper's recipe (N, τ by validation NLL). laplace-torch: diag / kron / full GGN, prior precision and
-noise jointly by marginal likelihood (its README recipe), GLM and MC predictives.
+and the paper's recipe (N, τ by validation NLL); ``prior='layer'`` rows learn one prior precision per layer by
+the evidence (with validation data: the ratios between the layers by the evidence, the level by ``tune``).
+laplace-torch: diag / kron / full GGN, prior precision and noise jointly by marginal likelihood (its README
+recipe), GLM and MC predictives.
 
     python benchmarks/bench_ood.py --seeds 5
 """
@@ -58,9 +60,11 @@ def nll(mean, var, y) -> float:
     return float(lt.metrics.gaussian_nll(mean, var, y))
 
 
-#: our configurations: (label, fit_laplace keywords, predict method); each is tuned both ways
+#: our configurations: (label, fit_laplace keywords, predict method[, tune keywords]); each is tuned both ways
 CONFIGS = [
     ("defaults", {}, None),
+    ("defaults, prior='layer'", {}, None, {"prior": "layer"}),
+    ("kfac exact glm, prior='layer'", {"structure": "kfac", "fisher": "exact"}, "glm", {"prior": "layer"}),
     ("full mc glm", {"structure": "full", "fisher": "mc"}, "glm"),
     ("kfac exact glm", {"structure": "kfac", "fisher": "exact"}, "glm"),
     ("kfac mc glm", {"structure": "kfac", "fisher": "mc"}, "glm"),
@@ -73,10 +77,10 @@ CONFIGS = [
 def ours(model, x, y, val, tests, seed: int, configs=CONFIGS) -> dict[str, tuple[float, float]]:
     """Each configuration, tuned by ``tune(post)`` (evidence) and ``tune(post, val)`` → (NLL in, NLL out)."""
     out = {}
-    for label, kw, method in configs:
+    for label, kw, method, *tune_kw in configs:
         for how, val_loader in (("tune(post)", None), ("tune(post, val)", [val])):
             post = lt.fit_laplace(model, [(x, y)], progress=False, **kw)
-            lt.tune(post, val_loader, method=method, seed=seed, progress=False)
+            lt.tune(post, val_loader, method=method, seed=seed, progress=False, **(tune_kw[0] if tune_kw else {}))
             res = []
             for xt, yt in tests:
                 p = post.predict(xt, n_samples=100, seed=seed, method=method)

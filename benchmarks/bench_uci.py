@@ -45,9 +45,12 @@ DATASETS = {"housing": ("MASS", "Boston", "medv"), "concrete": ("modeldata", "co
 #: Lakshminarayanan et al. (2017), Table 1: test NLL, MC dropout / deep ensembles (5 networks)
 PUBLISHED = {"housing": (2.46, 2.41), "concrete": (3.04, 3.06)}
 
-#: our configurations: (label, fit_laplace keywords, predict method); the full ones only up to full's limit
+#: our configurations: (label, fit_laplace keywords, predict method[, tune keywords]); the full ones only up to
+#: full's limit
 CONFIGS = [
     ("defaults", {}, None),
+    ("defaults, prior='layer'", {}, None, {"prior": "layer"}),
+    ("kfac exact glm, prior='layer'", {"structure": "kfac", "fisher": "exact"}, "glm", {"prior": "layer"}),
     ("full exact glm", {"structure": "full", "fisher": "exact"}, "glm"),
     ("full mc glm", {"structure": "full", "fisher": "mc"}, "glm"),
     ("kfac mc glm", {"structure": "kfac", "fisher": "mc"}, "glm"),
@@ -122,14 +125,14 @@ def ours(model, x, y, val, xt, yt, y_std, seed, strategies: bool = True,
          configs: list[str] | None = None) -> dict[str, tuple[float, float]]:
     out = {}
     P = sum(p.numel() for p in model.parameters())
-    for label, kw, method in CONFIGS:
+    for label, kw, method, *tune_kw in CONFIGS:
         if configs is not None and label not in configs:
             continue
         if kw.get("structure") == "full" and P > FULL_MAX_PARAMS:
             continue  # refused by fit_laplace: the dense P × P posterior
         for how, val_loader in (("tune(post)", None), ("tune(post, val)", [val])):
             post = lt.fit_laplace(model, [(x, y)], progress=False, **kw)
-            lt.tune(post, val_loader, method=method, seed=seed, progress=False)
+            lt.tune(post, val_loader, method=method, seed=seed, progress=False, **(tune_kw[0] if tune_kw else {}))
             p = post.predict(xt, n_samples=100, seed=seed, method=method)
             out[f"ours {label}, {how}"] = scores(p.mean, p.total_variance, yt, y_std)
     if not strategies:

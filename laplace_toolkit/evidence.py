@@ -4,16 +4,21 @@
 evaluation from the stored curvature (the Fisher scales with the likelihood precision 1/σ², so no pass over the
 data is repeated). It is smooth in ``(log τ, log σ²)``: τ is first maximised alone by a log-grid and
 golden-section refinement, then a few rounds of the same over each coordinate in turn reach the ridge, and
-Nelder–Mead polishes both together to ``tol`` decades.
+Nelder–Mead polishes both together to ``tol`` decades. With a prior precision per layer
+(:func:`maximise_layer_evidence`) L-BFGS-B climbs from that maximum with autograd gradients.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
+import torch
 from scipy import optimize
+
+from .layer_prior import layer_evidence, layer_groups, layer_log_evidence
 
 if TYPE_CHECKING:
     from .posterior import Posterior
@@ -142,3 +147,62 @@ class SearchBox:
                 best = candidate
         assert best is not None
         return (*self.point(best[1]), best[0])
+
+
+@dataclass
+class LayerEvidenceMaximum:
+    """The maximiser ``({layer: τ_l}, σ²)`` of the evidence with a prior precision per layer and ``log Z`` there."""
+
+    layer_prior_precision: dict[str, float]
+    noise_scale: float
+    log_evidence: float
+
+
+#: central-difference step in ln σ² for the derivatives of ``log p(D|θ*; σ²)`` and of ``c(σ²)``
+NOISE_STEP = 1e-5
+
+
+def maximise_layer_evidence(posterior: "Posterior", prior_range: tuple[float, float], scale: float | None = None,
+                            learn_noise: bool = True, noise_bounds: tuple[float, float] | None = None,
+                            max_iter: int = 500) -> LayerEvidenceMaximum:
+    """The ``({layer: τ_l}, σ²)`` maximising :func:`laplace_toolkit.layer_prior.layer_log_evidence`, each τ_l within
+    ``prior_range`` and σ² within ``noise_bounds`` (default :func:`noise_range`); σ² stays without ``learn_noise``.
+
+    L-BFGS-B over ``(ln τ_l, ln σ²)`` from the maximum of the one-τ evidence (:func:`maximise_evidence`), with the
+    gradient by autograd through the log-determinant (a float64 Cholesky factor per evaluation for a full block,
+    O(P³); closed form and O(P) for diagonal and Kronecker blocks) and central differences in ln σ² of the two
+    scalar functions ``log p(D|θ*; σ²)`` and ``N·c(σ²)``."""
+    groups = layer_groups(posterior.names)
+    N = posterior.scale if scale is None else float(scale)
+    one = copy.copy(posterior)  # the same posterior with one τ for all layers
+    one.hyperparameters = posterior.hyperparameters.with_layer_priors(None)
+    start = maximise_evidence(one, prior_range, N, learn_noise, noise_bounds)
+    bounds = [(math.log(prior_range[0]), math.log(prior_range[1]))] * len(groups)
+    if learn_noise:
+        bounds.append(tuple(math.log(b) for b in (noise_bounds or noise_range(posterior))))  # type: ignore[arg-type]
+    z0 = [math.log(start.prior_precision)] * len(groups) + ([math.log(start.noise_scale)] if learn_noise else [])
+    fixed_s2 = start.noise_scale if learn_noise else posterior.noise_scale
+    tempered_ll = lambda v: (N / posterior.num_train) * posterior.likelihood.log_likelihood(  # noqa: E731
+        posterior.residuals, math.exp(v))
+    curvature = lambda v: posterior.curvature_scale(N, math.exp(v))  # noqa: E731
+
+    def negative(z):
+        v = float(z[-1]) if learn_noise else math.log(fixed_s2)
+        u = torch.tensor(z[:len(groups)], dtype=torch.float64, requires_grad=True)
+        Nc = torch.tensor(curvature(v), dtype=torch.float64, requires_grad=True)
+        value = layer_evidence(posterior, u, Nc, N, math.exp(v))
+        value.backward()
+        grad = u.grad.tolist()  # type: ignore[union-attr]
+        if learn_noise:
+            h = NOISE_STEP
+            d_ll = (tempered_ll(v + h) - tempered_ll(v - h)) / (2 * h)
+            d_nc = (curvature(v + h) - curvature(v - h)) / (2 * h)
+            grad.append(d_ll + float(Nc.grad) * d_nc)  # type: ignore[arg-type]
+        return -float(value.detach()), [-g for g in grad]
+
+    res = optimize.minimize(negative, z0, jac=True, method="L-BFGS-B", bounds=bounds,
+                            options={"maxiter": max_iter, "ftol": 1e-15, "gtol": 1e-9})
+    z = list(res.x) if -res.fun >= -negative(z0)[0] else z0
+    s2 = math.exp(z[-1]) if learn_noise else fixed_s2
+    taus = {k: math.exp(t) for k, t in zip(groups, z)}
+    return LayerEvidenceMaximum(taus, s2, layer_log_evidence(posterior, taus, N, s2))

@@ -1,10 +1,12 @@
 """The saved form of a posterior: plain tensors, numbers, strings and lists, written atomically and read with
 ``torch.load(weights_only=True)`` beside the same model.
 
-Format 3 names the likelihood (a registered name and its state, :func:`~laplace_toolkit.register_likelihood`)
-and stores the training residuals' summary (:class:`~laplace_toolkit.likelihood.TrainingResiduals`). Older
-files are read too: format 2 (the heteroscedastic log likelihood as ``data_log_likelihood``) and format 1
-(the residual variance as ``noise_variance``, the noise level set from it on load).
+Format 4 names the likelihood (a registered name and its state, :func:`~laplace_toolkit.register_likelihood`),
+stores the training residuals' summary (:class:`~laplace_toolkit.likelihood.TrainingResiduals`) and the prior
+ratios of a prior precision per layer (``prior_ratios``: None or ``[[layer, ρ_l], ...]``). Older files are read
+too: format 3 (one prior precision for all layers), format 2 (the heteroscedastic log likelihood as
+``data_log_likelihood``) and format 1 (the residual variance as ``noise_variance``, the noise level set from it
+on load).
 """
 
 from __future__ import annotations
@@ -22,8 +24,8 @@ from . import gaussian, student_t  # noqa: F401 (registers the built-in likeliho
 from .curvature.blocks import DiagonalBlock, FullBlock, KroneckerBlock
 from .likelihood import REGISTRY, Likelihood, TrainingResiduals, likelihood_from_state
 
-FORMAT_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+FORMAT_VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
 BLOCKS: dict[str, Any] = {"diag": DiagonalBlock, "kfac": KroneckerBlock, "full": FullBlock}
 EXPECTED = f"a laplace_toolkit posterior (format {', '.join(map(str, READABLE_VERSIONS))})"
 REQUIRED = ("names", "shapes", "map_params", "blocks", "likelihood", "num_train", "structure", "fisher", "scale",
@@ -54,6 +56,7 @@ def posterior_state(post: Any) -> dict:
         "scale": post.scale,
         "prior_precision": post.prior_precision,
         "noise_scale": post.noise_scale,
+        "prior_ratios": None if (r := post.hyperparameters.prior_ratios) is None else [[k, v] for k, v in r],
     }
 
 
@@ -87,13 +90,13 @@ def load_file(path: str | Path, expected: str) -> Any:
 
 
 def read_state(path: str | Path) -> dict:
-    """The saved state in format 3 (older formats converted), or one ``ValueError`` naming ``path`` for anything
+    """The saved state in format 4 (older formats converted), or one ``ValueError`` naming ``path`` for anything
     that is not a readable posterior."""
     return check_state(load_file(path, EXPECTED), path)
 
 
 def check_state(state: Any, where: str | Path) -> dict:
-    """``state`` in format 3 (older formats converted), or one ``ValueError`` naming ``where`` (a path, or a
+    """``state`` in format 4 (older formats converted), or one ``ValueError`` naming ``where`` (a path, or a
     member of a file) for anything that is not a readable posterior."""
     if not isinstance(state, dict) or "format_version" not in state:
         raise ValueError(f"{where} holds no laplace_toolkit posterior (expected {EXPECTED})")
@@ -165,4 +168,5 @@ def arguments_from_state(state: dict, where: str | Path, model: nn.Module, load_
                 num_train=state["num_train"], residuals=residuals, structure=state["structure"],
                 fisher=state["fisher"], scale=state["scale"], prior_precision=state["prior_precision"],
                 map_params={n: mv(t) for n, t in state["map_params"].items()},
-                noise_scale=state.get("noise_scale"))
+                noise_scale=state.get("noise_scale"),
+                prior_ratios=None if state.get("prior_ratios") is None else {k: v for k, v in state["prior_ratios"]})

@@ -3,13 +3,12 @@
 ``F`` is the Fisher at the likelihood as constructed (σ² = 1); the noise level σ² (``noise_scale``) is a
 hyperparameter like N and τ, and the Fisher scales with it by ``c = likelihood.fisher_scale(σ²)`` (``1/σ²``,
 ``1/σ⁴`` for the empirical Fisher of a Gaussian), so every hyperparameter change is closed-form in the stored
-curvature. (N, τ, σ²) are one value, :class:`Hyperparameters`.
+curvature. (N, τ, σ²) are one value, :class:`Hyperparameters`; with prior ratios ρ_l there the prior precision of
+layer l is ``τ_l = τ·ρ_l`` and the precision ``N·c·F + diag(τ_l)`` (:mod:`.layer_prior`).
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -17,9 +16,10 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from . import persistence, sampling
+from . import layer_prior, persistence, sampling
 from .batches import Inputs, concat_outputs, eval_mode, split_batch, to_device
 from .curvature.blocks import Block
+from .hyperparameters import Hyperparameters
 from .likelihood import Likelihood, TrainingResiduals
 from .linearized import predict_glm
 from .options import FisherType, PredictiveMethod, Structure
@@ -36,39 +36,6 @@ from .predictive import (
 DEFAULT_METHOD = PredictiveMethod.GLM
 
 
-def _positive(name: str, value: float) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a positive number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be positive and finite, got {value!r}")
-    return v
-
-
-@dataclass(frozen=True)
-class Hyperparameters:
-    """``scale`` N (the Fisher's multiplier), ``prior_precision`` τ, ``noise_scale`` σ²: each positive and finite."""
-
-    scale: float
-    prior_precision: float = 1.0
-    noise_scale: float = 1.0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "scale", _positive("scale (N)", self.scale))
-        object.__setattr__(self, "prior_precision", _positive("prior_precision (tau)", self.prior_precision))
-        object.__setattr__(self, "noise_scale", _positive("noise_scale (sigma^2)", self.noise_scale))
-
-    def replace(self, scale: float | None = None, prior_precision: float | None = None,
-                noise_scale: float | None = None) -> "Hyperparameters":
-        """A copy with the given values changed (``None`` keeps a value)."""
-        if scale is None and prior_precision is None and noise_scale is None:
-            return self
-        return Hyperparameters(self.scale if scale is None else scale,
-                               self.prior_precision if prior_precision is None else prior_precision,
-                               self.noise_scale if noise_scale is None else noise_scale)
-
-
 class Posterior:
     """Gaussian posterior with precision ``N·c·F + τ·I`` around θ_MAP, ``F`` split into blocks.
 
@@ -82,9 +49,10 @@ class Posterior:
     def __init__(self, model: nn.Module, blocks: list[Block], likelihood: Likelihood, num_train: int,
                  residuals: TrainingResiduals, structure: Structure | str, fisher: FisherType | str,
                  scale: float | None = None, prior_precision: float = 1.0,
-                 map_params: dict[str, Tensor] | None = None, noise_scale: float | None = None):
+                 map_params: dict[str, Tensor] | None = None, noise_scale: float | None = None,
+                 prior_ratios: dict[str, float] | None = None):
         self.model = model
-        self.blocks = blocks
+        self.base_blocks = blocks
         self.likelihood = likelihood
         self.num_train = int(num_train)
         self.residuals = residuals
@@ -97,8 +65,40 @@ class Posterior:
         if not likelihood.learns_noise or noise_scale is None:
             noise_scale = 1.0 if not likelihood.learns_noise else likelihood.default_noise_scale(residuals)
         self.hyperparameters = Hyperparameters(self.num_train if scale is None else scale, prior_precision,
-                                               noise_scale)
-        self._norm_sq = sum(float((self.map_params[n].double() ** 2).sum()) for n in self.names)  # ‖θ*‖²
+                                               noise_scale, prior_ratios)
+        self._layer_sizes, self._layer_norms = layer_prior.layer_statistics(self)  # P_l, ‖θ*_l‖²
+        self._ratio_blocks: tuple[object, list[Block]] = (None, blocks)
+        self.blocks  # noqa: B018 (ratios naming other layers are refused here)
+
+    @property
+    def blocks(self) -> list[Block]:
+        """The curvature blocks with the precision ``N·c·F + τ·diag(ρ)`` of the current prior ratios (the stored
+        ``base_blocks`` without ratios; a full block is re-decomposed once per ratio vector, O(P³))."""
+        key = self.hyperparameters.prior_ratios
+        if key is None:
+            return self.base_blocks
+        if self._ratio_blocks[0] != key:
+            ratios = layer_prior.parameter_ratios(self.hyperparameters, self.names)
+            assert ratios is not None
+            self._ratio_blocks = (key, layer_prior.with_prior_ratios(self.base_blocks, ratios))
+        return self._ratio_blocks[1]
+
+    @property
+    def layers(self) -> dict[str, list[str]]:
+        """``{layer: [parameter names]}``: the groups that get a prior precision each with ``tune(prior="layer")``."""
+        return layer_prior.layer_groups(self.names)
+
+    @property
+    def layer_prior_precision(self) -> dict[str, float]:
+        """``{layer: τ_l}`` (each τ when the prior is one for all layers). Set it to give each layer its own
+        precision (τ becomes their geometric mean, the ratios ``τ_l / τ``); None: one τ again."""
+        return {k: self.hyperparameters.layer_prior(k) for k in self.layers}
+
+    @layer_prior_precision.setter
+    def layer_prior_precision(self, value: dict[str, float] | None) -> None:
+        hp = self.hyperparameters.with_layer_priors(value)
+        layer_prior.parameter_ratios(hp, self.names)  # every layer named
+        self.hyperparameters = hp
 
     # -- hyperparameters -------------------------------------------------------------------------
     @property
@@ -112,7 +112,7 @@ class Posterior:
 
     @property
     def prior_precision(self) -> float:
-        """τ, the prior precision added to the diagonal (default 1)."""
+        """τ, the prior precision added to the diagonal (default 1); with prior ratios the level of ``τ_l = τ·ρ_l``."""
         return self.hyperparameters.prior_precision
 
     @prior_precision.setter
@@ -188,13 +188,13 @@ class Posterior:
         ``(N/n)·log p(D|θ*; σ²) + (P/2)·log τ − (τ/2)·‖θ*‖² − ½·log det(N·c·F + τI)``,
 
         the prior ``N(0, τ⁻¹I)`` over the Bayesian parameters and the likelihood tempered by ``N/n`` (n the
-        training samples; with N = n it is the standard evidence).
+        training samples; with N = n it is the standard evidence). With prior ratios the prior is
+        ``N(0, diag(τ_l)⁻¹)`` and the prior terms ``Σ_l [(P_l/2) log τ_l − (τ_l/2)‖θ*_l‖²]`` (``τ_l = τ·ρ_l``).
         """
         hp = self.hyperparameters.replace(scale, prior_precision, noise_scale)
         logdet = float(self._log_det(hp))
         return (hp.scale / self.num_train) * self.likelihood.log_likelihood(self.residuals, hp.noise_scale) \
-            + 0.5 * self.num_params * math.log(hp.prior_precision) - 0.5 * hp.prior_precision * self._norm_sq \
-            - 0.5 * logdet
+            + layer_prior.prior_terms(hp, self._layer_sizes, self._layer_norms) - 0.5 * logdet
 
     # -- sampling --------------------------------------------------------------------------------
     def noise(self, n: int, seed: int | torch.Generator = 0) -> list[dict[str, Tensor]]:
@@ -329,7 +329,9 @@ class Posterior:
     def __repr__(self) -> str:
         return (f"Posterior(structure='{self.structure}', fisher='{self.fisher}', num_params={self.num_params}, "
                 f"likelihood={type(self.likelihood).__name__}, scale={self.scale:.4g}, "
-                f"prior_precision={self.prior_precision:.4g}, noise_scale={self.noise_scale:.4g})")
+                f"prior_precision={self.prior_precision:.4g}, noise_scale={self.noise_scale:.4g}"
+                + ("" if self.hyperparameters.prior_ratios is None else ", layer_prior_precision={"
+                   + ", ".join(f"'{k}': {v:.4g}" for k, v in self.layer_prior_precision.items()) + "}") + ")")
 
 
 def load_posterior(path: str | Path, model: nn.Module, load_map: bool = False,

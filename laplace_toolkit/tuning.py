@@ -27,7 +27,7 @@ import optuna
 import torch
 from torch import Tensor
 
-from .evidence import SearchBox, maximise_evidence, widened_noise_range
+from .evidence import SearchBox, maximise_evidence, maximise_layer_evidence, widened_noise_range
 from .posterior import DEFAULT_METHOD, Posterior
 from .study import run_study
 from .validation import OBJECTIVES, Objective, ValidationEvaluator, objective_function
@@ -57,6 +57,8 @@ CV_FOLDS = 5
 CV_TOL = 1e-2
 #: the deterministic strategies, by their ``objective`` name
 STRATEGIES = ("evidence", "evidence+nll", "predictive", "auto")
+#: ``tune``'s prior: one τ for every parameter, or one τ_l per layer learned by the evidence
+PRIORS = ("scalar", "layer")
 
 
 @dataclass
@@ -71,6 +73,7 @@ class TuneResult:
     noise_scale: float = float("nan")
     sampler: str | None = None  # the Optuna sampler's class name (None for the deterministic strategies)
     objective: str = ""  # the strategy that set the result ("auto" names the one it chose)
+    layer_prior_precision: dict[str, float] | None = None  # {layer: τ_l} with prior="layer" (τ: their geometric mean)
 
 
 def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
@@ -143,13 +146,34 @@ def _tune_with_validation(search: SearchBox, ev: ValidationEvaluator, objective:
         initial -= post.log_evidence()
     tau, s2, value = fit(search, ev, None, start)
     post.prior_precision, post.noise_scale = tau, s2
-    return TuneResult(post.scale, tau, value, initial, None, s2, objective=objective)
+    return TuneResult(post.scale, tau, value, initial, None, s2, objective=objective,
+                      layer_prior_precision=_layer_priors(post))
 
 
-def _tune_evidence(search: SearchBox) -> TuneResult:
-    """``"evidence"``: the maximum of the Laplace evidence (:func:`laplace_toolkit.evidence.maximise_evidence`)."""
+def _layer_priors(post: Posterior) -> dict[str, float] | None:
+    return None if post.hyperparameters.prior_ratios is None else post.layer_prior_precision
+
+
+def _set_layer_priors(search: SearchBox) -> float:
+    """``prior="layer"``: each layer's τ_l and σ² set to the maximum of the evidence with a prior precision per
+    layer (:func:`laplace_toolkit.evidence.maximise_layer_evidence`); returns ``log Z`` there."""
+    post = search.posterior
+    best = maximise_layer_evidence(post, search.prior_bounds, learn_noise=search.learn_noise,
+                                   noise_bounds=search.noise_bounds)
+    post.layer_prior_precision = best.layer_prior_precision
+    post.noise_scale = best.noise_scale
+    return best.log_evidence
+
+
+def _tune_evidence(search: SearchBox, layer: bool) -> TuneResult:
+    """``"evidence"``: the maximum of the Laplace evidence (:func:`laplace_toolkit.evidence.maximise_evidence`), over
+    one τ_l per layer with ``layer``."""
     post = search.posterior
     initial = -post.log_evidence()
+    if layer:
+        value = _set_layer_priors(search)
+        return TuneResult(post.scale, post.prior_precision, -value, initial, None, post.noise_scale,
+                          objective="evidence", layer_prior_precision=_layer_priors(post))
     best = maximise_evidence(post, search.prior_bounds, learn_noise=search.learn_noise)
     post.prior_precision, post.noise_scale = best.prior_precision, best.noise_scale
     return TuneResult(post.scale, best.prior_precision, -best.log_evidence, initial, None, best.noise_scale,
@@ -163,15 +187,22 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
          prior_range: tuple[float, float] = DEFAULT_PRIOR_RANGE, sampler: optuna.samplers.BaseSampler | None = None,
          pruner: optuna.pruners.BasePruner | None = None, timeout: float | None = None,
          progress: bool = True, method: str | None = None, learn_noise: bool = True,
-         heartbeat_interval: int | None = 30, grace_period: int | None = None, max_retry: int = 3) -> TuneResult:
+         heartbeat_interval: int | None = 30, grace_period: int | None = None, max_retry: int = 3,
+         prior: str = "scalar") -> TuneResult:
     """Tune the posterior's hyperparameters and set them on it; the obvious call needs no keyword.
 
     ``tune(post)``: τ and the noise level σ² maximise the Laplace evidence (no validation data; N stays).
     ``tune(post, val_loader)``: τ and σ² by ``objective="auto"``: the evidence plus the validation log
     likelihood, or the validation log likelihood alone, whichever cross-validates better on the validation
     rows (the second wins when the MAP interpolates its training data; N stays).
+    ``tune(post, prior="layer")``: one prior precision τ_l per layer (a module's parameters) and σ² maximise the
+    evidence (docs/api.md, "Per-layer prior precision").
 
     Args:
+        prior: ``"scalar"`` (default): one τ for every Bayesian parameter (a posterior's per-layer precisions are
+            replaced by one). ``"layer"``: τ_l per layer by the evidence (L-BFGS-B with autograd gradients; a full
+            block costs one O(P³) Cholesky factor per evaluation); with a validation objective the evidence sets
+            the ratios ``τ_l / τ`` and the objective then tunes the common level τ (and σ² or N as it does).
         objective: default ``"evidence"`` without and ``"auto"`` with ``val_loader``. Deterministic
             strategies over (τ, σ²): ``"evidence"``, ``"evidence+nll"`` (``log p(D_train) + log p(D_val |
             D_train)``), ``"predictive"`` (``log p(D_val | D_train)``), ``"auto"`` (one of the last two by
@@ -214,6 +245,8 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         objective = "evidence" if val_loader is None else "auto"
     method = DEFAULT_METHOD if method is None else method
     learn_noise = learn_noise and posterior.likelihood.learns_noise  # a heteroscedastic model has no σ² to learn
+    if prior not in PRIORS:
+        raise ValueError(f"prior={prior!r} is not one of {PRIORS}")
     if isinstance(objective, str) and objective in STRATEGIES:
         optuna_only = {"storage": storage, "study_name": study_name, "sampler": sampler, "pruner": pruner}
         given = [k for k, v in optuna_only.items() if v is not None]
@@ -222,14 +255,21 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
                              f"or a callable), not to objective={objective!r}")
         search = SearchBox(posterior, (p_lo, p_hi), learn_noise)
         if objective == "evidence":
-            return _tune_evidence(search)
+            posterior.layer_prior_precision = None  # one τ (kept) unless the layers' are learned
+            return _tune_evidence(search, prior == "layer")
         if val_loader is None:
             raise ValueError(f"objective={objective!r} needs a val_loader")
+        posterior.layer_prior_precision = None
+        if prior == "layer":
+            _set_layer_priors(search)
         evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed, method)
         return _tune_with_validation(search, evaluator, objective, seed)
     if val_loader is None:
         raise ValueError(f"objective={objective!r} needs a val_loader")
     fn = objective_function(objective)
+    posterior.layer_prior_precision = None
+    if prior == "layer":
+        _set_layer_priors(SearchBox(posterior, (p_lo, p_hi), learn_noise))
     evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed, method)
     choose = sampler or (lambda seconds: default_sampler(seed, seconds))
     study, initial, sampler_name = run_study(evaluator, fn, n_trials, (s_lo, s_hi), (p_lo, p_hi), storage,
@@ -241,4 +281,5 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     assert best.value is not None  # a completed trial
     name = objective if isinstance(objective, str) else getattr(objective, "__name__", "callable")
     return TuneResult(posterior.scale, posterior.prior_precision, float(best.value), initial, study,
-                      posterior.noise_scale, sampler_name, objective=name)
+                      posterior.noise_scale, sampler_name, objective=name,
+                      layer_prior_precision=_layer_priors(posterior))

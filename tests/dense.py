@@ -113,14 +113,14 @@ def kron_as_dense(block: KroneckerBlock, names: list[str], sizes: dict[str, int]
     return dense
 
 
-def dense_posterior_covariance(post) -> torch.Tensor:
-    """``Σ = (N·c·F + τI)⁻¹`` ``[P, P]`` over ``post.names`` flattened in order, the dense ``F`` assembled from
-    each block's stored curvature (a diagonal, ``G ⊗ A``, or the full matrix)."""
+def dense_curvature(post) -> torch.Tensor:
+    """The dense ``F`` ``[P, P]`` (float64) over ``post.names`` flattened in order, assembled from each block's stored
+    curvature (a diagonal, ``G ⊗ A``, or the full matrix)."""
     sizes = {n: post.map_params[n].numel() for n in post.names}
     P = sum(sizes.values())
     offset = dict(zip(post.names, torch.tensor([0] + list(sizes.values())).cumsum(0).tolist()))
     F = torch.zeros(P, P, dtype=torch.float64)
-    for b in post.blocks:
+    for b in post.base_blocks:
         if isinstance(b, KroneckerBlock):
             F = F + kron_as_dense(b, post.names, sizes).double()
             continue
@@ -129,4 +129,18 @@ def dense_posterior_covariance(post) -> torch.Tensor:
             F[idx[:, None], idx[None, :]] += b.F.double()
         else:
             F[idx, idx] += torch.cat([b.fisher[n].reshape(-1) for n in b.names]).double()
-    return torch.linalg.inv(post.curvature_scale() * F + post.prior_precision * torch.eye(P, dtype=torch.float64))
+    return F
+
+
+def dense_prior(post) -> torch.Tensor:
+    """``[P]`` float64: each parameter's prior precision, ``τ_l`` of its layer (``post.layer_prior_precision``,
+    the layer being the owning module's path)."""
+    taus = post.layer_prior_precision
+    return torch.cat([torch.full((post.map_params[n].numel(),), taus[n.rpartition(".")[0]], dtype=torch.float64)
+                      for n in post.names])
+
+
+def dense_posterior_covariance(post) -> torch.Tensor:
+    """``Σ = (N·c·F + diag(τ))⁻¹`` ``[P, P]`` over ``post.names`` flattened in order (:func:`dense_curvature`,
+    :func:`dense_prior`)."""
+    return torch.linalg.inv(post.curvature_scale() * dense_curvature(post) + torch.diag(dense_prior(post)))

@@ -1,14 +1,19 @@
-"""Curvature blocks: the posterior of one group of parameters under the precision ``N·F + τ·I``.
+"""Curvature blocks: the posterior of one group of parameters under the precision ``N·F + τ·R``.
 
 A block owns a piece of the Fisher (a diagonal, or Kronecker factors with their eigenbases) and
 answers everything that depends on N (``scale``) and τ (``prior``) in closed form, without touching
 the data again. Deviations from θ_MAP are ``scale_noise(noise(n), N, τ)``, so the same standard-normal
 draws can be re-scaled for any (N, τ) (common random numbers for tuning).
+
+``R = diag(ρ)`` holds fixed per-parameter prior ratios (one per layer, :mod:`laplace_toolkit.layer_prior`),
+``I`` unless the block was made by ``with_prior_ratios({name: ρ})``; ``log_det_layer_prior(N, {name: τ_p})``
+is ``log det(N·F + diag(τ_p))`` for any per-parameter precisions, differentiable in N and every τ_p.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -16,9 +21,10 @@ from torch import Tensor
 
 @dataclass
 class DiagonalBlock:
-    """Parameters with a diagonal Fisher ``f`` (shaped like each parameter): ``Σ = 1 / (N·f + τ)``."""
+    """Parameters with a diagonal Fisher ``f`` (shaped like each parameter): ``Σ = 1 / (N·f + τ·ρ)``."""
 
     fisher: dict[str, Tensor]
+    prior_ratio: dict[str, float] | None = None  # ρ per parameter name (None: 1)
 
     @property
     def names(self) -> list[str]:
@@ -27,8 +33,13 @@ class DiagonalBlock:
     def fisher_diagonal(self) -> dict[str, Tensor]:
         return dict(self.fisher)
 
+    def precision_of(self, name: str, scale: float, prior: float) -> Tensor:
+        """``N·f + τ·ρ`` of parameter ``name``, shaped like it."""
+        ratio = 1.0 if self.prior_ratio is None else self.prior_ratio[name]
+        return scale * self.fisher[name] + prior * ratio
+
     def variance(self, scale: float, prior: float) -> dict[str, Tensor]:
-        return {n: 1.0 / (scale * f + prior) for n, f in self.fisher.items()}
+        return {n: 1.0 / self.precision_of(n, scale, prior) for n in self.fisher}
 
     def noise(self, n: int, generator: torch.Generator) -> dict[str, Tensor]:
         """Standard-normal draws ``[n, *shape]`` per parameter."""
@@ -36,17 +47,25 @@ class DiagonalBlock:
                 for k, f in self.fisher.items()}
 
     def scale_noise(self, z: dict[str, Tensor], scale: float, prior: float) -> dict[str, Tensor]:
-        """``Δθ = z / sqrt(N·f + τ)``: a draw from ``N(0, (N·F + τI)⁻¹)``."""
-        return {k: z[k] * torch.rsqrt(scale * f + prior) for k, f in self.fisher.items()}
+        """``Δθ = z / sqrt(N·f + τ·ρ)``: a draw from ``N(0, (N·F + τR)⁻¹)``."""
+        return {k: z[k] * torch.rsqrt(self.precision_of(k, scale, prior)) for k in self.fisher}
 
     def jacobian_variance(self, jac: dict[str, Tensor], scale: float, prior: float) -> Tensor:
-        """``J Σ Jᵀ`` for rows ``jac`` ({name: [C, *shape]}) → [C]: ``Σ_p J_p² / (N·f_p + τ)``."""
-        return torch.stack([(jac[k] ** 2 / (scale * f + prior)).flatten(1).sum(1)
-                            for k, f in self.fisher.items()]).sum(0)
+        """``J Σ Jᵀ`` for rows ``jac`` ({name: [C, *shape]}) → [C]: ``Σ_p J_p² / (N·f_p + τ·ρ_p)``."""
+        return torch.stack([(jac[k] ** 2 / self.precision_of(k, scale, prior)).flatten(1).sum(1)
+                            for k in self.fisher]).sum(0)
 
     def log_det_precision(self, scale: float, prior: float) -> Tensor:
-        """``log det(N·F + τI)`` over this block."""
-        return torch.stack([torch.log(scale * f + prior).sum() for f in self.fisher.values()]).sum()
+        """``log det(N·F + τR)`` over this block."""
+        return torch.stack([torch.log(self.precision_of(k, scale, prior)).sum() for k in self.fisher]).sum()
+
+    def log_det_layer_prior(self, scale: Tensor, priors: dict[str, Tensor]) -> Tensor:
+        """``log det(N·F + diag(τ_p))`` (``priors``: τ per parameter name, 0-d tensors), O(P)."""
+        return torch.stack([torch.log(scale * f.double() + priors[k]).sum() for k, f in self.fisher.items()]).sum()
+
+    def with_prior_ratios(self, ratios: dict[str, float]) -> "DiagonalBlock":
+        """This block with the precision ``N·F + τ·diag(ρ)``, ρ per parameter name (no new decomposition)."""
+        return replace(self, prior_ratio={n: float(ratios[n]) for n in self.fisher})
 
     def state_dict(self) -> dict:
         return {"kind": "diag", "fisher": dict(self.fisher)}
@@ -92,6 +111,7 @@ class KroneckerBlock:
     weight_shape: torch.Size
     A: Tensor
     G: Tensor
+    prior_ratio: float = 1.0  # ρ of the layer: the precision is N·G⊗A + τ·ρ·I
 
     def __post_init__(self) -> None:
         self.lam_A, self.Q_A = _eigh(self.A, self.label)
@@ -109,7 +129,7 @@ class KroneckerBlock:
         return {self.weight: M[..., :-1].reshape(*lead, *self.weight_shape), self.bias: M[..., -1]}
 
     def _eig_precision(self, scale: float, prior: float) -> Tensor:
-        return scale * self.lam_G[:, None] * self.lam_A[None, :] + prior
+        return scale * self.lam_G[:, None] * self.lam_A[None, :] + prior * self.prior_ratio
 
     def fisher_diagonal(self) -> dict[str, Tensor]:
         """Diagonal of ``G ⊗ A``: ``diag(G)_i · diag(A)_j``."""
@@ -141,6 +161,21 @@ class KroneckerBlock:
     def log_det_precision(self, scale: float, prior: float) -> Tensor:
         return torch.log(self._eig_precision(scale, prior)).sum()
 
+    def log_det_layer_prior(self, scale: Tensor, priors: dict[str, Tensor]) -> Tensor:
+        """``log det(N·G⊗A + τ_l I)``, τ_l the weight's (the bias shares its layer's), O(out·in)."""
+        lam = self.lam_G.double()[:, None] * self.lam_A.double()[None, :]
+        return torch.log(scale * lam + priors[self.weight]).sum()
+
+    def with_prior_ratios(self, ratios: dict[str, float]) -> "KroneckerBlock":
+        """This block with the precision ``N·G⊗A + τ·ρ·I``, ρ the layer's (weight and bias must share it)."""
+        rho = {float(ratios[n]) for n in self.names}
+        if len(rho) != 1:
+            raise ValueError(f"the Kronecker layer '{self.label}' needs one prior ratio for its weight and bias, "
+                             f"got {sorted(rho)}")
+        block = copy.copy(self)
+        block.prior_ratio = rho.pop()
+        return block
+
     def state_dict(self) -> dict:
         return {"kind": "kfac", "label": self.label, "weight": self.weight, "bias": self.bias,
                 "weight_shape": list(self.weight_shape), "A": self.A, "G": self.G,
@@ -152,6 +187,7 @@ class KroneckerBlock:
         block = cls.__new__(cls)
         block.label, block.weight, block.bias = s["label"], s["weight"], s["bias"]
         block.weight_shape = torch.Size(s["weight_shape"])
+        block.prior_ratio = 1.0
         for k in ("A", "G", "lam_A", "Q_A", "lam_G", "Q_G"):
             setattr(block, k, s[k])
         return block
@@ -162,6 +198,9 @@ class FullBlock:
 
     ``F = Q diag(λ) Qᵀ`` is eigendecomposed once; then ``(N·F + τI)⁻¹ = Q diag(1 / (N·λ + τ)) Qᵀ`` is exact
     for any N and τ: sampling, marginal variances, ``J Σ Jᵀ`` and ``log det`` are O(P²) or less.
+    With prior ratios ``R = diag(ρ)`` (:meth:`with_prior_ratios`, one O(P³) eigendecomposition per ratio vector)
+    ``Q`` is ``R^{-1/2} U`` and ``λ`` the eigenvalues of ``R^{-1/2} F R^{-1/2} = U diag(λ) Uᵀ``, so the same
+    formulas hold for ``N·F + τR`` and ``log det`` gains ``Σ_p log ρ_p`` (``log_det_offset``).
     """
 
     def __init__(self, names: list[str], shapes: list[torch.Size], F: Tensor,
@@ -170,6 +209,8 @@ class FullBlock:
         self.shapes = [torch.Size(s) for s in shapes]
         self.F = F
         self.lam, self.Q = eig if eig is not None else _eigh(F, "full")
+        self.base_eig = (self.lam, self.Q)  # the eigendecomposition of F itself, which is saved
+        self.log_det_offset = 0.0
 
     @property
     def names(self) -> list[str]:
@@ -210,11 +251,38 @@ class FullBlock:
         return (JQ ** 2 / (scale * self.lam + prior)).sum(1).to(next(iter(jac.values())))
 
     def log_det_precision(self, scale: float, prior: float) -> Tensor:
-        return torch.log(scale * self.lam + prior).sum()
+        return torch.log(scale * self.lam + prior).sum() + self.log_det_offset
+
+    def _ratio_vector(self, ratios: dict[str, float]) -> Tensor:
+        """``[P]`` float64: each parameter's ratio repeated over its elements."""
+        return torch.cat([torch.full((s.numel(),), float(ratios[n]), dtype=torch.float64)
+                          for n, s in zip(self._names, self.shapes)]).to(self.F.device)
+
+    def log_det_layer_prior(self, scale: Tensor, priors: dict[str, Tensor]) -> Tensor:
+        """``log det(N·F + diag(τ_p))`` by a float64 Cholesky factor, O(P³) per call (differentiable)."""
+        tau = torch.cat([priors[n].expand(s.numel()) for n, s in zip(self._names, self.shapes)])
+        F = self.F.double()
+        L, info = torch.linalg.cholesky_ex(scale * 0.5 * (F + F.T) + torch.diag(tau.to(F.device)))
+        if int(info) != 0:
+            raise EigendecompositionError(f"the full precision N·F + diag(tau) is not positive definite "
+                                          f"(Cholesky failed at column {int(info)})")
+        return 2.0 * torch.log(torch.diagonal(L)).sum()
+
+    def with_prior_ratios(self, ratios: dict[str, float]) -> "FullBlock":
+        """This block with the precision ``N·F + τ·diag(ρ)``, ρ per parameter name: one float64 eigendecomposition
+        of ``R^{-1/2} F R^{-1/2}`` (O(P³))."""
+        rho = self._ratio_vector(ratios)
+        s = torch.rsqrt(rho)
+        lam, U = _eigh(s[:, None] * self.F.double() * s[None, :], "full (prior ratios)")
+        block = FullBlock(self._names, self.shapes, self.F, (lam.to(self.F.dtype), (s[:, None] * U).to(self.F.dtype)))
+        block.base_eig = self.base_eig
+        block.log_det_offset = float(torch.log(rho).sum())
+        return block
 
     def state_dict(self) -> dict:
+        lam, Q = self.base_eig
         return {"kind": "full", "names": list(self._names), "shapes": [list(s) for s in self.shapes],
-                "F": self.F, "lam": self.lam, "Q": self.Q}
+                "F": self.F, "lam": lam, "Q": Q}
 
     @classmethod
     def from_state(cls, s: dict) -> "FullBlock":

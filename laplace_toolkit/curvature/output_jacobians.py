@@ -97,13 +97,13 @@ def _kronecker_piece(block: KroneckerBlock, tap: Tap, covariance: bool) -> Piece
 
 
 def _diagonal_tap_piece(block: DiagonalBlock, tap: Tap, covariance: bool) -> Piece:
-    """The tap's rule's share of ``J Σ Jᵀ``, weighted by the block's variances ``1 / (N·c·F + τ)``."""
+    """The tap's rule's share of ``J Σ Jᵀ``, weighted by the block's variances ``1 / (N·c·F + τ·ρ)``."""
     names, args = tap.names, (tap.module, tap.input(), tap.output_grads(), tuple(tap.names))
     piece = tap.rule.jacobian_piece(*args)
     cross = tap.rule.jacobian_covariance_piece(*args) if covariance else None
 
     def variances(Nc: float, tau: float) -> dict[str, Tensor]:
-        return {role: 1.0 / (Nc * block.fisher[n] + tau) for role, n in names.items()}
+        return {role: 1.0 / block.precision_of(n, Nc, tau) for role, n in names.items()}
     return Piece(lambda Nc, tau: piece(variances(Nc, tau)),
                  None if cross is None else lambda Nc, tau: cross(variances(Nc, tau)))
 
@@ -119,7 +119,7 @@ def _gradient_piece(block: DiagonalBlock | FullBlock, names: list[str], grads: T
         rows = grads
 
         def weights(Nc: float, tau: float) -> Tensor:
-            return torch.cat([(1.0 / (Nc * block.fisher[n] + tau)).reshape(-1) for n in names])
+            return torch.cat([(1.0 / block.precision_of(n, Nc, tau)).reshape(-1) for n in names])
     squares = rows ** 2
     return Piece(lambda Nc, tau: squares @ weights(Nc, tau),
                  (lambda Nc, tau: weighted_gram(rows, weights(Nc, tau))) if covariance else None)
