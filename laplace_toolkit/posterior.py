@@ -67,7 +67,7 @@ class Posterior:
         self.hyperparameters = Hyperparameters(self.num_train if scale is None else scale, prior_precision,
                                                noise_scale, prior_ratios)
         self._layer_sizes, self._layer_norms = layer_prior.layer_statistics(self)  # P_l, ‖θ*_l‖²
-        self._ratio_blocks: tuple[object, list[Block]] = (None, blocks)
+        self._ratio_blocks: tuple[list[Block], object, list[Block]] = (blocks, None, blocks)
         self.blocks  # noqa: B018 (ratios naming other layers are refused here)
 
     @property
@@ -77,11 +77,12 @@ class Posterior:
         key = self.hyperparameters.prior_ratios
         if key is None:
             return self.base_blocks
-        if self._ratio_blocks[0] != key:
+        base, cached, _ = self._ratio_blocks
+        if base is not self.base_blocks or cached != key:
             ratios = layer_prior.parameter_ratios(self.hyperparameters, self.names)
             assert ratios is not None
-            self._ratio_blocks = (key, layer_prior.with_prior_ratios(self.base_blocks, ratios))
-        return self._ratio_blocks[1]
+            self._ratio_blocks = (self.base_blocks, key, layer_prior.with_prior_ratios(self.base_blocks, ratios))
+        return self._ratio_blocks[2]
 
     @property
     def layers(self) -> dict[str, list[str]]:
