@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Callable
 
 import torch
 from scipy import optimize
@@ -206,3 +206,62 @@ def maximise_layer_evidence(posterior: "Posterior", prior_range: tuple[float, fl
     s2 = math.exp(z[-1]) if learn_noise else fixed_s2
     taus = {k: math.exp(t) for k, t in zip(groups, z)}
     return LayerEvidenceMaximum(taus, s2, layer_log_evidence(posterior, taus, N, s2))
+
+
+@dataclass
+class OutputNoiseMaximum:
+    """The maximiser ``(τ, [σ_d²])`` of the evidence with each output's noise and ``log Z`` there."""
+
+    prior_precision: float
+    noise_variance: list[float]
+    log_evidence: float
+
+
+def maximise_output_noise_evidence(posterior: "Posterior", prior_range: tuple[float, float],
+                                   scale: float | None = None, learn_prior: bool = True,
+                                   tol: float = 1e-7) -> OutputNoiseMaximum:
+    """The ``(τ, σ_d²)`` maximising ``log Z`` with the noise ``σ_d²`` of each output d, i.e. the likelihood's
+    precisions ``1/σ_d²`` and the curvature ``F = Σ_d F_d/σ_d²`` (a posterior fitted with ``output_noise=True``,
+    :mod:`laplace_toolkit.output_noise`); τ within ``prior_range`` (kept without ``learn_prior``), each σ_d² within
+    :data:`NOISE_DECADES` of the one-level maximum's.
+
+    From the maximum with the ratios between the outputs fixed (:func:`maximise_evidence`), Nelder–Mead over
+    ``(log10 τ, log10 σ_d²)``, restarted once from its result. Each evaluation recombines the curvature
+    (diagonal O(D·P), Kronecker O(out³ + in³) per layer, full one O(P³) eigendecomposition)."""
+    oc = posterior.output_curvature
+    if oc is None:
+        raise ValueError("this posterior holds no per-output curvature: fit it with "
+                         "fit_laplace(..., output_noise=True)")
+    N = posterior.scale if scale is None else float(scale)
+    trial = copy.copy(posterior)
+    trial.hyperparameters = posterior.hyperparameters.with_layer_priors(None)
+    if learn_prior:
+        start = maximise_evidence(trial, prior_range, N)
+        tau0, s0 = start.prior_precision, start.noise_scale
+    else:
+        tau0, s0 = posterior.prior_precision, posterior.noise_scale
+    likelihood: Any = posterior.likelihood
+    v0 = (s0 / likelihood.ratios(oc.precision)).tolist()  # σ_d² = σ²/λ_d
+
+    def evidence(tau: float, log_v: list[float]) -> float:
+        v = torch.tensor([10.0 ** t for t in log_v], dtype=torch.float64)
+        trial.likelihood = replace(likelihood, precision=1.0 / v)
+        trial.base_blocks = oc.blocks(1.0 / v)
+        return trial.log_evidence(N, tau, 1.0)
+
+    bounds = [(math.log10(v) - NOISE_DECADES, math.log10(v) + NOISE_DECADES) for v in v0]
+    if learn_prior:
+        bounds = [(math.log10(prior_range[0]), math.log10(prior_range[1]))] + bounds
+        f = lambda z: -evidence(10.0 ** z[0], list(z[1:]))  # noqa: E731
+        z = [math.log10(tau0)] + [math.log10(v) for v in v0]
+    else:
+        f = lambda z: -evidence(tau0, list(z))  # noqa: E731
+        z = [math.log10(v) for v in v0]
+    value = f(z)
+    for _ in range(2):
+        res = optimize.minimize(f, z, method="Nelder-Mead", bounds=bounds,
+                                options={"xatol": tol, "fatol": 1e-13, "maxiter": 20000, "maxfev": 20000})
+        if float(res.fun) <= value:
+            z, value = list(res.x), float(res.fun)
+    tau, log_v = (10.0 ** z[0], z[1:]) if learn_prior else (tau0, z)
+    return OutputNoiseMaximum(tau, [10.0 ** t for t in log_v], -value)

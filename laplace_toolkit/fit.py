@@ -12,6 +12,7 @@ from .curvature.estimate import estimate, residual_variance
 from .gaussian import GaussianLikelihood
 from .likelihood import Likelihood, TrainingResiduals, check_likelihood
 from .options import FisherType, Structure
+from .output_noise import fit_output_curvature
 from .posterior import Posterior
 from .subset import Subset, select_parameters
 
@@ -24,7 +25,8 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
                 likelihood: Likelihood | None = None, structure: Structure | str = "auto",
                 fisher: FisherType | str = "auto", subset: Subset = None, mc_samples: int = 1, seed: int = 0,
                 progress: bool = True, scale: float | None = None,
-                prior_precision: float = 1.0, noise_scale: float | None = None) -> Posterior:
+                prior_precision: float = 1.0, noise_scale: float | None = None,
+                output_noise: bool = False) -> Posterior:
     """Laplace posterior ``N(θ_MAP, (N·F/σ² + τI)⁻¹)`` of a trained regressor, from one pass over the data
     (and a forward pass before it for the default likelihood of a multi-output model).
 
@@ -53,6 +55,10 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         noise_scale: σ², the common noise level, ``noise_variance = σ² / likelihood.precision``; default the
             maximum-likelihood value of the MAP residuals (``1.0`` takes the likelihood's precision as given).
             :func:`laplace_toolkit.tune` learns it with τ.
+        output_noise: also keep each output's part of the Fisher (one more pass over the data per output; a
+            ``GaussianLikelihood``, several outputs, ``fisher="exact"`` or ``"mc"``), so that
+            ``tune(post, noise="output")`` can learn each output's noise σ_d² by the evidence
+            (:mod:`laplace_toolkit.output_noise`).
 
     Under ``torch.distributed`` (a process group initialised, e.g. by ``torchrun``), each rank passes its
     own shard of the data (a ``DistributedSampler`` or any sharding); the sufficient statistics are
@@ -84,8 +90,14 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         est = estimate(model, train_loader, likelihood, names, structure, fisher, mc_samples, seed,
                        progress)
     residuals = TrainingResiduals(est.residual_variance, est.num_rows, est.evidence_statistics)
+    output_curvature = None
+    if output_noise:
+        with eval_mode(model):
+            output_curvature = fit_output_curvature(model, train_loader, likelihood, names, structure, fisher,
+                                                    mc_samples, seed, progress, est.residual_variance.numel())
+        est.blocks = output_curvature.blocks(output_curvature.precision)
     return Posterior(model, est.blocks, likelihood, est.num_samples, residuals, structure, fisher, scale=scale,
-                     prior_precision=prior_precision, noise_scale=noise_scale)
+                     prior_precision=prior_precision, noise_scale=noise_scale, output_curvature=output_curvature)
 
 
 def _residual_likelihood(model: nn.Module, loader: Iterable, progress: bool) -> GaussianLikelihood:

@@ -3,7 +3,8 @@
 
 Format 4 names the likelihood (a registered name and its state, :func:`~laplace_toolkit.register_likelihood`),
 stores the training residuals' summary (:class:`~laplace_toolkit.likelihood.TrainingResiduals`) and the prior
-ratios of a prior precision per layer (``prior_ratios``: None or ``[[layer, ρ_l], ...]``). Older files are read
+ratios of a prior precision per layer (``prior_ratios``: None or ``[[layer, ρ_l], ...]``) and, for a posterior
+fitted with ``output_noise=True``, each output's Fisher (``output_curvature``). Older files are read
 too: format 3 (one prior precision for all layers), format 2 (the heteroscedastic log likelihood as
 ``data_log_likelihood``) and format 1 (the residual variance as ``noise_variance``, the noise level set from it
 on load).
@@ -23,6 +24,7 @@ from torch import Tensor, nn
 from . import gaussian, student_t  # noqa: F401 (registers the built-in likelihoods)
 from .curvature.blocks import DiagonalBlock, FullBlock, KroneckerBlock
 from .likelihood import REGISTRY, Likelihood, TrainingResiduals, likelihood_from_state
+from .output_noise import OutputCurvature
 
 FORMAT_VERSION = 4
 READABLE_VERSIONS = (1, 2, 3, 4)
@@ -57,6 +59,7 @@ def posterior_state(post: Any) -> dict:
         "prior_precision": post.prior_precision,
         "noise_scale": post.noise_scale,
         "prior_ratios": None if (r := post.hyperparameters.prior_ratios) is None else [[k, v] for k, v in r],
+        "output_curvature": None if post.output_curvature is None else post.output_curvature.state_dict(),
     }
 
 
@@ -157,10 +160,13 @@ def arguments_from_state(state: dict, where: str | Path, model: nn.Module, load_
     check_map(where, model, state, load_map)
     device = dict(model.named_parameters())[state["names"][0]].device
     mv = lambda t: t.to(device)  # noqa: E731
-    blocks = []
-    for b in state["blocks"]:
-        moved = {k: mv(v) if isinstance(v, Tensor) else v for k, v in b.items()}
-        blocks.append(BLOCKS[b["kind"]].from_state(moved))
+    def rebuild(b: dict) -> Any:
+        return BLOCKS[b["kind"]].from_state({k: mv(v) if isinstance(v, Tensor) else v for k, v in b.items()})
+
+    blocks = [rebuild(b) for b in state["blocks"]]
+    oc = state.get("output_curvature")
+    output_curvature = None if oc is None else OutputCurvature(
+        [[rebuild(b) for b in piece] for piece in oc["pieces"]], oc["precision"])
     residuals = TrainingResiduals(mv(state["residual_variance"]), int(state.get("num_rows") or state["num_train"]),
                                   mv(state["evidence_statistics"]))
     return dict(model=model, blocks=blocks,
@@ -169,4 +175,5 @@ def arguments_from_state(state: dict, where: str | Path, model: nn.Module, load_
                 fisher=state["fisher"], scale=state["scale"], prior_precision=state["prior_precision"],
                 map_params={n: mv(t) for n, t in state["map_params"].items()},
                 noise_scale=state.get("noise_scale"),
-                prior_ratios=None if state.get("prior_ratios") is None else {k: v for k, v in state["prior_ratios"]})
+                prior_ratios=None if state.get("prior_ratios") is None else {k: v for k, v in state["prior_ratios"]},
+                output_curvature=output_curvature)

@@ -10,7 +10,7 @@ layer l is ``τ_l = τ·ρ_l`` and the precision ``N·c·F + diag(τ_l)`` (:mod:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Any, Iterable, Iterator
 
 import torch
 from torch import Tensor, nn
@@ -50,9 +50,10 @@ class Posterior:
                  residuals: TrainingResiduals, structure: Structure | str, fisher: FisherType | str,
                  scale: float | None = None, prior_precision: float = 1.0,
                  map_params: dict[str, Tensor] | None = None, noise_scale: float | None = None,
-                 prior_ratios: dict[str, float] | None = None):
+                 prior_ratios: dict[str, float] | None = None, output_curvature: Any = None):
         self.model = model
         self.base_blocks = blocks
+        self.output_curvature = output_curvature  # per-output Fisher pieces (fit_laplace(..., output_noise=True))
         self.likelihood = likelihood
         self.num_train = int(num_train)
         self.residuals = residuals

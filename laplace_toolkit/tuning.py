@@ -27,7 +27,14 @@ import optuna
 import torch
 from torch import Tensor
 
-from .evidence import SearchBox, maximise_evidence, maximise_layer_evidence, widened_noise_range
+from .evidence import (
+    SearchBox,
+    maximise_evidence,
+    maximise_layer_evidence,
+    maximise_output_noise_evidence,
+    widened_noise_range,
+)
+from .output_noise import set_output_noise
 from .posterior import DEFAULT_METHOD, Posterior
 from .study import run_study
 from .validation import OBJECTIVES, Objective, ValidationEvaluator, objective_function
@@ -59,6 +66,8 @@ CV_TOL = 1e-2
 STRATEGIES = ("evidence", "evidence+nll", "predictive", "auto")
 #: ``tune``'s prior: one τ for every parameter, or one τ_l per layer learned by the evidence
 PRIORS = ("scalar", "layer")
+#: ``tune``'s noise: one level σ² with the ratios between the outputs fixed, or each output's σ_d² by the evidence
+NOISES = ("shared", "output")
 
 
 @dataclass
@@ -180,6 +189,25 @@ def _tune_evidence(search: SearchBox, layer: bool) -> TuneResult:
                       objective="evidence")
 
 
+def _tune_output_noise(post: Posterior, objective: object, prior: str, learn_noise: bool,
+                       prior_range: tuple[float, float]) -> TuneResult:
+    """``noise="output"``: τ and each output's σ_d² at the maximum of the evidence
+    (:func:`laplace_toolkit.evidence.maximise_output_noise_evidence`)."""
+    if objective != "evidence" or prior != "scalar" or not learn_noise:
+        raise ValueError(f"noise='output' learns each output's noise by the evidence: it needs objective='evidence' "
+                         f"(no val_loader), prior='scalar' and learn_noise=True, got objective={objective!r}, "
+                         f"prior={prior!r}, learn_noise={learn_noise}")
+    if post.output_curvature is None:
+        raise ValueError("noise='output' needs a posterior fitted with fit_laplace(..., output_noise=True)")
+    initial = -post.log_evidence()
+    best = maximise_output_noise_evidence(post, prior_range)
+    post.layer_prior_precision = None
+    set_output_noise(post, best.noise_variance)
+    post.prior_precision = best.prior_precision
+    return TuneResult(post.scale, best.prior_precision, -best.log_evidence, initial, None, post.noise_scale,
+                      objective="evidence")
+
+
 def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int = 50,
          objective: str | Objective | None = None,
          n_samples: int = 30, seed: int = 0, storage: str | optuna.storages.BaseStorage | None = None,
@@ -188,7 +216,7 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
          pruner: optuna.pruners.BasePruner | None = None, timeout: float | None = None,
          progress: bool = True, method: str | None = None, learn_noise: bool = True,
          heartbeat_interval: int | None = 30, grace_period: int | None = None, max_retry: int = 3,
-         prior: str = "scalar") -> TuneResult:
+         prior: str = "scalar", noise: str = "shared") -> TuneResult:
     """Tune the posterior's hyperparameters and set them on it; the obvious call needs no keyword.
 
     ``tune(post)``: τ and the noise level σ² maximise the Laplace evidence (no validation data; N stays).
@@ -203,6 +231,10 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
             replaced by one). ``"layer"``: τ_l per layer by the evidence (L-BFGS-B with autograd gradients; a full
             block costs one O(P³) Cholesky factor per evaluation); with a validation objective the evidence sets
             the ratios ``τ_l / τ`` and the objective then tunes the common level τ (and σ² or N as it does).
+        noise: ``"shared"`` (default): one level σ², the ratios between the outputs as the likelihood holds them.
+            ``"output"``: each output's σ_d² and τ by the evidence (``objective="evidence"``, ``prior="scalar"``;
+            a posterior fitted with ``fit_laplace(..., output_noise=True)``); ``noise_scale`` is then the
+            geometric mean of the σ_d² and ``posterior.noise_variance`` holds them.
         objective: default ``"evidence"`` without and ``"auto"`` with ``val_loader``. Deterministic
             strategies over (τ, σ²): ``"evidence"``, ``"evidence+nll"`` (``log p(D_train) + log p(D_val |
             D_train)``), ``"predictive"`` (``log p(D_val | D_train)``), ``"auto"`` (one of the last two by
@@ -247,6 +279,10 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     learn_noise = learn_noise and posterior.likelihood.learns_noise  # a heteroscedastic model has no σ² to learn
     if prior not in PRIORS:
         raise ValueError(f"prior={prior!r} is not one of {PRIORS}")
+    if noise not in NOISES:
+        raise ValueError(f"noise={noise!r} is not one of {NOISES}")
+    if noise == "output":
+        return _tune_output_noise(posterior, objective, prior, learn_noise, (p_lo, p_hi))
     if isinstance(objective, str) and objective in STRATEGIES:
         optuna_only = {"storage": storage, "study_name": study_name, "sampler": sampler, "pruner": pruner}
         given = [k for k, v in optuna_only.items() if v is not None]

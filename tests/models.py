@@ -10,6 +10,19 @@ def mlp(d_in=3, d_out=2, h=6):
     return nn.Sequential(nn.Linear(d_in, h), nn.Tanh(), nn.Linear(h, d_out)).double()
 
 
+def noisy_mlp_problem(seed: int = 0, n: int = 24, noise=0.3, output_gain: float = 1.0):
+    """A 3-4-2 tanh MLP (its output layer's weight times ``output_gain``) and two batches of ``n`` samples whose
+    targets are its outputs plus Gaussian noise of standard deviation ``noise`` (a scalar or one per output)."""
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    model = mlp(3, 2, 4)
+    x = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        model[2].weight.mul_(output_gain)
+        y = model(x) + torch.randn(n, 2, generator=g, dtype=torch.float64) * torch.as_tensor(noise).double()
+    return model, [(x[: n // 2], y[: n // 2]), (x[n // 2:], y[n // 2:])]
+
+
 class ConvBN(nn.Module):
     def __init__(self):
         super().__init__()

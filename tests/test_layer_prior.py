@@ -15,20 +15,14 @@ from laplace_toolkit.batches import call
 from laplace_toolkit.evidence import maximise_layer_evidence
 from laplace_toolkit.layer_prior import layer_log_evidence
 from tests.dense import dense_curvature, dense_fisher, dense_posterior_covariance, jacobians_at_map
+from tests.models import noisy_mlp_problem
 
 PREC = torch.tensor([2.0, 0.5], dtype=torch.float64)
 STRUCTURES = ("diag", "kfac", "full")
 
 
 def _problem(seed: int = 0, n: int = 24):
-    torch.manual_seed(seed)
-    g = torch.Generator().manual_seed(seed)
-    model = nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 2)).double()
-    x = torch.randn(n, 3, generator=g, dtype=torch.float64)
-    with torch.no_grad():
-        model[2].weight.mul_(3.0)  # layers of different scales, so their evidence-optimal precisions differ
-        y = model(x) + 0.3 * torch.randn(n, 2, generator=g, dtype=torch.float64)
-    return model, [(x[: n // 2], y[: n // 2]), (x[n // 2:], y[n // 2:])]
+    return noisy_mlp_problem(seed, n, 0.3, 3.0)  # layers of different scales
 
 
 def _fit(structure: str, seed: int = 0):
