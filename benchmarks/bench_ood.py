@@ -45,9 +45,9 @@ def data(seed: int, n: int = 150, n_test: int = 500):
 
 
 def train(x, y, seed: int, epochs: int = 1000) -> nn.Module:
-    """The showcase's MAP network: 1-50-1 tanh, full-batch Adam (lr 1e-2), MSE."""
+    """The showcase's MAP network: 1-50-1 tanh (1-50-D for targets ``[n, D]``), full-batch Adam (lr 1e-2), MSE."""
     torch.manual_seed(seed)
-    model = nn.Sequential(nn.Linear(1, 50), nn.Tanh(), nn.Linear(50, 1))
+    model = nn.Sequential(nn.Linear(1, 50), nn.Tanh(), nn.Linear(50, y.shape[1]))
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     for _ in range(epochs):
         opt.zero_grad()

@@ -219,11 +219,11 @@ class OutputNoiseMaximum:
 
 def maximise_output_noise_evidence(posterior: "Posterior", prior_range: tuple[float, float],
                                    scale: float | None = None, learn_prior: bool = True,
-                                   tol: float = 1e-7) -> OutputNoiseMaximum:
+                                   tol: float = 1e-6) -> OutputNoiseMaximum:
     """The ``(τ, σ_d²)`` maximising ``log Z`` with the noise ``σ_d²`` of each output d, i.e. the likelihood's
     precisions ``1/σ_d²`` and the curvature ``F = Σ_d F_d/σ_d²`` (a posterior fitted with ``output_noise=True``,
     :mod:`laplace_toolkit.output_noise`); τ within ``prior_range`` (kept without ``learn_prior``), each σ_d² within
-    :data:`NOISE_DECADES` of the one-level maximum's.
+    :data:`NOISE_DECADES` of the one-level maximum's, to ``tol`` decades.
 
     From the maximum with the ratios between the outputs fixed (:func:`maximise_evidence`), Nelder–Mead over
     ``(log10 τ, log10 σ_d²)``, restarted once from its result. Each evaluation recombines the curvature
@@ -260,8 +260,8 @@ def maximise_output_noise_evidence(posterior: "Posterior", prior_range: tuple[fl
     value = f(z)
     for _ in range(2):
         res = optimize.minimize(f, z, method="Nelder-Mead", bounds=bounds,
-                                options={"xatol": tol, "fatol": 1e-13, "maxiter": 20000, "maxfev": 20000})
+                                options={"xatol": tol, "fatol": 1e-11, "maxiter": 20000, "maxfev": 20000})
         if float(res.fun) <= value:
             z, value = list(res.x), float(res.fun)
-    tau, log_v = (10.0 ** z[0], z[1:]) if learn_prior else (tau0, z)
-    return OutputNoiseMaximum(tau, [10.0 ** t for t in log_v], -value)
+    tau, log_v = (10.0 ** float(z[0]), z[1:]) if learn_prior else (tau0, z)
+    return OutputNoiseMaximum(float(tau), [10.0 ** float(t) for t in log_v], -value)

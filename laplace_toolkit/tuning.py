@@ -14,7 +14,8 @@ and N (``scale``), one small function per strategy:
 - ``"nll"`` (or ``"crps"``, ``"calibration"``, a callable): the paper's recipe, an Optuna study over (N, τ) by
   the validation objective alone, σ² fixed (:mod:`.study`).
 
-The validation objectives and their evaluator are in :mod:`.validation`.
+``prior="layer"`` learns one τ_l per layer by the evidence (:mod:`.layer_prior`), ``noise="output"`` each
+output's σ_d² (:mod:`.output_noise`). The validation objectives and their evaluator are in :mod:`.validation`.
 """
 
 from __future__ import annotations
