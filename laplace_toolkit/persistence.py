@@ -1,10 +1,13 @@
 """The saved form of a posterior: plain tensors, numbers, strings and lists, written atomically and read with
 ``torch.load(weights_only=True)`` beside the same model.
 
-Format 3 names the likelihood (a registered name and its state, :func:`~laplace_toolkit.register_likelihood`)
-and stores the training residuals' summary (:class:`~laplace_toolkit.likelihood.TrainingResiduals`). Older
-files are read too: format 2 (the heteroscedastic log likelihood as ``data_log_likelihood``) and format 1
-(the residual variance as ``noise_variance``, the noise level set from it on load).
+Format 4 names the likelihood (a registered name and its state, :func:`~laplace_toolkit.register_likelihood`),
+stores the training residuals' summary (:class:`~laplace_toolkit.likelihood.TrainingResiduals`) and the prior
+ratios of a prior precision per layer (``prior_ratios``: None or ``[[layer, ρ_l], ...]``) and, for a posterior
+fitted with ``output_noise=True``, each output's Fisher (``output_curvature``). Older files are read
+too: format 3 (one prior precision for all layers), format 2 (the heteroscedastic log likelihood as
+``data_log_likelihood``) and format 1 (the residual variance as ``noise_variance``, the noise level set from it
+on load).
 """
 
 from __future__ import annotations
@@ -22,9 +25,10 @@ from . import gaussian, student_t  # noqa: F401 (registers the built-in likeliho
 from .curvature.blocks import DiagonalBlock, FullBlock, KroneckerBlock
 from .curvature.eigencorrected import EigenCorrectedBlock
 from .likelihood import REGISTRY, Likelihood, TrainingResiduals, likelihood_from_state
+from .output_noise import OutputCurvature
 
-FORMAT_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+FORMAT_VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
 BLOCKS: dict[str, Any] = {"diag": DiagonalBlock, "kfac": KroneckerBlock, "ekfac": EigenCorrectedBlock,
                           "full": FullBlock}
 EXPECTED = f"a laplace_toolkit posterior (format {', '.join(map(str, READABLE_VERSIONS))})"
@@ -56,6 +60,8 @@ def posterior_state(post: Any) -> dict:
         "scale": post.scale,
         "prior_precision": post.prior_precision,
         "noise_scale": post.noise_scale,
+        "prior_ratios": None if (r := post.hyperparameters.prior_ratios) is None else [[k, v] for k, v in r],
+        "output_curvature": None if post.output_curvature is None else post.output_curvature.state_dict(),
     }
 
 
@@ -89,13 +95,13 @@ def load_file(path: str | Path, expected: str) -> Any:
 
 
 def read_state(path: str | Path) -> dict:
-    """The saved state in format 3 (older formats converted), or one ``ValueError`` naming ``path`` for anything
+    """The saved state in format 4 (older formats converted), or one ``ValueError`` naming ``path`` for anything
     that is not a readable posterior."""
     return check_state(load_file(path, EXPECTED), path)
 
 
 def check_state(state: Any, where: str | Path) -> dict:
-    """``state`` in format 3 (older formats converted), or one ``ValueError`` naming ``where`` (a path, or a
+    """``state`` in format 4 (older formats converted), or one ``ValueError`` naming ``where`` (a path, or a
     member of a file) for anything that is not a readable posterior."""
     if not isinstance(state, dict) or "format_version" not in state:
         raise ValueError(f"{where} holds no laplace_toolkit posterior (expected {EXPECTED})")
@@ -156,10 +162,13 @@ def arguments_from_state(state: dict, where: str | Path, model: nn.Module, load_
     check_map(where, model, state, load_map)
     device = dict(model.named_parameters())[state["names"][0]].device
     mv = lambda t: t.to(device)  # noqa: E731
-    blocks = []
-    for b in state["blocks"]:
-        moved = {k: mv(v) if isinstance(v, Tensor) else v for k, v in b.items()}
-        blocks.append(BLOCKS[b["kind"]].from_state(moved))
+    def rebuild(b: dict) -> Any:
+        return BLOCKS[b["kind"]].from_state({k: mv(v) if isinstance(v, Tensor) else v for k, v in b.items()})
+
+    blocks = [rebuild(b) for b in state["blocks"]]
+    oc = state.get("output_curvature")
+    output_curvature = None if oc is None else OutputCurvature(
+        [[rebuild(b) for b in piece] for piece in oc["pieces"]], oc["precision"])
     residuals = TrainingResiduals(mv(state["residual_variance"]), int(state.get("num_rows") or state["num_train"]),
                                   mv(state["evidence_statistics"]))
     return dict(model=model, blocks=blocks,
@@ -167,4 +176,6 @@ def arguments_from_state(state: dict, where: str | Path, model: nn.Module, load_
                 num_train=state["num_train"], residuals=residuals, structure=state["structure"],
                 fisher=state["fisher"], scale=state["scale"], prior_precision=state["prior_precision"],
                 map_params={n: mv(t) for n, t in state["map_params"].items()},
-                noise_scale=state.get("noise_scale"))
+                noise_scale=state.get("noise_scale"),
+                prior_ratios=None if state.get("prior_ratios") is None else {k: v for k, v in state["prior_ratios"]},
+                output_curvature=output_curvature)

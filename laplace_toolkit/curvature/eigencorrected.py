@@ -49,8 +49,12 @@ class EigenCorrectedBlock(KroneckerBlock):
         return cls.from_state({**block.state_dict(), "eigenvalues": eigenvalues})
 
     def _eig_precision(self, scale: float, prior: float) -> Tensor:
-        """``N·Λ + τ`` ``[out, in(+1)]``."""
-        return scale * self.eigenvalues + prior
+        """``N·Λ + τ·ρ`` ``[out, in(+1)]`` (ρ the layer's prior ratio)."""
+        return scale * self.eigenvalues + prior * self.prior_ratio
+
+    def log_det_layer_prior(self, scale: Tensor, priors: dict[str, Tensor]) -> Tensor:
+        """``log det(N·Λ + τ_l)``, τ_l the weight's (the bias shares its layer's)."""
+        return torch.log(scale * self.eigenvalues.double() + priors[self.weight]).sum()
 
     def fisher_diagonal(self) -> dict[str, Tensor]:
         """Diagonal of ``(Q_G⊗Q_A) diag(Λ) (Q_G⊗Q_A)ᵀ``: ``(Q_G∘Q_G) Λ (Q_A∘Q_A)ᵀ``."""
