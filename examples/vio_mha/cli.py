@@ -122,7 +122,7 @@ def cmd_demo(args) -> int:
     import laplace_toolkit as lt
 
     from .pipeline import Data, run_evaluate, run_train, run_uncertainty, write_report
-    from .sweep import DEMO_SWEEP_SAMPLES, QUICK_SWEEP, run_sweep
+    from .sweep import DEMO_SWEEP, DEMO_SWEEP_SAMPLES, QUICK_SWEEP_SAMPLES, run_sweep
     from .train import load_model
 
     needed = {"mha_nll", "mha"}
@@ -171,8 +171,9 @@ def cmd_demo(args) -> int:
         runs.append((config, model, lt.load_posterior(out / folders[config.name] / "posterior.pt", model)))
     timings["uncertainty"] = time.perf_counter() - t
     t = time.perf_counter()
-    print("[5/5] severity sweep (reduced: " + ", ".join(f"{k} {v}" for k, v in QUICK_SWEEP.items()) + ")")
-    sweep = run_sweep(data, runs, out / "sweep", severities=QUICK_SWEEP, samples=DEMO_SWEEP_SAMPLES,
+    print("[5/5] severity sweep (reduced: " + ", ".join(f"{k} {v}" for k, v in DEMO_SWEEP.items()) + ")")
+    sweep = run_sweep(data, runs, out / "sweep", severities=DEMO_SWEEP,
+                      samples=QUICK_SWEEP_SAMPLES if args.quick else DEMO_SWEEP_SAMPLES,
                       progress=not args.quiet)
     timings["sweep"] = time.perf_counter() - t
     timings["total"] = sum(timings.values())

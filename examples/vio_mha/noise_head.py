@@ -13,14 +13,18 @@ mixed in) as a power law in the predicted motion and a log-linear map of the sen
 an odometer's error growing with the distance and angle it measures, and with what the sensors failed to
 deliver. Per output it minimises the penalised
 Gaussian NLL ``mean ½(s + r² e^{−s}) + ½ρ_d ‖w_d^motion‖² + ½ρ'_d ‖w_d^sensors‖²`` over the standardised
-features (convex; L-BFGS), with ε = c · mean|μ| and the pair (ρ_d, ρ'_d) chosen by leave-one-sequence-out
-validation (a sequence's degraded copies ``name|preset`` are left out together). Two penalties, because one
-would be set by the group that overfits: on the demo's world tz's motion gains do not generalise across
-sequences while its repeated-frame gain does. The head's input h was measured as a feature too
-(``benchmarks/bench_vio_noise_head.py``, docs/vio.md): it generalised worse.
+features (convex; L-BFGS), with ε = c · mean|μ|, and the pair (ρ_d, ρ'_d) and the motion inputs (all six
+motions, or output d's own axis alone) chosen by leave-one-sequence-out validation (a sequence's degraded
+copies ``name|preset`` are left out together). Two penalties, because one would be set by the group that
+overfits: on the demo's world tz's motion gains do not generalise across sequences while its repeated-frame
+gain does; the own-axis choice because tz's cross-axis gains fitted on the validation sequences turned its
+error–std rank correlation negative on the test sequences (docs/vio.md). The head's input h was measured as a
+feature too (``benchmarks/bench_vio_noise_head.py``, docs/vio.md): it generalised worse.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -32,7 +36,7 @@ PENALTIES = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 #: ε = c · mean|μ| per output; c chosen among these by held-out NLL
 FLOOR_FRACTIONS = (1e-3, 1e-2, 1e-1)
 #: what the refit reads (``history["noise_head"]["inputs"]``; a checkpoint fitted on less is refitted)
-NOISE_INPUTS = "motion+sensors, penalised apart"
+NOISE_INPUTS = "motion (own axis or all) + sensors, penalised apart"
 
 
 @torch.no_grad()
@@ -64,21 +68,25 @@ Penalty = float | torch.Tensor
 
 def fit_log_variance(x: torch.Tensor, squares: torch.Tensor, penalty: Penalty) -> tuple[torch.Tensor, torch.Tensor]:
     """``argmin_{w, b} mean_i ½(s_i + r²_i e^{−s_i}) + ½ Σ_j ρ_j w_j²`` with ``s = x w + b``, per output (convex);
-    ``penalty`` ρ one number or one per feature (k,). x (n, k), squares (n, D) → w (k, D), b (D,)."""
-    rho = torch.as_tensor(penalty, dtype=x.dtype).expand(x.shape[1])[:, None]
+    ``penalty`` ρ one number, one per feature (k,) or one per feature and output (k, D); an infinite ρ_j
+    leaves feature j out (w_j = 0). x (n, k), squares (n, D) → w (k, D), b (D,)."""
+    rho = torch.as_tensor(penalty, dtype=x.dtype)
+    rho = (rho.expand(x.shape[1])[:, None] if rho.dim() < 2 else rho).expand(x.shape[1], squares.shape[1])
+    keep = torch.isfinite(rho).to(x.dtype)
+    rho = torch.where(keep > 0, rho, torch.zeros_like(rho))
     w = torch.zeros(x.shape[1], squares.shape[1], dtype=x.dtype, requires_grad=True)
     b = squares.mean(0).clamp_min(1e-30).log().requires_grad_(True)
     opt = torch.optim.LBFGS([w, b], max_iter=500, tolerance_grad=1e-10, line_search_fn="strong_wolfe")
 
     def objective():
         opt.zero_grad()
-        s = x @ w + b
+        s = x @ (w * keep) + b
         loss = (0.5 * (s + squares * torch.exp(-s))).mean(0).sum() + 0.5 * (rho * w ** 2).sum()
         loss.backward()
         return loss
 
     opt.step(objective)
-    return w.detach(), b.detach()
+    return (w * keep).detach(), b.detach()
 
 
 def sequence_groups(loader: WindowLoader) -> torch.Tensor:
@@ -89,8 +97,9 @@ def sequence_groups(loader: WindowLoader) -> torch.Tensor:
 
 
 def held_out_nll(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor, penalties=PENALTIES) -> torch.Tensor:
-    """(P, D): per penalty (a number or one per feature) and output, ``Σ ½(s + r² e^{−s})`` over every frame,
-    each group of ``groups`` (n,) predicted by :func:`fit_log_variance` fitted without it.
+    """(P, D): per penalty (a number, one per feature, or one per feature and output) and output,
+    ``Σ ½(s + r² e^{−s})`` over every frame, each group of ``groups`` (n,) predicted by :func:`fit_log_variance`
+    fitted without it.
     x (n, k) standardised, squares (n, D)."""
     scores = []
     for rho in penalties:
@@ -149,10 +158,13 @@ def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tens
     """The power law ``s = c₀ + G [log(|μ| + ε), sensors]`` fitted to squared residuals (module docstring):
     ε = c·mean|μ| with the fraction c whose best penalties give the least :func:`held_out_nll` summed over
     the outputs; per output d a penalty ρ_d on the motion gains and, with ``sensors``, its own ρ'_d on the
-    sensor gains (the pair with the least held-out NLL: a sensor signal is kept where the motion's gains
-    overfit); with one group (nothing to validate on), the largest c and penalties.
+    sensor gains, and whether d reads all six motions or its own axis alone (:func:`penalty_matrix`): the
+    candidate with the least held-out NLL (a sensor signal is kept where the motion's gains overfit, and
+    cross-axis gains that do not carry to a held-out sequence are left out); with one group (nothing to
+    validate on), the largest c and penalties.
     mu, squares (n, 6), groups (n,), sensors (n, k) or None → ε (6,), G (6, 6 + k), c₀ (6,),
-    ``{"floor_fraction", "penalties", "sensor_penalties"}`` (the last None without sensors)."""
+    ``{"floor_fraction", "penalties", "sensor_penalties", "motion_inputs"}`` (sensor penalties None without
+    sensors; motion inputs ``"own"`` or ``"all"`` per output)."""
 
     def features(floor: torch.Tensor) -> torch.Tensor:
         f = motion_features(mu, floor)
@@ -171,16 +183,30 @@ def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tens
             if best is None or total < best[0]:
                 best = (total, fraction, x)
         _, c, x = best
-        pairs = [(float(a), float(b)) for a in penalties for b in (penalties if k else (a,))]
-        vectors = [torch.tensor([a] * 6 + [b] * k, dtype=mu.dtype) for a, b in pairs]
-        per_output = [vectors[i] for i in held_out_nll(x, squares, groups, vectors).argmin(0).tolist()]
+        candidates = [penalty_matrix(a, b, k, D, own, mu.dtype) for a in penalties
+                      for b in (penalties if k else (a,)) for own in (False, True)]
+        best_index = held_out_nll(x, squares, groups, candidates).argmin(0).tolist()
+        per_output = [candidates[i][:, d] for d, i in enumerate(best_index)]
     floor = c * mu.abs().mean(0)
     x, mean, std = _standardise(features(floor))
     w, b = fit_per_output(x, squares, per_output)
     gain = (w / std[:, None]).T  # x w + b with x = (f − mean) / std is G f + c₀
+    motion = [v[:6] for v in per_output]
     return floor, gain, b - (mean / std) @ w, {
-        "floor_fraction": float(c), "penalties": [float(v[0]) for v in per_output],
-        "sensor_penalties": [float(v[6]) for v in per_output] if k else None}
+        "floor_fraction": float(c), "penalties": [float(v[d]) for d, v in enumerate(motion)],
+        "sensor_penalties": [float(v[6]) for v in per_output] if k else None,
+        "motion_inputs": ["own" if bool(torch.isinf(v).sum() == 5) else "all" for v in motion]}
+
+
+def penalty_matrix(motion: float, sensors: float, k: int, outputs: int, own: bool, dtype) -> torch.Tensor:
+    """(6 + k, outputs) penalties: ``motion`` on the six log-motion gains and ``sensors`` on the k sensor
+    gains of every output; with ``own``, output d reads only its own motion (the other five gains left out,
+    an infinite penalty): an odometer's error on an axis growing with what it measures on that axis."""
+    rho = torch.tensor([motion] * 6 + [sensors] * k, dtype=dtype)[:, None].repeat(1, outputs)
+    if own:
+        cross = ~torch.eye(6, outputs, dtype=torch.bool)
+        rho[:6][cross] = math.inf
+    return rho
 
 
 def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=PENALTIES, fractions=FLOOR_FRACTIONS,

@@ -24,10 +24,12 @@ from .laplace_step import POSE_LABELS, UncertaintyConfig, condition_items, degra
 from .plots import plot_error_boxes, plot_sweep
 from .uncertainty import summarise
 
-#: the demo's reduced sweep: today's severity and the harshest, of the corruptions that cost the most
-QUICK_SWEEP = {"occlusion": (200.0, 376.0), "missing_images": (3, 10), "gyro_bias": (0.005, 0.05)}
-#: posterior samples per prediction in the demo's reduced sweep
+#: the demo's reduced sweep: the harshest severity of the three corruptions that cost the most (the full sweep:
+#: `python -m examples.vio_mha sweep`)
+DEMO_SWEEP = {"occlusion": (376.0,), "missing_images": (10,), "gyro_bias": (0.05,)}
+#: posterior samples per prediction in the demo's reduced sweep (``demo --quick``: the quick one)
 DEMO_SWEEP_SAMPLES = 10
+QUICK_SWEEP_SAMPLES = 4
 #: a cell is judged (z-score range, tracking) from this many hit intervals up
 MIN_INTERVALS = 100
 VISION = ("occlusion", "noise_blur", "missing_images")

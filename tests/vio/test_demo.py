@@ -83,12 +83,12 @@ def test_quick_demo_summaries_are_ratios_of_the_same_intervals_and_the_paper_s_i
 
 @pytest.mark.slow
 def test_quick_demo_sweep_holds_the_reduced_cells_and_its_checks(demo):
-    from examples.vio_mha.sweep import QUICK_SWEEP, sweep_checks
+    from examples.vio_mha.sweep import DEMO_SWEEP, sweep_checks
 
     sweep = json.loads((demo / "sweep" / "sweep.json").read_text())
     cells = sweep["cells"]
     for conf in ("main", "paper"):
-        for name, severities in QUICK_SWEEP.items():
+        for name, severities in DEMO_SWEEP.items():
             mine = [c for c in cells if c["configuration"] == conf and c["corruption"] == name]
             assert len(mine) == 6 * len(severities)
     assert sweep["checks"] == sweep_checks(cells)

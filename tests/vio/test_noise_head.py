@@ -17,6 +17,7 @@ from examples.vio_mha.noise_head import (
     fit_noise_head,
     motion_features,
     noise_fit_data,
+    penalty_matrix,
     sequence_groups,
 )
 from examples.vio_mha.train import eval_loader
@@ -217,3 +218,27 @@ def test_the_sensor_gains_have_their_own_penalty_so_overfitting_motion_gains_do_
     _, gain, _, chosen = fit_motion_noise(mu, r ** 2, groups, fractions=(0.1,), sensors=sensors)
     assert float(gain[:, 6].mean()) == pytest.approx(math.log(4), abs=0.25) and float(gain[:, 6].min()) > 0.8
     assert min(chosen["penalties"]) > max(chosen["sensor_penalties"])
+
+
+def test_own_axis_motion_is_chosen_where_cross_axis_gains_do_not_carry_and_all_where_they_do():
+    """Synthetic truth: output 0's log-variance is 2 log|μ_0| plus a cross-axis term on log|μ_1| whose sign
+    flips from one sequence to the next (it cannot carry to a held-out sequence), so leave-one-sequence-out
+    keeps output 0 on its own axis; output 3's variance really grows with |μ_4| (the same in every sequence),
+    so it reads all axes, and its gain on log|μ_4| is the true 2. The penalty matrix leaves out exactly the
+    five cross-axis gains."""
+    gen = torch.Generator().manual_seed(2)
+    n, groups = 4000, torch.arange(4000) % 4
+    mu = 10.0 ** (torch.rand(n, 6, generator=gen, dtype=torch.float64) * 3 - 3)
+    sign = torch.where(groups % 2 == 0, 1.0, -1.0).double()
+    log_var = torch.zeros(n, 6, dtype=torch.float64)
+    log_var[:, 0] = 2 * mu[:, 0].log() + 2.5 * sign * (mu[:, 1].log() - mu[:, 1].log().mean())
+    log_var[:, 3] = 2 * mu[:, 4].log()
+    r = (log_var / 2).exp() * torch.randn(n, 6, generator=gen, dtype=torch.float64)
+    floor, gain, _, chosen = fit_motion_noise(mu, r ** 2, groups, fractions=(1e-3,))
+    assert chosen["motion_inputs"][0] == "own" and chosen["motion_inputs"][3] == "all"
+    assert gain[0, 1:6].abs().max() == 0.0  # left out, not merely small
+    assert gain[0, 0] == pytest.approx(2.0, abs=0.15)
+    assert gain[3, 4] == pytest.approx(2.0, abs=0.15)
+    rho = penalty_matrix(0.1, 1.0, 3, 6, True, torch.float64)
+    assert rho.shape == (9, 6) and torch.isinf(rho).sum() == 30
+    assert torch.isfinite(rho[:6].diagonal()).all() and (rho[6:] == 1.0).all()
