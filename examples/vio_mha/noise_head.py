@@ -66,27 +66,68 @@ def sensor_fit_data(loader) -> torch.Tensor:
 Penalty = float | torch.Tensor
 
 
+def _penalty_tensor(penalty: Penalty, k: int, D: int, dtype: torch.dtype) -> torch.Tensor:
+    """``penalty`` (a number, (k,) or (k, D)) as a (k, D) tensor."""
+    rho = torch.as_tensor(penalty, dtype=dtype)
+    return (rho.expand(k)[:, None] if rho.dim() < 2 else rho).expand(k, D)
+
+
+def fit_log_variances(x: torch.Tensor, squares: torch.Tensor, penalties: torch.Tensor, max_iter: int = 100,
+                      tol: float = 1e-7) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`fit_log_variance` at P penalties at once: damped Newton on the P·D independent convex problems,
+    each step halved until its own objective does not rise, to ``max|gradient| < tol``. With β = [w; b] and
+    u = r² e^{−s}: gradient ``X̃ᵀ ½(1 − u) / n + ρ w``, Hessian ``X̃ᵀ diag(½u) X̃ / n + diag(ρ)``, X̃ = [x, 1].
+    x (n, k), squares (n, D), penalties (P, k, D) → w (P, k, D), b (P, D)."""
+    n, k = x.shape
+    P, D = penalties.shape[0], squares.shape[1]
+    keep = torch.cat([torch.isfinite(penalties), torch.ones(P, 1, D, dtype=torch.bool)], 1).transpose(1, 2)
+    rho = torch.cat([torch.where(torch.isfinite(penalties), penalties, torch.zeros_like(penalties)),
+                     torch.zeros(P, 1, D, dtype=x.dtype)], 1).transpose(1, 2)  # (P, D, k+1), the intercept free
+    X = torch.cat([x, torch.ones(n, 1, dtype=x.dtype)], 1)  # (n, k+1)
+    r2 = squares.T[None]  # (1, D, n)
+    beta = torch.zeros(P, D, k + 1, dtype=x.dtype)
+    beta[..., -1] = squares.mean(0).clamp_min(1e-30).log()
+    mask = keep.to(x.dtype)
+
+    def objective(bt: torch.Tensor) -> torch.Tensor:  # (P, D)
+        s_ = bt @ X.T
+        return (0.5 * (s_ + r2 * torch.exp(-s_))).mean(-1) + 0.5 * (rho * bt ** 2).sum(-1)
+
+    value = objective(beta)
+    eye = torch.eye(k + 1, dtype=x.dtype)
+    for _ in range(max_iter):
+        u = r2 * torch.exp(-(beta @ X.T))  # (P, D, n)
+        grad = (0.5 * (1 - u)) @ X / n + rho * beta
+        grad = grad * mask
+        if float(grad.abs().max()) < tol:
+            break
+        hess = (X.T * (0.5 * u[..., None, :])) @ X / n + torch.diag_embed(rho)
+        # a left-out feature: identity row and column, zero gradient, so its coefficient stays 0
+        hess = hess * (mask[..., :, None] * mask[..., None, :]) + torch.diag_embed(1 - mask) * eye
+        step = -torch.linalg.solve(hess, grad[..., None])[..., 0]
+        t = torch.ones(P, D, dtype=x.dtype)
+        for _ in range(30):
+            trial = objective(beta + t[..., None] * step)
+            worse = ~(trial <= value)
+            if not bool(worse.any()):
+                break
+            t = torch.where(worse, t / 2, t)
+        trial = objective(beta + t[..., None] * step)
+        accept = trial < value
+        if not bool(accept.any()):
+            break  # at the optimum to rounding
+        beta = torch.where(accept[..., None], beta + t[..., None] * step, beta)
+        value = torch.where(accept, trial, value)
+    return (beta[..., :k] * mask[..., :k]).transpose(1, 2).contiguous(), beta[..., k]
+
+
 def fit_log_variance(x: torch.Tensor, squares: torch.Tensor, penalty: Penalty) -> tuple[torch.Tensor, torch.Tensor]:
     """``argmin_{w, b} mean_i ½(s_i + r²_i e^{−s_i}) + ½ Σ_j ρ_j w_j²`` with ``s = x w + b``, per output (convex);
     ``penalty`` ρ one number, one per feature (k,) or one per feature and output (k, D); an infinite ρ_j
     leaves feature j out (w_j = 0). x (n, k), squares (n, D) → w (k, D), b (D,)."""
-    rho = torch.as_tensor(penalty, dtype=x.dtype)
-    rho = (rho.expand(x.shape[1])[:, None] if rho.dim() < 2 else rho).expand(x.shape[1], squares.shape[1])
-    keep = torch.isfinite(rho).to(x.dtype)
-    rho = torch.where(keep > 0, rho, torch.zeros_like(rho))
-    w = torch.zeros(x.shape[1], squares.shape[1], dtype=x.dtype, requires_grad=True)
-    b = squares.mean(0).clamp_min(1e-30).log().requires_grad_(True)
-    opt = torch.optim.LBFGS([w, b], max_iter=500, tolerance_grad=1e-10, line_search_fn="strong_wolfe")
-
-    def objective():
-        opt.zero_grad()
-        s = x @ (w * keep) + b
-        loss = (0.5 * (s + squares * torch.exp(-s))).mean(0).sum() + 0.5 * (rho * w ** 2).sum()
-        loss.backward()
-        return loss
-
-    opt.step(objective)
-    return (w * keep).detach(), b.detach()
+    rho = _penalty_tensor(penalty, x.shape[1], squares.shape[1], x.dtype)
+    w, b = fit_log_variances(x, squares, rho[None])
+    return w[0], b[0]
 
 
 def sequence_groups(loader: WindowLoader) -> torch.Tensor:
@@ -99,18 +140,15 @@ def sequence_groups(loader: WindowLoader) -> torch.Tensor:
 def held_out_nll(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor, penalties=PENALTIES) -> torch.Tensor:
     """(P, D): per penalty (a number, one per feature, or one per feature and output) and output,
     ``Σ ½(s + r² e^{−s})`` over every frame, each group of ``groups`` (n,) predicted by :func:`fit_log_variance`
-    fitted without it.
-    x (n, k) standardised, squares (n, D)."""
-    scores = []
-    for rho in penalties:
-        held = torch.zeros(squares.shape[1], dtype=x.dtype)
-        for k in groups.unique().tolist():
-            out = groups == k
-            w, b = fit_log_variance(x[~out], squares[~out], rho)
-            s = x[out] @ w + b
-            held = held + (0.5 * (s + squares[out] * torch.exp(-s))).sum(0)
-        scores.append(held)
-    return torch.stack(scores)
+    fitted without it (all P in one :func:`fit_log_variances` per group). x (n, k) standardised, squares (n, D)."""
+    rho = torch.stack([_penalty_tensor(p, x.shape[1], squares.shape[1], x.dtype) for p in penalties])
+    held = torch.zeros(len(penalties), squares.shape[1], dtype=x.dtype)
+    for k in groups.unique().tolist():
+        out = groups == k
+        w, b = fit_log_variances(x[~out], squares[~out], rho)
+        s = torch.einsum("nk,pkd->pnd", x[out], w) + b[:, None, :]
+        held = held + (0.5 * (s + squares[out] * torch.exp(-s))).sum(1)
+    return held
 
 
 def choose_penalties(x: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor,
