@@ -11,7 +11,7 @@ from .posterior import Hyperparameters, Posterior, load_posterior
 from .predictive import Prediction, SampledOutputs
 from .splits import region_split
 from .student_t import StudentTLikelihood
-from .tuning import TuneResult, tune
+from .tuning import InterpolationWarning, TuneResult, tune
 
 __version__ = "0.1.0"
 
@@ -21,6 +21,7 @@ __all__ = [
     "GLMVariance",
     "GaussianLikelihood",
     "HeteroscedasticGaussianLikelihood",
+    "InterpolationWarning",
     "LaplaceEnsemble",
     "Hyperparameters",
     "LayerRule",

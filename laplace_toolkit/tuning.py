@@ -4,10 +4,14 @@ and N (``scale``), one small function per strategy:
 - ``"evidence"`` (``tune(post)``): τ and σ² maximise the Laplace evidence of the training data (:mod:`.evidence`).
 - ``"evidence+nll"``: τ and σ² maximise ``log p(D_train) + log p(D_val | D_train)``, the evidence plus the
   log predictive likelihood of the validation data.
-- ``"predictive"``: τ and σ² maximise ``log p(D_val | D_train)`` alone, the conditional marginal likelihood.
+- ``"predictive"``: τ and σ² maximise ``log p(D_val | D_train)`` alone, the conditional marginal likelihood,
+  with τ ≤ ``P / ‖θ*‖²`` (:func:`largest_supported_prior`) and σ² ≥ the MAP's training residual σ².
   When the MAP interpolates its training data, the evidence explains the held-out error as noise (KFAC's
   log-determinant counts more well-determined directions than there are data) or leaves the directions the
-  data do not determine at a prior too wide; the validation likelihood does neither.
+  data do not determine at a prior too wide; the validation likelihood does neither. The two bounds are what
+  the training data still say: a prior tighter than the MAP's own weights would make them improbable, and the
+  noise is no smaller than what the fit left on its own data; without them a validation split buys sharpness
+  on its rows at the price of the variance away from them.
 - ``"auto"`` (``tune(post, val_loader)``): ``"evidence+nll"`` or ``"predictive"``, whichever predicts
   held-out validation rows better in a K-fold cross-validation over the validation set, then refitted on all
   of it (docs/tuning.md has the measurements).
@@ -21,7 +25,8 @@ output's σ_d² (:mod:`.output_noise`). The validation objectives and their eval
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, replace
 from typing import Iterable
 
 import optuna
@@ -33,14 +38,17 @@ from .evidence import (
     maximise_evidence,
     maximise_layer_evidence,
     maximise_output_noise_evidence,
+    noise_range,
     widened_noise_range,
 )
+from .layer_prior import layer_statistics
 from .output_noise import set_output_noise
 from .posterior import DEFAULT_METHOD, Posterior
 from .study import best_trial, run_study
 from .validation import OBJECTIVES, Objective, ValidationEvaluator, objective_function
 
-__all__ = ["GP_MIN_EVALUATION_SECONDS", "OBJECTIVES", "TuneResult", "ValidationEvaluator", "default_sampler", "tune"]
+__all__ = ["GP_MIN_EVALUATION_SECONDS", "INTERPOLATION_RATIO", "OBJECTIVES", "InterpolationWarning", "TuneResult",
+           "ValidationEvaluator", "default_sampler", "largest_supported_prior", "tune"]
 
 #: the default sampler is Optuna's GPSampler when one objective evaluation takes at least this long, TPE when
 #: it is faster: GP's own cost, ≈ 0.1 s a trial on 2 cores, is then at most a fifth of the trial, while TPE's is
@@ -110,12 +118,31 @@ def _fit_evidence_nll(search: SearchBox, ev: ValidationEvaluator, rows: Tensor |
     return search.minimise(lambda t, s: -post.log_evidence(None, t, s) - _rows_ll(ev, t, s, rows), [start], tol)
 
 
+def largest_supported_prior(post: Posterior) -> float:
+    """``P / Σ_l ρ_l ‖θ*_l‖²``: the τ at which the prior's expected ``Σ_l τ_l ‖θ_l‖²`` equals the MAP's, the largest
+    at which the evidence can be stationary (there ``τ = γ / Σ_l ρ_l ‖θ*_l‖²`` with γ ≤ P well-determined
+    directions; ρ_l = 1 without per-layer priors)."""
+    hp = post.hyperparameters
+    sizes, norms = layer_statistics(post)
+    weighted = sum(hp.layer_prior(layer) / hp.prior_precision * norms[layer] for layer in sizes)
+    return sum(sizes.values()) / weighted if weighted > 0 else math.inf
+
+
 def _fit_predictive(search: SearchBox, ev: ValidationEvaluator, rows: Tensor | None,
                     start: tuple[float, float], tol: float = 1e-4) -> tuple[float, float, float]:
-    """``−Σ_rows log p(y_val | D_train; τ, σ²)`` minimised from the better of the evidence's maximum and its τ
-    with the validation residuals' σ²."""
+    """``−Σ_rows log p(y_val | D_train; τ, σ²)`` minimised over τ ≤ :func:`largest_supported_prior` and σ² ≥ the
+    MAP's training residual σ², from the better of the evidence's maximum and its τ with the validation
+    residuals' σ² (each moved into those bounds)."""
+    post = search.posterior
+    lo, hi = search.prior_bounds
+    cap = max(lo, min(hi, largest_supported_prior(post)))
+    n_lo, n_hi = search.noise_bounds or noise_range(post)
+    floor = min(n_hi, max(n_lo, post.residual_noise_scale()))
+    search = replace(search, prior_bounds=(lo, cap), noise_bounds=(floor, n_hi))
     f = lambda t, s: -_rows_ll(ev, t, s, rows)  # noqa: E731
-    starts = [start, (start[0], ev.residual_noise_scale())]
+    tau = min(start[0], cap)
+    noises = [start[1], ev.residual_noise_scale()] if search.learn_noise else [post.noise_scale]
+    starts = [(tau, max(s2, floor) if search.learn_noise else s2) for s2 in noises]
     return search.minimise(f, [min(starts, key=lambda p: f(*p))], tol)
 
 
@@ -175,6 +202,29 @@ def _set_layer_priors(search: SearchBox) -> float:
     return best.log_evidence
 
 
+class InterpolationWarning(UserWarning):
+    """``tune(post)``'s evidence put σ² far above the MAP's training residual σ²: the MAP interpolates its training
+    data, and the evidence explains the error on new points as noise (docs/tuning.md, "Over-parameterised
+    networks"). ``tune(post, val_loader)`` measures that error on held-out data."""
+
+
+#: ``tune(post)`` warns when the evidence's σ² is at least this many times the training residual σ²: at the
+#: evidence's stationary point ``RSS/σ² = n − γ``, so the ratio is ``n / (n − γ)`` and 10 means that the
+#: well-determined directions γ use up 90 % of the n observations
+INTERPOLATION_RATIO = 10.0
+
+
+def _warn_if_interpolating(post: Posterior) -> None:
+    residual = post.residual_noise_scale()
+    ratio = post.noise_scale / residual if residual > 0 else math.inf
+    if ratio >= INTERPOLATION_RATIO:
+        warnings.warn(
+            f"tune(post): the evidence sets the noise σ² = {post.noise_scale:.3g}, {ratio:.3g}× the MAP's training "
+            f"residual σ² ({residual:.3g}): the MAP interpolates its training data and the evidence explains the "
+            f"error on new points as noise. Pass held-out data, tune(post, val_loader) (docs/tuning.md, "
+            f"'Over-parameterised networks').", InterpolationWarning, stacklevel=3)
+
+
 def _tune_evidence(search: SearchBox, layer: bool) -> TuneResult:
     """``"evidence"``: the maximum of the Laplace evidence (:func:`laplace_toolkit.evidence.maximise_evidence`), over
     one τ_l per layer with ``layer``."""
@@ -182,10 +232,14 @@ def _tune_evidence(search: SearchBox, layer: bool) -> TuneResult:
     initial = -post.log_evidence()
     if layer:
         value = _set_layer_priors(search)
+        if search.learn_noise:
+            _warn_if_interpolating(post)
         return TuneResult(post.scale, post.prior_precision, -value, initial, None, post.noise_scale,
                           objective="evidence", layer_prior_precision=_layer_priors(post))
     best = maximise_evidence(post, search.prior_bounds, learn_noise=search.learn_noise)
     post.prior_precision, post.noise_scale = best.prior_precision, best.noise_scale
+    if search.learn_noise:
+        _warn_if_interpolating(post)
     return TuneResult(post.scale, best.prior_precision, -best.log_evidence, initial, None, best.noise_scale,
                       objective="evidence")
 
@@ -220,7 +274,8 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
          prior: str = "scalar", noise: str = "shared") -> TuneResult:
     """Tune the posterior's hyperparameters and set them on it; the obvious call needs no keyword.
 
-    ``tune(post)``: τ and the noise level σ² maximise the Laplace evidence (no validation data; N stays).
+    ``tune(post)``: τ and the noise level σ² maximise the Laplace evidence (no validation data; N stays); it
+    warns (:class:`InterpolationWarning`) when that σ² is ≥ :data:`INTERPOLATION_RATIO` × the training residual σ².
     ``tune(post, val_loader)``: τ and σ² by ``objective="auto"``: the evidence plus the validation log
     likelihood, or the validation log likelihood alone, whichever cross-validates better on the validation
     rows (the second wins when the MAP interpolates its training data; N stays).
@@ -238,7 +293,8 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
             geometric mean of the σ_d² and ``posterior.noise_variance`` holds them.
         objective: default ``"evidence"`` without and ``"auto"`` with ``val_loader``. Deterministic
             strategies over (τ, σ²): ``"evidence"``, ``"evidence+nll"`` (``log p(D_train) + log p(D_val |
-            D_train)``), ``"predictive"`` (``log p(D_val | D_train)``), ``"auto"`` (one of the last two by
+            D_train)``), ``"predictive"`` (``log p(D_val | D_train)``, τ ≤ ``P / ‖θ*‖²`` and σ² ≥ the training
+            residual σ²), ``"auto"`` (one of the last two by
             :data:`CV_FOLDS`-fold cross-validation). The paper's recipe, an Optuna study over (N, τ) by a
             validation objective alone (σ² fixed): ``"nll"`` (Gaussian NLL of ``total_variance``), ``"crps"``,
             ``"calibration"`` (miscalibration area), or a callable ``(Prediction, targets) -> float``;

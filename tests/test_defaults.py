@@ -2,6 +2,7 @@
 LSTM + attention model with sequence outputs, small (dense posterior) and large (KFAC)."""
 
 import functools
+import warnings
 
 import pytest
 import torch
@@ -89,3 +90,41 @@ def test_tune_with_validation_does_not_collapse_when_the_map_interpolates(struct
     new = lt.tune(post, [val])
     assert new.objective == "predictive"
     assert nll(new.prior_precision, new.noise_scale) <= grid + 0.1
+
+
+@pytest.mark.parametrize("structure", ["kfac", "diag"])
+def test_tune_without_validation_data_warns_when_the_map_interpolates(structure):
+    """``tune(post)`` on the interpolating network warns (InterpolationWarning) with the ratio of the evidence's σ²
+    to the training residual σ², computed here from the network's own residuals; a MAP that fits its data
+    without interpolating (1→50→1 tanh on 120 noisy points) gets no warning. (The full posterior's evidence on
+    this network keeps σ² at 4× the residual, γ ≈ 0.76·n, and fails by a prior too wide instead: no warning.)"""
+    import re
+
+    from laplace_toolkit.tuning import INTERPOLATION_RATIO
+
+    model, train, _, _ = _interpolating_network()
+    post = lt.fit_laplace(model, [train], structure=structure, progress=False)
+    with pytest.warns(lt.InterpolationWarning) as record:
+        r = lt.tune(post)
+    with torch.no_grad():
+        residual = float((model(train[0]) - train[1]).pow(2).mean())
+    ratio = r.noise_scale / residual
+    assert ratio >= INTERPOLATION_RATIO
+    shown = float(re.search(r", ([0-9.e+]+)× the MAP", str(record[0].message)).group(1))
+    assert shown == pytest.approx(ratio, rel=1e-2)
+
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(120, 1, generator=g, dtype=torch.float64) * 8
+    y = torch.sin(x) + 0.3 * torch.randn(x.shape, generator=g, dtype=torch.float64)
+    smooth = torch.nn.Sequential(torch.nn.Linear(1, 50), torch.nn.Tanh(), torch.nn.Linear(50, 1)).double()
+    opt = torch.optim.Adam(smooth.parameters(), lr=1e-2)
+    for _ in range(1000):
+        opt.zero_grad()
+        ((smooth(x) - y) ** 2).mean().backward()
+        opt.step()
+    post = lt.fit_laplace(smooth, [(x, y)], structure=structure, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", lt.InterpolationWarning)
+        r = lt.tune(post)
+    assert r.noise_scale / post.residual_noise_scale() < INTERPOLATION_RATIO

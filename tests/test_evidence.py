@@ -10,7 +10,7 @@ from torch import nn
 
 import laplace_toolkit as lt
 from laplace_toolkit.batches import call
-from laplace_toolkit.tuning import ValidationEvaluator
+from laplace_toolkit.tuning import ValidationEvaluator, largest_supported_prior
 from tests.dense import dense_fisher
 
 PREC = torch.tensor([2.0, 0.5], dtype=torch.float64)
@@ -212,14 +212,61 @@ def test_predictive_tuning_is_the_dense_maximum_of_the_validation_likelihood(str
 
     grid = [(a / 2, b / 2) for a in range(-8, 12) for b in range(-12, 4)]  # τ 1e-4…1e6, σ² 1e-6…1e2
     start = min(grid, key=neg)
-    res = optimize.minimize(neg, start, method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12})
-    assert -10 < res.x[1] < 1  # an interior maximum (this problem has one; σ² → 0 is a ridge on others)
+    free = optimize.minimize(neg, start, method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-12})
+    # τ is kept at most P / ‖θ*‖² (the largest τ at which the evidence can be stationary); here it binds
+    cap = math.log10(x.shape[1] / float(theta.pow(2).sum()))
+    assert largest_supported_prior(post) == pytest.approx(10 ** cap, rel=1e-12)
+    assert free.x[0] > cap + 0.05
+    res = optimize.minimize(neg, [min(start[0], cap - 0.1), start[1]], method="Nelder-Mead",
+                            bounds=[(-4, cap), (-12, 2)], options={"xatol": 1e-8, "fatol": 1e-12})
+    assert -10 < res.x[1] < 1  # an interior maximum in σ² (this problem has one; σ² → 0 is a ridge on others)
     result = lt.tune(post, [(xv, yv)], objective="predictive")
     assert result.objective == "predictive"
     assert math.log10(result.prior_precision) == pytest.approx(res.x[0], abs=2e-3)
     assert math.log10(result.noise_scale) == pytest.approx(res.x[1], abs=2e-3)
     assert result.value == pytest.approx(res.fun, rel=1e-6)
     assert (post.prior_precision, post.noise_scale) == (result.prior_precision, result.noise_scale)
+
+
+def test_predictive_tuning_keeps_the_noise_above_the_training_residuals():
+    """σ² is at least the MAP's training residual σ² (whose expectation, σ²·(1 − γ/n), is below the noise): with
+    validation targets far less noisy than the training ones the bound binds, and the result is the dense maximum
+    of the validation likelihood over τ with σ² on it."""
+    g = torch.Generator().manual_seed(3)
+    n, p = 80, 4
+    w = torch.randn(p, generator=g, dtype=torch.float64)
+    x, xv = torch.randn(n, p, generator=g, dtype=torch.float64), torch.randn(40, p, generator=g, dtype=torch.float64)
+    y = (x @ w + 0.5 * torch.randn(n, generator=g, dtype=torch.float64))[:, None]
+    yv = (xv @ w + 0.01 * torch.randn(40, generator=g, dtype=torch.float64))[:, None]
+    model = nn.Linear(p, 1, bias=False).double()
+    with torch.no_grad():
+        model.weight.copy_((torch.linalg.pinv(x) @ y).T)
+    theta = model.weight.detach()[0]
+    post = lt.fit_laplace(model, [(x, y)], structure="full", progress=False)
+    floor = float((y[:, 0] - x @ theta).pow(2).mean())
+    assert post.residual_noise_scale() == pytest.approx(floor, rel=1e-10)
+    result = lt.tune(post, [(xv, yv)], objective="predictive")
+    assert result.noise_scale == pytest.approx(floor, rel=1e-9)
+    cap = math.log10(p / float(theta.pow(2).sum()))
+    res = optimize.minimize_scalar(
+        lambda a: -_dense_predictive_log_likelihood(x, xv, yv, theta, post.scale, 10 ** a, floor),
+        bounds=(-4, cap), method="bounded", options={"xatol": 1e-9})
+    assert math.log10(result.prior_precision) == pytest.approx(res.x, abs=2e-3)
+
+
+def test_largest_supported_prior_weighs_each_layer_by_its_prior_ratio():
+    """``P / Σ_l ρ_l ‖θ*_l‖²``, by hand, with and without per-layer ratios."""
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(3, 5), nn.Tanh(), nn.Linear(5, 1)).double()
+    x = torch.randn(20, 3, dtype=torch.float64)
+    post = lt.fit_laplace(model, [(x, model(x).detach())], structure="diag", progress=False)
+    norms = [sum(float(q.detach().pow(2).sum()) for q in m.parameters()) for m in (model[0], model[2])]
+    P = sum(q.numel() for q in model.parameters())
+    assert largest_supported_prior(post) == pytest.approx(P / sum(norms), rel=1e-12)
+    post.layer_prior_precision = {"0": 2.0, "2": 8.0}
+    tau = post.prior_precision  # the geometric mean of the layers' τ_l
+    assert largest_supported_prior(post) == pytest.approx(P / (2.0 / tau * norms[0] + 8.0 / tau * norms[1]),
+                                                          rel=1e-12)
 
 
 def test_auto_picks_the_strategy_that_cross_validates_better():
