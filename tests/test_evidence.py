@@ -174,17 +174,22 @@ def test_learn_noise_false_keeps_the_noise():
     assert post.noise_scale == 0.5
 
 
-def _interpolating_linear_problem(n=10, p=30, seed=0):
-    """More features than training points: θ* interpolates the training targets (minimum-norm solution)."""
+def _least_squares_problem(n, p, seed, noise=0.3, val_noise=0.3, n_val=60, w_scale=1.0):
+    """``y = x w + noise·ε`` (validation: ``val_noise``), θ* the least-squares (minimum-norm) solution."""
     g = torch.Generator().manual_seed(seed)
-    w = torch.randn(p, generator=g, dtype=torch.float64) / math.sqrt(p)
-    x, xv = torch.randn(n, p, generator=g, dtype=torch.float64), torch.randn(60, p, generator=g, dtype=torch.float64)
-    y = (x @ w + 0.3 * torch.randn(n, generator=g, dtype=torch.float64))[:, None]
-    yv = (xv @ w + 0.3 * torch.randn(60, generator=g, dtype=torch.float64))[:, None]
+    w = torch.randn(p, generator=g, dtype=torch.float64) * w_scale
+    x, xv = torch.randn(n, p, generator=g, dtype=torch.float64), torch.randn(n_val, p, generator=g, dtype=torch.float64)
+    y = (x @ w + noise * torch.randn(n, generator=g, dtype=torch.float64))[:, None]
+    yv = (xv @ w + val_noise * torch.randn(n_val, generator=g, dtype=torch.float64))[:, None]
     model = nn.Linear(p, 1, bias=False).double()
     with torch.no_grad():
         model.weight.copy_((torch.linalg.pinv(x) @ y).T)
     return model, x, y, xv, yv
+
+
+def _interpolating_linear_problem(n=10, p=30, seed=0):
+    """More features than training points: θ* interpolates the training targets (minimum-norm solution)."""
+    return _least_squares_problem(n, p, seed, w_scale=1 / math.sqrt(p))
 
 
 def _dense_predictive_log_likelihood(x, xv, yv, theta, N, tau, s2):
@@ -232,15 +237,8 @@ def test_predictive_tuning_keeps_the_noise_above_the_training_residuals():
     """σ² is at least the MAP's training residual σ² (whose expectation, σ²·(1 − γ/n), is below the noise): with
     validation targets far less noisy than the training ones the bound binds, and the result is the dense maximum
     of the validation likelihood over τ with σ² on it."""
-    g = torch.Generator().manual_seed(3)
-    n, p = 80, 4
-    w = torch.randn(p, generator=g, dtype=torch.float64)
-    x, xv = torch.randn(n, p, generator=g, dtype=torch.float64), torch.randn(40, p, generator=g, dtype=torch.float64)
-    y = (x @ w + 0.5 * torch.randn(n, generator=g, dtype=torch.float64))[:, None]
-    yv = (xv @ w + 0.01 * torch.randn(40, generator=g, dtype=torch.float64))[:, None]
-    model = nn.Linear(p, 1, bias=False).double()
-    with torch.no_grad():
-        model.weight.copy_((torch.linalg.pinv(x) @ y).T)
+    p = 4
+    model, x, y, xv, yv = _least_squares_problem(80, p, 3, noise=0.5, val_noise=0.01, n_val=40)
     theta = model.weight.detach()[0]
     post = lt.fit_laplace(model, [(x, y)], structure="full", progress=False)
     floor = float((y[:, 0] - x @ theta).pow(2).mean())
