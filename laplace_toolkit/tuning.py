@@ -219,10 +219,11 @@ def _warn_if_interpolating(post: Posterior) -> None:
     ratio = post.noise_scale / residual if residual > 0 else math.inf
     if ratio >= INTERPOLATION_RATIO:
         warnings.warn(
-            f"tune(post): the evidence sets the noise σ² = {post.noise_scale:.3g}, {ratio:.3g}× the MAP's training "
-            f"residual σ² ({residual:.3g}): the MAP interpolates its training data and the evidence explains the "
-            f"error on new points as noise. Pass held-out data, tune(post, val_loader) (docs/tuning.md, "
-            f"'Over-parameterised networks').", InterpolationWarning, stacklevel=3)
+            f"tune(post): the evidence sets the noise level σ² = {post.noise_scale:.3g}, {ratio:.3g}× the level of the "
+            f"MAP's training residuals ({residual:.3g}; both as post.noise_scale): the MAP interpolates its training "
+            f"data and the evidence explains the error on new points as noise. Pass held-out data, "
+            f"tune(post, val_loader) (docs/tuning.md, 'Over-parameterised networks').", InterpolationWarning,
+            stacklevel=3)
 
 
 def _tune_evidence(search: SearchBox, layer: bool) -> TuneResult:

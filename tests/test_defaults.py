@@ -32,8 +32,15 @@ def test_defaults_on_a_recurrent_attention_sequence_model(h, structure, fisher):
     post = lt.fit_laplace(model, train, progress=False)
     assert (post.structure, post.fisher, post.num_params) == (structure, fisher, P)
     for loader in (None, val):
-        r = lt.tune(post, loader)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            r = lt.tune(post, loader)
         assert (post.prior_precision, post.noise_scale) == (r.prior_precision, r.noise_scale)
+        # 29,378 KFAC parameters on 160 training outputs: the evidence takes the held-out error for noise
+        interpolating = loader is None and structure == "kfac"
+        assert any(issubclass(w.category, lt.InterpolationWarning) for w in caught) == interpolating
+        if interpolating:
+            assert r.noise_scale / post.residual_noise_scale() >= 10
     x = val[0][0]
     pred = post.predict(x)
     assert pred.mean.shape == pred.variance.shape == (8, 5, 2)
@@ -110,7 +117,7 @@ def test_tune_without_validation_data_warns_when_the_map_interpolates(structure)
         residual = float((model(train[0]) - train[1]).pow(2).mean())
     ratio = r.noise_scale / residual
     assert ratio >= INTERPOLATION_RATIO
-    shown = float(re.search(r", ([0-9.e+]+)× the MAP", str(record[0].message)).group(1))
+    shown = float(re.search(r", ([0-9.e+]+)× the level", str(record[0].message)).group(1))
     assert shown == pytest.approx(ratio, rel=1e-2)
 
     torch.manual_seed(0)
