@@ -14,6 +14,11 @@ from .models import MODEL_NAMES, get_preset
 #: epochs of ``demo --quick``: with 4, the quick world's MHA did not yet beat constant velocity (t_rel 46 %
 #: against 45 %); with 8 it does (32 %) and the quick demo takes 90 s
 QUICK_EPOCHS = 8
+#: the demo's Optuna trials and posterior samples per prediction (the ``uncertainty`` command's defaults are
+#: 15 and the paper's 30): the tuning is flat past its first trials (docs/vio.md), and 10 samples are what the
+#: sweep uses, so the demo fits in 15 minutes on 2 cores
+DEMO_TRIALS = 10
+DEMO_SAMPLES = 10
 
 
 def _common(p: argparse.ArgumentParser, data: bool = True) -> None:
@@ -161,6 +166,9 @@ def cmd_demo(args) -> int:
     configs = [c for c in configs if (out / "checkpoints" / f"{c.checkpoint}.pt").is_file()]
     if args.quick:
         configs = [replace(c, trials=4, samples=8, tune_samples=4) for c in configs]
+    else:
+        configs = [replace(c, trials=args.trials or DEMO_TRIALS, samples=args.samples or DEMO_SAMPLES)
+                   for c in configs]
     folders = {c.name: f"uncertainty/{c.name}" for c in configs}
     print("[4/5] Laplace posteriors (" + ", ".join(f"{c.name}: {c.checkpoint}" for c in configs)
           + "): fit, tune, sample")

@@ -63,7 +63,7 @@ class TrainConfig:
 
 TRAIN_PRESETS = {
     "paper": TrainConfig(),
-    "tiny": TrainConfig(epochs=15, batch_size=8, lr=1e-3, cosine=True),
+    "tiny": TrainConfig(epochs=10, batch_size=8, lr=1e-3, cosine=True, finetune_epochs=6),
 }
 
 
@@ -268,6 +268,9 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
         optimiser.load_state_dict(state["optimiser"])
         history, best_state, start = state["history"], state["best"], state["epoch"] + 1
     val_data = eval_loader(val, config.val_window, config.batch_size)
+    # the per-epoch model selection reads one preset's copy per window (a quarter of mixed data's cost);
+    # the noise head is refitted on every copy
+    select_data = mixed_eval_loader(val, config.val_window, config.batch_size, config.seed)
     t0 = time.perf_counter() - history["seconds"]
     for epoch in range(start, config.epochs):
         if config.cosine:
@@ -280,7 +283,7 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
         for (images, imu), y in bar:
             running.append(train_step(net, optimiser, likelihood, images, imu, y, config.grad_clip, device))
             bar.set_postfix(loss=f"{np.mean(running[-20:]):.4f}")
-        val_loss = validation_loss(model, val_data, likelihood, device)
+        val_loss = validation_loss(model, select_data, likelihood, device)
         history["train"].append(float(np.mean(running)))
         history["val"].append(val_loss)
         if val_loss < history["best_val"]:

@@ -35,7 +35,9 @@ class FlowNetEncoder(nn.Module):
             in_ch = out_ch
 
     def forward(self, pair: Tensor) -> Tensor:
-        x = pair
+        # channels-last memory: oneDNN's convolutions run about 20 % faster on it on the CPU (the values and
+        # shapes are the same; ``docs/vio.md``, "Timing")
+        x = pair.contiguous(memory_format=torch.channels_last)
         for name in CONV_NAMES:
             x = getattr(self, name)(x)
         return x.flatten(1)

@@ -151,7 +151,9 @@ class OdometryNet(nn.Module):
         """The core LSTM's input (B, T, D) for images (B, T+1, 3, H, W) and IMU (B, T, S, 6)."""
         b, t1 = images.shape[:2]
         t = t1 - 1
-        pairs = torch.cat([images[:, :-1], images[:, 1:]], dim=2).flatten(0, 1)  # (B·T, 6, H, W)
+        # (B·T, 6, H, W), stacked in channels-last memory, the layout the encoder runs in
+        hwc = images.movedim(2, -1)
+        pairs = torch.cat([hwc[:, :-1], hwc[:, 1:]], dim=-1).flatten(0, 1).movedim(-1, 1)
         v = self.visual(pairs).view(b, t, -1)
         if self.kind == "deepvo":
             return v
