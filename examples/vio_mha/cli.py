@@ -172,17 +172,19 @@ def cmd_demo(args) -> int:
     folders = {c.name: f"uncertainty/{c.name}" for c in configs}
     print("[4/5] Laplace posteriors (" + ", ".join(f"{c.name}: {c.checkpoint}" for c in configs)
           + "): fit, tune, sample")
-    reports, runs = {}, []
+    reports, runs, nominal_items = {}, [], {}
     for config in configs:
         model = load_model(out / "checkpoints" / f"{config.checkpoint}.pt", args.device)
-        reports[config.name] = run_uncertainty(data, model, out / folders[config.name], config, not args.quiet)
+        items: dict = {}
+        reports[config.name] = run_uncertainty(data, model, out / folders[config.name], config, not args.quiet, items)
+        nominal_items[config.name] = items["nominal"]
         runs.append((config, model, lt.load_posterior(out / folders[config.name] / "posterior.pt", model)))
     timings["uncertainty"] = time.perf_counter() - t
     t = time.perf_counter()
     print("[5/5] severity sweep (reduced: " + ", ".join(f"{k} {v}" for k, v in DEMO_SWEEP.items()) + ")")
     sweep = run_sweep(data, runs, out / "sweep", severities=DEMO_SWEEP,
                       samples=QUICK_SWEEP_SAMPLES if args.quick else DEMO_SWEEP_SAMPLES,
-                      progress=not args.quiet)
+                      progress=not args.quiet, nominal_items=nominal_items)
     timings["sweep"] = time.perf_counter() - t
     timings["total"] = sum(timings.values())
     path = write_report(out, ev, reports, timings, histories, args.preset, folders, sweep)

@@ -182,14 +182,19 @@ def summaries(per: dict[str, list[SequenceUncertainty]]) -> dict[str, dict]:
     return out
 
 
-def run_uncertainty(data, model, out: Path, config: UncertaintyConfig | None = None, progress: bool = True) -> dict:
+def run_uncertainty(data, model, out: Path, config: UncertaintyConfig | None = None, progress: bool = True,
+                    items: dict[str, list[SequenceUncertainty]] | None = None) -> dict:
     """Fit, tune and sample one configuration; figures, ``uncertainty.json`` and ``posterior.pt`` under
-    ``out``. The report's ``noise_correlation`` is what its sampled paths use (``rho``, ``bias`` per output)."""
+    ``out``. The report's ``noise_correlation`` is what its sampled paths use (``rho``, ``bias`` per output).
+    ``items``: a dict filled with every condition's :class:`SequenceUncertainty` list (the demo's sweep re-uses
+    the nominal one: the same posterior, samples and seed)."""
     config = config or UncertaintyConfig()
     out.mkdir(parents=True, exist_ok=True)
     post, info = fit_and_tune(data, model, config, progress)
     correlation = noise_correlation(model, post, data, config)
     per = sample_conditions(data, model, post, config, correlation)
+    if items is not None:
+        items.update(per)
     summary = summaries(per)
     degraded = config.degraded if config.degraded in per else list(per)[-1]
     for cond in ("nominal", degraded):

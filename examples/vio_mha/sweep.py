@@ -118,18 +118,26 @@ def sweep_checks(cells: list[dict], main: str = "main", paper: str = "paper") ->
 
 def run_sweep(data, runs: list[tuple[UncertaintyConfig, torch.nn.Module, object]], out: Path,
               corruption: str | None = None, sets: dict[str, float] | None = None,
-              severities: dict[str, tuple] | None = None, samples: int | None = None, progress: bool = True) -> dict:
+              severities: dict[str, tuple] | None = None, samples: int | None = None, progress: bool = True,
+              nominal_items: dict[str, list] | None = None) -> dict:
     """Evaluate every (configuration, model, posterior) of ``runs`` on every cell of :func:`sweep_cells`;
     writes ``sweep.json``, ``sweep.png`` and, per configuration, ``fig5_<name>.png`` (z and pitch std per
-    error bin, nominal against occlusion at the severity where occlusion costs most). Returns the report."""
+    error bin, nominal against occlusion at the severity where occlusion costs most). Returns the report.
+    ``nominal_items``: per configuration name, its nominal test items sampled from the same posterior and seed
+    (``laplace_step.run_uncertainty(items=...)``), used where they hold as many samples as the sweep draws;
+    the others are sampled here."""
     out.mkdir(parents=True, exist_ok=True)
     plan = sweep_cells(corruption, sets, severities)
     cells, fig5 = [], {}
     bar = tqdm(total=len(runs) * (len(plan) + 1), desc="sweep", disable=not progress)
     for config, model, post in runs:
-        nominal = condition_items(post, model, config, data.test,
-                                  {n: torch.ones(s.frames - 1, dtype=torch.bool) for n, s in data.test.items()},
-                                  "nominal", samples=samples)
+        reuse = (nominal_items or {}).get(config.name)
+        if reuse and all(u.samples.mean.shape[0] == (samples or config.samples) for u in reuse):
+            nominal = reuse
+        else:
+            nominal = condition_items(post, model, config, data.test,
+                                      {n: torch.ones(s.frames - 1, dtype=torch.bool) for n, s in data.test.items()},
+                                      "nominal", samples=samples)
         bar.update()
         worst = None
         for name, degradation, severity in plan:

@@ -77,6 +77,27 @@ def test_the_sweep_cells_are_the_root_mean_square_ratios_computed_by_numpy(world
         np.testing.assert_allclose([c["z_rms"] for c in mine], np.sqrt(((dm - y) ** 2 / dv).mean(0)), rtol=1e-4)
 
 
+def test_the_sweep_re_uses_nominal_items_that_hold_as_many_samples_as_it_draws(world, tmp_path):
+    data, model, post, config = world
+    severities = {"missing_images": (3,)}
+    fresh = run_sweep(data, [(config, model, post)], tmp_path / "fresh", severities=severities, progress=False)
+    hits = {n: torch.ones(s.frames - 1, dtype=torch.bool) for n, s in data.test.items()}
+    items = condition_items(post, model, config, data.test, hits, "nominal")
+    reused = run_sweep(data, [(config, model, post)], tmp_path / "reused", severities=severities, progress=False,
+                       nominal_items={config.name: items})
+    assert reused["cells"] == fresh["cells"]
+    # the given items are what the cells are taken against: a perturbed copy moves every error ratio
+    shifted = [replace(u, samples=lt.SampledOutputs(u.samples.mean + 0.01, u.samples.noise_variance)) for u in items]
+    moved = run_sweep(data, [(config, model, post)], tmp_path / "moved", severities=severities, progress=False,
+                      nominal_items={config.name: shifted})
+    assert all(a["error_ratio"] != b["error_ratio"] for a, b in zip(moved["cells"], fresh["cells"]))
+    # items of another sample count are not re-used: the sweep samples its own
+    other = condition_items(post, model, config, data.test, hits, "nominal", samples=5)
+    again = run_sweep(data, [(config, model, post)], tmp_path / "again", severities=severities, progress=False,
+                      nominal_items={config.name: other})
+    assert again["cells"] == fresh["cells"]
+
+
 def test_each_corruption_s_hit_mask_is_what_the_uncertainty_step_summarises(world):
     """Per vision corruption the items carry ``Hits.interval`` of that corruption and the outputs of the
     *degraded* sequences; the epistemic-only configuration's variance is the epistemic one."""
