@@ -165,7 +165,7 @@ def cmd_demo(args) -> int:
     configs = [_uncertainty_config(args, n) for n in ("main", "paper")]
     configs = [c for c in configs if (out / "checkpoints" / f"{c.checkpoint}.pt").is_file()]
     if args.quick:
-        configs = [replace(c, trials=4, samples=8, tune_samples=4) for c in configs]
+        configs = [replace(c, trials=4, samples=QUICK_SWEEP_SAMPLES, tune_samples=4) for c in configs]
     else:
         configs = [replace(c, trials=args.trials or DEMO_TRIALS, samples=args.samples or DEMO_SAMPLES)
                    for c in configs]
