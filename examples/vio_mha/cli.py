@@ -17,7 +17,7 @@ QUICK_EPOCHS = 8
 #: the demo's Optuna trials and posterior samples per prediction (the ``uncertainty`` command's defaults are
 #: 15 and the paper's 30): the tuning is flat past its first trials (docs/vio.md), and 10 samples are what the
 #: sweep uses, so the demo fits in 15 minutes on 2 cores
-DEMO_TRIALS = 10
+DEMO_TRIALS = 8
 DEMO_SAMPLES = 10
 
 

@@ -63,7 +63,7 @@ class TrainConfig:
 
 TRAIN_PRESETS = {
     "paper": TrainConfig(),
-    "tiny": TrainConfig(epochs=10, batch_size=8, lr=1e-3, cosine=True, finetune_epochs=6),
+    "tiny": TrainConfig(epochs=10, batch_size=8, lr=1e-3, cosine=True),
 }
 
 
