@@ -137,8 +137,8 @@ def make_case(name: str) -> Case:
             val = W.validation_batches(model, Xt)
             n = 40
             return Case(lambda: _tune_trials(post, val, parts[3], n), lambda: post.predict_loader(val), check)
-    if parts[0] == "seq":
-        model, loader = W.seq_workload()
+    if parts[0] in ("seq", "cnn", "vio"):
+        model, loader = {"seq": W.seq_workload, "cnn": W.cnn_workload, "vio": W.vio_workload}[parts[0]]()
         check = W.checksum(model, loader)
         fb = lambda: W.fwd_bwd(model, loader)  # noqa: E731
         system, what = parts[1], parts[2]
@@ -212,6 +212,10 @@ ROWS: list[tuple[str, str, str | None, str, tuple[str, float] | None]] = [
     ("seq diag fisher=exact fit (60 outputs per window)", "seq.ours.fit.diag.exact", "seq.peer.fit.diag.exact",
      "fwd+bwd", None),
     ("seq predict, GLM (the default), 256 windows", "seq.ours.predict.glm", None, "output Jacobian", None),
+    ("CNN diag fisher=exact fit", "cnn.ours.fit.diag.exact", "cnn.peer.fit.diag.exact", "fwd+bwd", None),
+    ("CNN diag fisher=mc fit", "cnn.ours.fit.diag.mc", "cnn.peer.fit.diag.mc", "fwd+bwd", None),
+    ("CNN KFAC fisher=mc fit", "cnn.ours.fit.kfac.mc", "cnn.peer.fit.kron.mc", "fwd+bwd", None),
+    ("VIO tiny MHA diag fisher=mc fit (10 batches)", "vio.ours.fit.diag.mc", None, "fwd+bwd", None),
 ]
 
 

@@ -56,17 +56,53 @@ def seq_workload(seed: int = 0) -> tuple[nn.Module, DataLoader]:
     return SeqRegressor(), DataLoader(TensorDataset(X, Y), batch_size=32)
 
 
+def cnn_workload(seed: int = 0) -> tuple[nn.Module, DataLoader]:
+    """A CNN regressor, Conv2d(3→16, 5, stride 2) → ReLU → Conv2d(16→32, 3, stride 2) → ReLU →
+    Conv2d(32→32, 3, stride 2) → ReLU → Linear(512→2) (16,130 parameters), on 1,024 images 3×32×32 whose
+    targets are two smooth functions of their mean colours, batch 64."""
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(1024, 3, 32, 32, generator=g)
+    means = X.mean((2, 3))
+    Y = torch.stack([torch.sin(means.sum(1) * 8), torch.tanh(means[:, 0] - means[:, 2]) * 4], 1)
+    torch.manual_seed(seed)
+    model = nn.Sequential(nn.Conv2d(3, 16, 5, stride=2, padding=2), nn.ReLU(),
+                          nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
+                          nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.ReLU(), nn.Flatten(), nn.Linear(512, 2))
+    return model, DataLoader(TensorDataset(X, Y), batch_size=64)
+
+
+def vio_workload(seed: int = 0) -> tuple[nn.Module, list]:
+    """The VIO example's tiny MHA network (``examples/vio_mha``, 395,750 parameters: a FlowNet encoder of nine
+    Conv2d on image pairs 6×64×192, an IMU LSTM, attention fusion, a core LSTM) on 10 batches of 8 random
+    windows of 10 frames: ``((images [8, 11, 3, 64, 192], imu [8, 10, 10, 6]), poses [8, 10, 6])``."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from examples.vio_mha.models import build_model
+
+    g = torch.Generator().manual_seed(seed)
+    batches = [((torch.rand(8, 11, 3, 64, 192, generator=g), torch.randn(8, 10, 10, 6, generator=g)),
+                0.1 * torch.randn(8, 10, 6, generator=g)) for _ in range(10)]
+    torch.manual_seed(seed)
+    return build_model("mha", "tiny"), batches
+
+
 def checksum(model: nn.Module, loader) -> float:
     """A number that differs when the weights or the data differ (sum of |θ| plus the first batch's sums)."""
     x, y = next(iter(loader))
-    return float(sum(p.detach().double().abs().sum() for p in model.parameters()) + x.double().sum() + y.double().sum())
+    inputs = x if isinstance(x, tuple) else (x,)
+    return float(sum(p.detach().double().abs().sum() for p in model.parameters())
+                 + sum(t.double().sum() for t in inputs) + y.double().sum())
 
 
 def fwd_bwd(model: nn.Module, loader) -> None:
-    """The fit's floor: one forward and one backward pass of the squared error over the training data."""
+    """The fit's floor: one forward and one backward pass of the squared error over the training data (a tuple
+    input is the model's positional arguments)."""
     for x, y in loader:
         model.zero_grad()
-        (0.5 * ((model(x) - y) ** 2).sum(-1).mean()).backward()
+        out = model(*x) if isinstance(x, tuple) else model(x)
+        (0.5 * ((out - y) ** 2).sum(-1).mean()).backward()
 
 
 def forwards(model: nn.Module, x: Tensor, n: int) -> None:

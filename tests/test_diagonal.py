@@ -108,3 +108,39 @@ def test_residual_variance_is_training_mse_and_the_noise_its_fixed_ratio_mle():
     s2 = float((torch.tensor([1.0, 4.0], dtype=ref.dtype) * ref).mean())
     assert weighted.noise_scale == pytest.approx(s2, rel=1e-12)
     torch.testing.assert_close(weighted.noise_variance, s2 / torch.tensor([1.0, 4.0], dtype=ref.dtype))
+
+
+class _SharedDilatedConv(torch.nn.Module):
+    """One Conv2d applied to two images (its per-sample gradient sums the two calls), then a dilated,
+    strided Conv2d with a 2×3 kernel and asymmetric padding, then a Linear: [B, 2, 9, 10] × 2 → [B, 2]."""
+
+    def __init__(self):
+        super().__init__()
+        self.shared = torch.nn.Conv2d(2, 3, 3, padding=1)
+        self.dilated = torch.nn.Conv2d(3, 2, (2, 3), stride=(2, 1), padding=(1, 2), dilation=(2, 3), bias=False)
+        self.head = torch.nn.LazyLinear(2)
+
+    def forward(self, x):
+        left, right = x[:, :2], x[:, 2:]
+        h = torch.tanh(self.shared(left)) * torch.tanh(self.shared(right))
+        return self.head(self.dilated(h).flatten(1))
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+@pytest.mark.parametrize("fisher", ["exact", "empirical", "mc"])
+def test_conv_diagonal_without_patches_matches_dense(layout, fisher):
+    """The Conv2d diagonal from a grouped convolution (one call, one backward vector: the empirical and
+    one-sample MC Fishers) and from unfolded patches (two calls of one module; several vectors: the exact
+    Fisher), strides, dilations and a rectangular kernel included, equals the dense per-sample oracle."""
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(6, 4, 9, 10, generator=g, dtype=torch.float64)
+    if layout == "channels_last":
+        x = x.contiguous(memory_format=torch.channels_last)
+    y = torch.randn(6, 2, generator=g, dtype=torch.float64)
+    model = _SharedDilatedConv().double()
+    model(x)  # materialise the lazy head
+    loader = _loader(x, y)
+    post = fit_diag(model, loader, fisher=fisher, mc_samples=1, seed=5, progress=False)
+    ref = torch.diagonal(dense_fisher(model, post.names, loader, 1.0, fisher, mc_samples=1, seed=5))
+    torch.testing.assert_close(flat(post.fisher_diagonal(), post.names), ref, rtol=1e-8, atol=1e-10)
+    assert post.fisher_diagonal()["dilated.weight"].abs().min() > 0  # every weight reached, none dropped

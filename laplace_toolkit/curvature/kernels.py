@@ -18,8 +18,9 @@ from .taps import Tap
 
 def add_squared_gradients(tap: Tap, ws: Sequence[float], acc: dict[str, Tensor]) -> None:
     """Add the sums of squared per-sample gradients of the tap's parameters to ``acc`` (in place), through
-    its rule's :meth:`~.layers.LayerRule.add_squared_gradients`."""
-    tap.rule.add_squared_gradients(tap.module, tap.input(), tap.output_grads(), ws,
+    its rule's :meth:`~.layers.LayerRule.add_squared_gradients` (given the rule's own record of a single call,
+    :meth:`.Tap.recorded`)."""
+    tap.rule.add_squared_gradients(tap.module, tap.recorded(), tap.output_grads(), ws,
                                    {role: acc[name] for role, name in tap.names.items()})
 
 

@@ -36,7 +36,9 @@ class Tap:
         self.names, self.label, self.rule, self.module = names, label, rule, module
         self.kfac = rule.kronecker and "weight" in names
         self.anchor = anchor                 # a parameter upstream of the output (in-place fallback)
-        self.inputs: list[Tensor] = []       # one [B, S_call, in] per call
+        self.inputs: list[Tensor] = []       # one per call, as the rule recorded it (its rows: LayerRule.rows)
+        self.positions: list[int] = []       # S_call of every call
+        self._rows: Tensor | None = None     # input(), once formed
         self.outputs: list[Tensor] = []      # the raw outputs, for anchoring the backward pass
         self.versions: list[int] = []
         self.transforms: list[Callable[[Tensor], Tensor]] = []
@@ -47,15 +49,20 @@ class Tap:
         self.keep_graph = False  # record inputs and output gradients with their autograd graph (TapSet.keep_graph)
 
     def clear(self) -> None:
-        self.inputs, self.outputs, self.versions, self.grads = [], [], [], []
+        self.inputs, self.positions, self.outputs, self.versions, self.grads = [], [], [], [], []
+        self._rows = None
         self.transforms = []
         self.batched = None
         self.bypassed = False
 
     def record(self, a: Tensor, out: Tensor, to_bso: Callable[[Tensor], Tensor]) -> None:
-        """Store the input ``a`` ([B, S, in]) and hook ``out``; ``to_bso`` maps its gradient to [B, S, out]."""
+        """Store the rule's record ``a`` of one call (``[B, S, in]``, or what the rule's
+        :meth:`~.layers.LayerRule.rows` expands to it) and hook ``out``; ``to_bso`` maps its gradient to
+        [B, S, out]."""
         i = len(self.inputs)
         self.inputs.append(a if self.keep_graph else a.detach())
+        self._rows = None
+        self.positions.append(to_bso(out.detach()).shape[1])
         self.outputs.append(out)
         self.versions.append(out._version)
         self.transforms.append(to_bso)
@@ -67,8 +74,16 @@ class Tap:
         out.register_hook(hook)
 
     def input(self) -> Tensor:
-        """All calls' inputs, ``[B, S, in]``."""
-        return self.inputs[0] if len(self.inputs) == 1 else torch.cat(self.inputs, 1)
+        """All calls' inputs as rows, ``[B, S, in]``."""
+        if self._rows is None:  # formed once per forward, for however many consumers ask
+            rows = [self.rule.rows(self.module, a) for a in self.inputs]
+            self._rows = rows[0] if len(rows) == 1 else torch.cat(rows, 1)
+        return self._rows
+
+    def recorded(self) -> Tensor:
+        """The record of the op's one call as the rule made it (a convolution's input image), or with several
+        calls :meth:`input`: what a rule's ``add_squared_gradients`` receives."""
+        return self.inputs[0] if len(self.inputs) == 1 else self.input()
 
     def output_grads(self) -> Tensor:
         """Output gradients ``[K, B, S, out]`` of the K backward vectors (zero where nothing flowed)."""
@@ -87,8 +102,8 @@ class Tap:
                     [g if g is not None else torch.zeros_like(next(x for x in got if x is not None))
                      for g in got]))
         width = next((p.shape[-1] for p in parts if p is not None), 1)
-        full = [p if p is not None else a.new_zeros(K, a.shape[0], a.shape[1], width)
-                for p, a in zip(parts, self.inputs)]
+        full = [p if p is not None else a.new_zeros(K, a.shape[0], S, width)
+                for p, a, S in zip(parts, self.inputs, self.positions)]
         return full[0] if len(full) == 1 else torch.cat(full, 2)
 
 

@@ -12,7 +12,8 @@ Every fast path of the library asks it the same four questions, in this notation
 - ``ws``: ``K`` weights of the vectors (``F = mean_n Σ_k w_k ĝ_nk ĝ_nkᵀ`` with ``ĝ_nk`` the per-sample
   parameter gradient of ``v_kᵀ f(x_n)``).
 
-1. **What to record**: :meth:`LayerRule.record`.
+1. **What to record**: :meth:`LayerRule.record` (and :meth:`LayerRule.rows`, if the record is not already
+   ``[B, S, in]``).
 2. **The diagonal's per-sample squared gradients**: :meth:`LayerRule.add_squared_gradients`
    (``Σ_k w_k Σ_n ĝ²``), by default from 4.
 3. **The Kronecker factors (A, G)**, where the layer is a linear map ``y_s = W a_s + b`` of what it
@@ -76,6 +77,11 @@ class LayerRule:
         keep, ``a`` ``[B, S, in]``, and the map of ``∂/∂output`` (shape of ``output``) to ``[B, S, out]``."""
         raise NotImplementedError(f"{type(self).__name__}.record")
 
+    def rows(self, module: nn.Module, recorded: Tensor) -> Tensor:
+        """``[B, S, in]`` from what :meth:`record` kept: the identity, unless a rule keeps something cheaper
+        (:class:`~.linear.Conv2dRule` keeps the input image and unfolds it here, when a consumer needs it)."""
+        return recorded
+
     def per_sample_gradients(self, module: nn.Module, a: Tensor, g: Tensor) -> dict[str, Tensor]:
         """``{role: ĝ}``, ``ĝ`` ``[K, B, *shape of the role's parameter]``: the gradient of ``v_kᵀ f(x_n)``
         with respect to the parameter, from ``a`` ``[B, S, in]`` and ``g`` ``[K, B, S, out]``."""
@@ -83,7 +89,9 @@ class LayerRule:
 
     def add_squared_gradients(self, module: nn.Module, a: Tensor, gs: Tensor, ws: Sequence[float],
                               sums: dict[str, Tensor]) -> None:
-        """Add ``Σ_k w_k Σ_n ĝ²`` of each role in ``sums`` to ``sums[role]`` (in place, the parameter's shape)."""
+        """Add ``Σ_k w_k Σ_n ĝ²`` of each role in ``sums`` to ``sums[role]`` (in place, the parameter's shape).
+        ``a``: the record of the op's one call as :meth:`record` made it, or the rows ``[B, S, in]`` of several."""
+        a = self.rows(module, a)
         K, B = gs.shape[:2]
         w = gs.new_tensor(list(ws))
         per_sample = K * sum(t.numel() for t in sums.values())

@@ -14,6 +14,7 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.grad import conv2d_weight
 
 from ..chunks import sample_chunks
 from .base import JacobianCovariancePiece, JacobianPiece, LayerRule, ToPositions, weighted_gram
@@ -125,16 +126,57 @@ class LinearRule(LayerRule):
 
 
 class Conv2dRule(LinearRule):
-    """``nn.Conv2d`` with zero padding and one group: a linear map of the unfolded patches ``[B, H'W', c·kh·kw]``."""
+    """``nn.Conv2d`` with zero padding and one group: a linear map of the unfolded patches ``[B, H'W', c·kh·kw]``.
+
+    It records the input image ``[B, c, H, W]`` and unfolds it only where rows are needed (the Kronecker
+    factors, the GLM pieces). For the diagonal with one backward vector (the MC and empirical Fishers) the
+    per-sample gradients ``ĝ_W[n] = Σ_s g_ns a_nsᵀ`` are one convolution's weight gradient with the batch as its
+    groups, which never forms the patches (the VIO example's MC diagonal fit: 2.5 s against 4.7 s with
+    them, docs/benchmarks.md). With several vectors (the exact Fisher) one unfolding serves all of them and
+    is the faster.
+    """
 
     def accepts(self, module: nn.Module) -> bool:
         assert isinstance(module, nn.Conv2d)
         return module.groups == 1 and module.padding_mode == "zeros" and not isinstance(module.padding, str)
 
     def record(self, module: nn.Module, args: tuple, output: Tensor) -> tuple[Tensor, ToPositions]:
-        assert isinstance(module, nn.Conv2d) and not isinstance(module.padding, str)  # see accepts
         x = args[0]
         if x.dim() == 3:
             raise ValueError(f"{type(module).__name__}: unbatched Conv2d input is not supported")
-        a = F.unfold(x, module.kernel_size, module.dilation, module.padding, module.stride).transpose(1, 2)
-        return a, lambda g: g.flatten(2).transpose(1, 2)
+        return x, lambda g: g.flatten(2).transpose(1, 2)
+
+    def rows(self, module: nn.Module, recorded: Tensor) -> Tensor:
+        assert isinstance(module, nn.Conv2d) and not isinstance(module.padding, str)  # see accepts
+        if recorded.dim() == 3:  # already rows (several calls, concatenated)
+            return recorded
+        return F.unfold(recorded, module.kernel_size, module.dilation, module.padding, module.stride).transpose(1, 2)
+
+    def add_squared_gradients(self, module: nn.Module, a: Tensor, gs: Tensor, ws: Sequence[float],
+                              sums: dict[str, Tensor]) -> None:
+        assert isinstance(module, nn.Conv2d) and not isinstance(module.padding, str)  # see accepts
+        K, B, S, out = gs.shape
+        if a.dim() != 4 or K > 1:  # the rows of several calls, or several vectors that share one unfolding
+            return super().add_squared_gradients(module, self.rows(module, a), gs, ws, sums)
+        c, H, W = a.shape[1:]
+        kh, kw = module.kernel_size
+        Ho, Wo = conv_output_size(module, H, W)
+        weight, bias = sums.get("weight"), sums.get("bias")
+        for chunk in sample_chunks(B, module.weight.numel()):
+            x, g = a[chunk], gs[0, chunk]  # [b, c, H, W], [b, S, out]
+            b = x.shape[0]
+            if weight is not None:  # per-sample weight gradients [b·out, c, kh, kw], the batch as the groups
+                per = conv2d_weight(x.reshape(1, b * c, H, W), (b * out, c, kh, kw),
+                                    g.transpose(1, 2).reshape(1, b * out, Ho, Wo), module.stride, module.padding,
+                                    module.dilation, groups=b)
+                weight += ws[0] * (per.view(b, *weight.shape) ** 2).sum(0)
+            if bias is not None:
+                bias += ws[0] * (g.sum(1) ** 2).sum(0)
+        return None
+
+
+def conv_output_size(module: nn.Conv2d, H: int, W: int) -> tuple[int, int]:
+    """``(H', W')`` of ``module``'s output for an ``H × W`` input: ``⌊(H + 2p − d(k − 1) − 1) / s⌋ + 1`` per axis."""
+    assert not isinstance(module.padding, str)
+    return tuple((n + 2 * p - d * (k - 1) - 1) // s + 1  # type: ignore[return-value]
+                 for n, p, d, k, s in zip((H, W), module.padding, module.dilation, module.kernel_size, module.stride))
