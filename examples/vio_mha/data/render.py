@@ -83,12 +83,17 @@ def random_world(path_xy: np.ndarray, rng: np.random.Generator) -> World:
 
 
 def _ground_colour(world: World, xy: np.ndarray, footprint: np.ndarray) -> np.ndarray:
-    """Texture colour (n, 3) at ground points (n, 2); waves finer than the pixel footprint (m) fade out."""
-    phase = xy @ world.wave_dirs.T * (2 * np.pi) + world.wave_phase
-    freq = np.linalg.norm(world.wave_dirs, axis=1)
-    atten = np.exp(-(2.0 * freq[None, :] * footprint[:, None]) ** 2)
-    v = (np.cos(phase) * world.wave_amp * atten).sum(1)
-    v = np.tanh(4.0 * v)
+    """Texture colour (n, 3) at ground points (n, 2); waves finer than the pixel footprint (m) fade out.
+
+    The (n, K) wave terms are float32: a 64×192 frame renders in 15.8 ms against 24.0 in float64, and the
+    images differ by at most one grey level in 0.05 % of the pixels. The two-column product is written out
+    (a matrix product with an inner dimension of 2 is slower than the broadcast)."""
+    xy32, dirs = xy.astype(np.float32), (world.wave_dirs * (2 * np.pi)).astype(np.float32)
+    phase = xy32[:, :1] * dirs[:, 0] + xy32[:, 1:] * dirs[:, 1] + world.wave_phase.astype(np.float32)
+    freq = np.linalg.norm(world.wave_dirs, axis=1).astype(np.float32)
+    atten = np.exp(-(2.0 * freq[None, :] * footprint.astype(np.float32)[:, None]) ** 2)
+    v = (np.cos(phase) * (world.wave_amp.astype(np.float32) * atten)).sum(1, dtype=np.float32)
+    v = np.tanh(4.0 * v).astype(np.float64)
     base = np.array([0.42, 0.40, 0.36])
     return base + v[:, None] * np.array([0.36, 0.34, 0.30])
 
