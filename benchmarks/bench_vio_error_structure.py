@@ -14,6 +14,12 @@ features: the predicted and the true |motion| of the same output, and the networ
 
 A share near 1 means the error is a drift that persists for seconds: no per-frame std can rank such errors
 frame by frame, and a path band has to carry it as a correlated (or persistent) noise.
+
+Last, **repeated frames** (``--repeat-bursts``, default 3 and 10): each split's sequences under the missing-images
+corruption alone (probability 0.1, bursts of that many frames; seeded by the name ``vision`` on the validation
+ends, by the sweep's ``missing_images`` on the test sequences), and on the frames whose image repeats the
+previous one the RMS error degraded over the same frames undegraded, beside the network's noise std ratio on
+them: what the noise head could learn on the validation ends, against what it meets on the test sequences.
 """
 
 from __future__ import annotations
@@ -27,8 +33,10 @@ from scipy.stats import spearmanr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from examples.vio_mha.data.degrade import SWEEP, degradation_seed, degrade_sequence  # noqa: E402
 from examples.vio_mha.evaluate import window_batches  # noqa: E402
 from examples.vio_mha.laplace_step import POSE_LABELS  # noqa: E402
+from examples.vio_mha.models.networks import sensor_features  # noqa: E402
 from examples.vio_mha.pipeline import Data  # noqa: E402
 from examples.vio_mha.train import load_model  # noqa: E402
 
@@ -46,12 +54,36 @@ def outputs(model, seq) -> torch.Tensor:
     return torch.cat([model(i, u).flatten(0, 1) for (i, u), _, _ in window_batches(seq, 10, 16)]).double()
 
 
+@torch.no_grad()
+def repeated_frame_ratios(model, seqs: dict, burst: int, seed_name: str) -> tuple[int, torch.Tensor, torch.Tensor]:
+    """On the frames a missing-images corruption (bursts of ``burst``) repeats, pooled over ``seqs``: their
+    count, the RMS error degraded / undegraded (6,) and the noise std degraded / undegraded (6,; ones for a
+    network without a noise head)."""
+    e0, e1, v0, v1 = [], [], [], []
+    for name, seq in seqs.items():
+        degraded, _ = degrade_sequence(seq, SWEEP["missing_images"].at(burst), degradation_seed(seed_name, name))
+        out0, out1 = outputs(model, seq), outputs(model, degraded)
+        repeated = torch.cat([sensor_features(i)[..., 0].flatten() for (i, _), _, _ in
+                              window_batches(degraded, 10, 16)]) == 1
+        y = seq.targets.double()
+        e0.append((out0[:, :6] - y)[repeated])
+        e1.append((out1[:, :6] - y)[repeated])
+        if out0.shape[1] == 12:
+            v0.append(out0[repeated, 6:].exp())
+            v1.append(out1[repeated, 6:].exp())
+    e0, e1 = torch.cat(e0), torch.cat(e1)
+    ratio = (e1.pow(2).mean(0) / e0.pow(2).mean(0)).sqrt()
+    std = (torch.cat(v1).mean(0) / torch.cat(v0).mean(0)).sqrt() if v0 else torch.ones(6, dtype=ratio.dtype)
+    return len(e0), ratio, std
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-root", required=True)
     p.add_argument("--checkpoints", required=True)
     p.add_argument("--model", default="mha_nll")
     p.add_argument("--half", type=int, default=25)
+    p.add_argument("--repeat-bursts", type=int, nargs="*", default=[3, 10])
     args = p.parse_args()
     data = Data.load(args.data_root, "tiny", progress=False)
     model = load_model(Path(args.checkpoints) / f"{args.model}.pt")
@@ -76,6 +108,12 @@ def main() -> None:
     for label, f in features.items():
         rho = [spearmanr(e[:, d], f[:, d]).statistic for d in range(6)]
         print(f"  {label}: " + " ".join(f"{r:+.2f}" for r in rho))
+    print("repeated frames under missing images: RMS error degraded / undegraded on them | noise std ratio")
+    for burst in args.repeat_bursts:
+        for split, seqs, seed_name in (("val", data.val, "vision"), ("test", data.test, "missing_images")):
+            n, ratio, std = repeated_frame_ratios(model, seqs, burst, seed_name)
+            print(f"  bursts of {burst}, {split} ({n} frames): " + " ".join(f"{x:.2f}" for x in ratio.tolist())
+                  + " | " + " ".join(f"{x:.2f}" for x in std.tolist()))
 
 
 if __name__ == "__main__":
