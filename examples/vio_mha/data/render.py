@@ -135,11 +135,13 @@ def render(world: World, world_from_camera: np.ndarray, size: tuple[int, int]) -
             b = 2 * d[:, :2] @ oc.T                                 # (n, M)
             c = (oc ** 2).sum(1)[None, :] - cyl[:, 2] ** 2
             disc = b * b - 4 * a * c
-            sq = np.sqrt(np.maximum(disc, 0.0))
-            t = (-b - sq) / (2 * a + 1e-12)
-            z = origin[2] + t * d[:, 2:3]
-            ok = (disc > 0) & (t > 0) & (z >= 0) & (z <= cyl[:, 3])
-            t = np.where(ok, t, np.inf)
+            # the rest only where the ray meets the cylinder's circle (disc > 0: a few columns per cylinder)
+            rows, cols = np.nonzero(disc > 0)
+            t_hit = (-b[rows, cols] - np.sqrt(disc[rows, cols])) / (2 * a[rows, 0] + 1e-12)
+            z = origin[2] + t_hit * d[rows, 2]
+            ok = (t_hit > 0) & (z >= 0) & (z <= cyl[cols, 3])
+            t = np.full(disc.shape, np.inf)
+            t[rows[ok], cols[ok]] = t_hit[ok]
             j = t.argmin(1)
             tc = t[np.arange(n), j]
             front = tc < depth
