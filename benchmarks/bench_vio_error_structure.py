@@ -20,6 +20,9 @@ corruption alone (probability 0.1, bursts of that many frames; seeded by the nam
 ends, by the sweep's ``missing_images`` on the test sequences), and on the frames whose image repeats the
 previous one the RMS error degraded over the same frames undegraded, beside the network's noise std ratio on
 them: what the noise head could learn on the validation ends, against what it meets on the test sequences.
+Then every interval, delivered or repeated, grouped by the number of repeated intervals in its window of 10
+(``sensor_features``' last column): the RMS error degraded / undegraded per group, since the network reads a
+window at once.
 """
 
 from __future__ import annotations
@@ -77,6 +80,24 @@ def repeated_frame_ratios(model, seqs: dict, burst: int, seed_name: str) -> tupl
     return len(e0), ratio, std
 
 
+@torch.no_grad()
+def window_repeat_ratios(model, seqs: dict, burst: int, seed_name: str, least: int = 20
+                         ) -> dict[int, tuple[int, torch.Tensor]]:
+    """Every interval of ``seqs`` under missing images (bursts of ``burst``), grouped by the number k of repeated
+    intervals in its window: k → (intervals, RMS error degraded / undegraded (6,)), groups of ≥ ``least``."""
+    e0, e1, counts = [], [], []
+    for name, seq in seqs.items():
+        degraded, _ = degrade_sequence(seq, SWEEP["missing_images"].at(burst), degradation_seed(seed_name, name))
+        y = seq.targets.double()
+        e0.append(outputs(model, seq)[:, :6] - y)
+        e1.append(outputs(model, degraded)[:, :6] - y)
+        counts.append(torch.cat([sensor_features(i)[..., 3].flatten() for (i, _), _, _ in
+                                 window_batches(degraded, 10, 16)]).expm1().round().long())
+    e0, e1, k = torch.cat(e0), torch.cat(e1), torch.cat(counts)
+    return {int(c): (int((k == c).sum()), (e1[k == c].pow(2).mean(0) / e0[k == c].pow(2).mean(0)).sqrt())
+            for c in k.unique().tolist() if (k == c).sum() >= least}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-root", required=True)
@@ -114,6 +135,12 @@ def main() -> None:
             n, ratio, std = repeated_frame_ratios(model, seqs, burst, seed_name)
             print(f"  bursts of {burst}, {split} ({n} frames): " + " ".join(f"{x:.2f}" for x in ratio.tolist())
                   + " | " + " ".join(f"{x:.2f}" for x in std.tolist()))
+    print("every interval by its window's repeated intervals k: RMS error degraded / undegraded")
+    for burst in args.repeat_bursts:
+        for split, seqs, seed_name in (("val", data.val, "vision"), ("test", data.test, "missing_images")):
+            groups = window_repeat_ratios(model, seqs, burst, seed_name)
+            print(f"  bursts of {burst}, {split}: " + "; ".join(
+                f"k={k} ({n}): " + " ".join(f"{x:.2f}" for x in r.tolist()) for k, (n, r) in groups.items()))
 
 
 if __name__ == "__main__":

@@ -2,9 +2,10 @@
 
 ``mha_nll`` predicts a log-variance per output, ``s = W_s h + b_s + G · log(|μ| + ε) + H · c`` (h: the pose
 head's input; μ: the six predicted poses; c: ``models.networks.sensor_features`` of the images, what the
-camera delivered — a repeated frame, the frames a delivered one catches up, the frame-difference energy;
-G (6, 6) ``noise_gain``, ε (6,) ``noise_floor`` and H (6, 3) ``sensor_gain`` buffers of the network). The
-NLL fine-tuning barely moves ``W_s`` from its start, and what it learns does not carry to unseen frames. So
+camera delivered — a repeated frame, the frames a delivered one catches up, the frame-difference energy,
+the number of repeated frames in the window; G (6, 6) ``noise_gain``, ε (6,) ``noise_floor`` and H (6, 4)
+``sensor_gain`` buffers of the network). The NLL fine-tuning barely moves ``W_s`` from its start, and what
+it learns does not carry to unseen frames. So
 after training :func:`fit_noise_head` refits the noise on the validation windows (with the corruptions
 mixed in) as a power law in the predicted motion and a log-linear map of the sensor features,
 
@@ -36,7 +37,7 @@ PENALTIES = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 #: ε = c · mean|μ| per output; c chosen among these by held-out NLL
 FLOOR_FRACTIONS = (1e-3, 1e-2, 1e-1)
 #: what the refit reads (``history["noise_head"]["inputs"]``; a checkpoint fitted on less is refitted)
-NOISE_INPUTS = "motion (own axis or all) + sensors, penalised apart"
+NOISE_INPUTS = "motion (own axis or all) + sensors with the window's repeats, penalised apart"
 
 
 @torch.no_grad()
@@ -59,7 +60,7 @@ def noise_fit_data(model: OdometryNet, loader, device: str = "cpu") -> tuple[tor
 
 
 def sensor_fit_data(loader) -> torch.Tensor:
-    """Per frame of ``loader``, in its order: :func:`models.networks.sensor_features` (n, 3), float64."""
+    """Per frame of ``loader``, in its order: :func:`models.networks.sensor_features` (n, 4), float64."""
     return torch.cat([sensor_features(images).flatten(0, -2) for (images, _), _ in loader]).double()
 
 

@@ -313,7 +313,16 @@ def train_model(kind: str, train: dict[str, SequenceTensors], val: dict[str, Seq
 def load_weights(model: OdometryNet, state: dict) -> None:
     """``model.load_state_dict(state)``, where a checkpoint written before the noise model's buffers existed
     (``noise_gain``, ``noise_floor``, ``sensor_gain``) keeps their defaults — a gain of zero, the outputs it
-    was saved with."""
+    was saved with — and a ``sensor_gain`` saved with fewer sensor features gets zero gains on the new ones
+    (the same outputs again)."""
+    gain = state.get("sensor_gain")
+    if gain is not None and hasattr(model, "sensor_gain") and gain.shape != model.sensor_gain.shape:
+        if gain.shape[0] != model.sensor_gain.shape[0] or gain.shape[1] > model.sensor_gain.shape[1]:
+            raise RuntimeError(f"checkpoint's sensor_gain {tuple(gain.shape)} does not fit "
+                               f"{tuple(model.sensor_gain.shape)}")
+        padded = torch.zeros_like(model.sensor_gain)
+        padded[:, :gain.shape[1]] = gain
+        state = {**state, "sensor_gain": padded}
     missing, unexpected = model.load_state_dict(state, strict=False)
     if unexpected or set(missing) - {"noise_gain", "noise_floor", "sensor_gain"}:
         raise RuntimeError(f"checkpoint does not fit {model.name}: missing {missing}, unexpected {unexpected}")

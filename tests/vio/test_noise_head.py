@@ -142,19 +142,23 @@ def test_sequence_groups_count_a_sequence_and_its_degraded_copies_as_one():
 
 def test_the_sensor_features_of_a_repeated_frame_against_numpy():
     """A window whose frames 4 and 5 repeat frame 3 (two missing images): intervals 3 and 4 are marked
-    repeated, interval 5 (frame 5 → the delivered frame 6) catches up two, their energy is log δ exactly, and
-    every other energy is log(mean (I_{t+1} − I_t)² + δ) computed by numpy."""
+    repeated, interval 5 (frame 5 → the delivered frame 6) catches up two, their energy is log δ exactly,
+    every other energy is log(mean (I_{t+1} − I_t)² + δ) computed by numpy, and every interval of the window
+    reads its two repeats as log 3; a second window of the batch, with no repeat, reads log 1 = 0."""
     gen = torch.Generator().manual_seed(0)
-    images = torch.rand(1, 11, 3, 8, 12, generator=gen) - 0.5
+    images = torch.rand(2, 11, 3, 8, 12, generator=gen) - 0.5
     images[0, 4] = images[0, 3]
     images[0, 5] = images[0, 3]
-    f = sensor_features(images)[0].double().numpy()
+    features = sensor_features(images).double().numpy()
+    f = features[0]
     x = images[0].double().numpy()
     d = ((x[1:] - x[:-1]) ** 2).mean((1, 2, 3))
     assert f[:, 0].tolist() == [0, 0, 0, 1, 1, 0, 0, 0, 0, 0]
     assert f[:, 1].tolist() == [0, 0, 0, 0, 0, 2, 0, 0, 0, 0]
     assert f[3, 2] == f[4, 2] == pytest.approx(math.log(SENSOR_FLOOR))
     np.testing.assert_allclose(f[:, 2], np.log(d + SENSOR_FLOOR), rtol=1e-5)
+    np.testing.assert_allclose(f[:, 3], np.full(10, math.log(3)), rtol=1e-6)
+    assert features[1, :, 3].tolist() == [0.0] * 10 and features[1, :, 0].sum() == 0
 
 
 def test_the_repeated_frame_feature_is_the_missing_image_hit_mask():
@@ -199,6 +203,33 @@ def test_a_noise_that_quadruples_on_repeated_frames_is_recovered_from_the_sensor
     rise = gain[:, 6]  # d s / d repeated
     assert rise[2] == pytest.approx(math.log(4), abs=0.25)
     assert rise[[0, 1, 3, 4, 5]].abs().max() < 0.2
+
+
+def test_a_noise_that_grows_with_the_windows_repeats_on_every_interval_is_recovered_from_the_window_count():
+    """Synthetic truth, through :func:`sensor_features` of image windows: in a window with k repeated
+    frames every interval's variance on output 2 is (1 + k)^0.7, delivered or not, the other outputs
+    ignore them. The fitted gain on log(1 + k) is 0.7 on output 2 (not carried by the repeated-frame
+    column, which marks only the k repeated intervals) and near 0 elsewhere."""
+    gen = torch.Generator().manual_seed(3)
+    windows, t = 400, 10
+    images = torch.rand(windows, t + 1, 3, 4, 6, generator=gen) - 0.5
+    counts = torch.randint(0, 7, (windows,), generator=gen)
+    for w, k in enumerate(counts.tolist()):
+        start = int(torch.randint(1, t + 1 - k, (1,), generator=gen)) if k else 0
+        for j in range(start, start + k):
+            images[w, j + 1] = images[w, j]  # frame j+1 repeats frame j: interval j repeated
+    sensors = sensor_features(images).flatten(0, 1).double()
+    assert sensors[:, 0].view(windows, t).sum(1).tolist() == counts.double().tolist()
+    n = windows * t
+    mu = 10.0 ** (torch.rand(n, 6, generator=gen, dtype=torch.float64) * 2 - 2)
+    log_var = torch.zeros(n, 6, dtype=torch.float64)
+    log_var[:, 2] = 0.7 * torch.log1p(counts.double()).repeat_interleave(t)
+    r = 0.01 * (log_var / 2).exp() * torch.randn(n, 6, generator=gen, dtype=torch.float64)
+    _, gain, _, _ = fit_motion_noise(mu, r ** 2, torch.arange(n) // (n // 4), fractions=(0.1,), sensors=sensors)
+    assert gain.shape == (6, 10)
+    assert float(gain[2, 9]) == pytest.approx(0.7, abs=0.15)
+    assert float(gain[2, 6].abs()) < 0.2
+    assert gain[[0, 1, 3, 4, 5], 9].abs().max() < 0.15
 
 
 def test_the_sensor_gains_have_their_own_penalty_so_overfitting_motion_gains_do_not_erase_them():

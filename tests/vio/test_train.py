@@ -146,6 +146,31 @@ def test_a_trained_variance_network_gets_its_noise_head_fitted_once_and_saved(tm
     torch.testing.assert_close(refit.noise_gain, model.noise_gain)
 
 
+def test_a_sensor_gain_saved_with_fewer_features_loads_with_zero_gains_on_the_new_ones():
+    """A checkpoint whose ``sensor_gain`` has one column fewer (written before the window's repeat count)
+    gives the same log-variances as the old network: its three gains, and zero on the fourth feature."""
+    from examples.vio_mha.models.networks import sensor_features
+    from examples.vio_mha.train import load_weights
+
+    torch.manual_seed(0)
+    model = build_model("mha_nll", TINY).eval()
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    old_gain = torch.randn(6, model.sensor_gain.shape[1] - 1)
+    state["sensor_gain"] = old_gain
+    load_weights(model, state)
+    torch.testing.assert_close(model.sensor_gain[:, :-1], old_gain)
+    assert model.sensor_gain[:, -1].abs().sum() == 0
+    images, imu = torch.rand(1, 6, 3, *TINY.image_size) - 0.5, torch.randn(1, 5, 10, 6)
+    images[0, 2] = images[0, 1]
+    with torch.no_grad():
+        raw = model.head(model.core(model.fused_features(images, imu))[0]) * model.output_scale + model.output_offset
+        motion = torch.log(raw[..., :6].abs() + model.noise_floor)
+        old_s = raw[..., 6:] + motion @ model.noise_gain.T + sensor_features(images)[..., :-1] @ old_gain.T
+        torch.testing.assert_close(model(images, imu)[..., 6:], old_s)
+    with pytest.raises(RuntimeError, match="does not fit"):
+        load_weights(model, {**state, "sensor_gain": torch.zeros(6, 9)})
+
+
 def test_a_checkpoint_from_before_the_motion_noise_loads_unchanged_and_is_refitted_on_resume(tmp_path):
     from examples.vio_mha.train import load_model
 

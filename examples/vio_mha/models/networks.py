@@ -43,17 +43,19 @@ PAPER_MODELS = MODEL_NAMES[:4]
 #: δ of the frame-difference feature ``log(mean (I_{t+1} − I_t)² + δ)`` (images in [−0.5, 0.5])
 SENSOR_FLOOR = 1e-4
 #: the names of :func:`sensor_features`' columns
-SENSOR_FEATURES = ("repeated frame", "frames caught up", "log frame-difference energy")
+SENSOR_FEATURES = ("repeated frame", "frames caught up", "log frame-difference energy", "log(1 + repeats in window)")
 
 
 def sensor_features(images: Tensor, floor: float = SENSOR_FLOOR) -> Tensor:
-    """What the camera delivered, per interval t of a window: images (B, T+1, 3, H, W) → (B, T, 3) with
+    """What the camera delivered, per interval t of a window: images (B, T+1, 3, H, W) → (B, T, 4) with
     d_t = mean (I_{t+1} − I_t)² over the pixels,
 
     - ``repeated``: 1 where d_t = 0 exactly (a missing frame repeated; the synthetic car never stands), else 0;
     - ``caught up``: on a delivered frame, the number of repeated intervals right before it in the window
       (the motion of that many intervals arrives at once), else 0;
-    - ``log(d_t + floor)``: the frame-difference energy.
+    - ``log(d_t + floor)``: the frame-difference energy;
+    - ``log(1 + Σ_t repeated_t)``: the number of repeated intervals in the whole window, the same on each of
+      its intervals (attention and the bidirectional LSTM spread a missing image over the window).
     """
     d = (images[:, 1:] - images[:, :-1]).pow(2).mean((2, 3, 4))
     repeated = (d == 0).to(images.dtype)
@@ -61,7 +63,8 @@ def sensor_features(images: Tensor, floor: float = SENSOR_FLOOR) -> Tensor:
     for t in range(d.shape[1]):
         runs.append(run * (1 - repeated[:, t]))
         run = (run + 1) * repeated[:, t]
-    return torch.stack([repeated, torch.stack(runs, 1), torch.log(d + floor)], -1)
+    in_window = torch.log1p(repeated.sum(1, keepdim=True)).expand_as(repeated)
+    return torch.stack([repeated, torch.stack(runs, 1), torch.log(d + floor), in_window], -1)
 
 
 class SoftFusion(nn.Module):
