@@ -13,7 +13,7 @@ from .models import MODEL_NAMES, get_preset
 
 #: epochs of ``demo --quick``: with 4, the quick world's MHA did not yet beat constant velocity (t_rel 46 %
 #: against 45 %); with 6 it does (34.6 %; 35.0 % with 8, where DeepVO, too, beats it: 28.6 % against 48.2 %
-#: with 6); the quick demo takes about 100 s on 2 cores (docs/vio.md)
+#: with 6); the quick demo takes 100–210 s on 2 cores, by the machine's day (docs/vio.md)
 QUICK_EPOCHS = 6
 #: the demo's Optuna trials and posterior samples per prediction (the ``uncertainty`` command's defaults are
 #: 15 and the paper's 30): the tuning is flat past its first trials (docs/vio.md), and 10 samples are what the
@@ -263,7 +263,7 @@ def add_pipeline_commands(sub) -> None:
     p = sub.add_parser("demo", help="everything on the synthetic world with the tiny preset; writes report.md")
     _common(p)
     p.set_defaults(data_root=None)
-    p.add_argument("--quick", action="store_true", help="a small world and 6 epochs (about 100 s on 2 cores)")
+    p.add_argument("--quick", action="store_true", help="a small world and 6 epochs (100–210 s on 2 cores)")
     p.add_argument("--models", type=_models, default=MODEL_NAMES)
     p.add_argument("--epochs", type=int, help="default: the preset's")
     p.add_argument("--seed", type=int, default=0)
