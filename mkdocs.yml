@@ -13,6 +13,7 @@ nav:
   - Metrics and plots: metrics.md
   - Benchmarks: benchmarks.md
   - VIO showcase: vio.md
+  - "VIO: earlier releases": vio-history.md
 plugins:
   - search
   - mkdocstrings:
