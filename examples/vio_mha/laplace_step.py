@@ -236,8 +236,8 @@ def _fmt(values, digits: int = 2) -> str:
 def uncertainty_markdown(report: dict) -> str:
     """One configuration's section of the report: its posterior and, per condition on the hit intervals, the
     RMS error and std ratios to nominal on the same intervals, the epistemic std ratio, the RMS z-score,
-    Spearman, NLL, miscalibration, and over each whole test path the ±2σ band coverage and the end-of-path
-    std against the end-of-path error."""
+    Spearman, NLL, miscalibration, and over each whole test path the ±2σ band coverage, the coverage the band
+    expects of itself, and the end-of-path std against the end-of-path error."""
     c, s = report["config"], report["summary"]
     structure = {"diag": "Diagonal", "kfac": "KFAC", "full": "Full"}.get(c["structure"], c["structure"])
     tuned = report["tuned"]
@@ -265,10 +265,15 @@ def uncertainty_markdown(report: dict) -> str:
                      f"{_fmt(m['epistemic_std_ratio']) if 'epistemic_std_ratio' in m else dash} | {_fmt(m['z_rms'])} | "
                      f"{_fmt(m['spearman'])} | {m['nll']:.2f} | {m['miscalibration']:.3f} |")
     lines += ["", "Whole test paths (sampled trajectories, noise correlated across frames): ground truth inside the "
-              "±2σ x-z ellipse, and the end-of-path position std against the end-of-path error (mean over sequences):",
-              "", "| condition | band coverage per sequence | end-of-path std (m) | end-of-path error (m) |",
-              "|---|---|---|---|"]
+              "±2σ x-z prediction ellipse of the sampled paths (86.5 % for a truth drawn like them), what the band "
+              "expects of itself (each sampled path in turn as the truth: 10th percentile / median / 90th), and the "
+              "end-of-path position std against the end-of-path error (mean over sequences):",
+              "", "| condition | band coverage per sequence | expected if the band were right | end-of-path std (m) "
+              "| end-of-path error (m) |", "|---|---|---|---|---|"]
     for cond, m in s.items():
         cover = " ".join(f"{k}: {100 * v:.0f} %" for k, v in m["band_coverage"].items())
-        lines.append(f"| {cond} | {cover} | {m['end_position_std']:.2f} | {m['end_position_error']:.2f} |")
+        expected = " ".join(f"{k}: {'/'.join(f'{100 * q:.0f}' for q in v)} %"
+                            for k, v in m.get("band_coverage_expected", {}).items()) or "–"
+        lines.append(f"| {cond} | {cover} | {expected} | {m['end_position_std']:.2f} | "
+                     f"{m['end_position_error']:.2f} |")
     return "\n".join(lines)

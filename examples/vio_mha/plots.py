@@ -21,6 +21,7 @@ from matplotlib.ticker import MaxNLocator  # noqa: E402
 from laplace_toolkit.plots import plot_calibration  # noqa: E402
 
 from .models import DISPLAY_NAMES  # noqa: E402
+from .uncertainty import prediction_radius  # noqa: E402
 
 GT_COLOUR = "tab:green"
 MODEL_COLOURS = {"mha": "tab:red", "mha_nll": "tab:brown", "soft": "tab:blue", "vinet": "tab:orange",
@@ -68,18 +69,19 @@ def plot_uncertain_trajectory(samples: np.ndarray, ground_truth: np.ndarray, tit
                               ax=None) -> Figure:
     """Mean of sampled trajectories (S, F, 4, 4) with a shaded ±kσ region, against ground truth (Fig. 4).
 
-    The band is drawn ±kσ across the mean path (σ² = nᵀ Σ n, Σ the sampled x-z covariance, n the normal);
-    ``SequenceUncertainty.band_coverage`` counts a frame inside when its ground truth lies in the ±kσ
-    ellipse of Σ."""
+    The band is drawn ±rσ across the mean path (σ² = nᵀ Σ n, Σ the sampled x-z covariance, n the normal; r the
+    :func:`~examples.vio_mha.uncertainty.prediction_radius` of S samples for ±kσ, 2.53 for S = 10, k = 2);
+    ``SequenceUncertainty.band_coverage`` counts a frame inside when its ground truth lies in that ellipse."""
     fig = None
     if ax is None:
         fig, ax = plt.subplots(figsize=(5.5, 5.0))
     p = samples[:, :, [0, 2], 3]  # (S, F, 2)
     mean = p.mean(0)
     centred = p - mean
-    cov = np.einsum("sni,snj->nij", centred, centred) / max(len(p) - 1, 1)
-    ax.add_patch(Polygon(_band(mean[:, 0], mean[:, 1], cov, k), closed=True, facecolor="0.6", alpha=0.45,
-                         edgecolor="none", label=f"±{k:g}σ"))
+    cov = np.einsum("sni,snj->nij", centred, centred) / (len(p) - 1)
+    r = prediction_radius(len(p), k)
+    ax.add_patch(Polygon(_band(mean[:, 0], mean[:, 1], cov, r), closed=True, facecolor="0.6", alpha=0.45,
+                         edgecolor="none", label=f"±{k:g}σ for {len(p)} paths (±{r:.2f} sample σ)"))
     ax.plot(*_xz(ground_truth), color=GT_COLOUR, lw=2.2, label="ground truth")
     ax.plot(mean[:, 0], mean[:, 1], color=MODEL_COLOURS["mha"], lw=1.4, label=f"mean of {len(p)} sampled paths")
     ax.set_title(title)

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy import stats
 from torch import Tensor
 
 import laplace_toolkit as lt
@@ -34,6 +35,9 @@ from .geometry import integrate
 #: the two block lengths whose summed standardised residuals fit the noise correlation: a short one, and the
 #: longest the validation sequences hold (half the longest, up to this many frames)
 SHORT_BLOCK, LONG_BLOCK = 10, 200
+#: ``summarise``'s ``band_coverage_expected``: these quantiles of a path's coverage if the truth were drawn like
+#: the sampled paths (10th percentile, median, 90th)
+EXPECTED_QUANTILES = (0.1, 0.5, 0.9)
 
 
 @dataclass(frozen=True)
@@ -200,20 +204,49 @@ class SequenceUncertainty:
         return integrate(self.targets.double()).numpy()[:, :3, 3]
 
     def band_coverage(self, k: float = 2.0) -> float:
-        """Fraction of frames 1 … F−1 whose ground-truth position (x, z) lies inside the sampled positions'
-        ±kσ ellipse, ``(g − m)ᵀ Σ⁻¹ (g − m) ≤ k²`` (m, Σ: mean and covariance of the S sampled x-z positions)."""
+        """Fraction of frames 1 … F−1 whose ground-truth position (x, z) lies inside the S sampled x-z positions'
+        ±kσ prediction ellipse (:func:`ellipse_coverage`: the radius that holds a truth drawn like the samples
+        with the Gaussian ±kσ ellipse's probability, 86.5 % for k = 2)."""
         p = self.trajectories[:, 1:, :3, 3][..., [0, 2]]
-        m = p.mean(0)
-        c = p - m
-        cov = np.einsum("sni,snj->nij", c, c) / max(len(p) - 1, 1) + 1e-12 * np.eye(2)
-        d = self.ground_truth_positions()[1:][:, [0, 2]] - m
-        return float(np.mean(np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov), d) <= k ** 2))
+        return ellipse_coverage(p, self.ground_truth_positions()[1:][:, [0, 2]], k)
+
+    def expected_band_coverage(self, k: float = 2.0) -> np.ndarray:
+        """(S,): the coverage :meth:`band_coverage` would give if the truth were drawn like the sampled paths:
+        each sampled path in turn as the ground truth, inside the band of the other S − 1. Its spread is what
+        the band itself says one path's coverage may be (with errors that persist along a path, a calibrated
+        band holds a whole path or misses much of it)."""
+        p = self.trajectories[:, 1:, :3, 3][..., [0, 2]]
+        return np.array([ellipse_coverage(np.delete(p, s, 0), p[s], k) for s in range(len(p))])
 
     def end_position(self) -> tuple[float, float]:
         """(std, error) at the last frame: ``sqrt(trace Σ_end)`` of the sampled positions and
         ``‖mean − ground truth‖``, in metres."""
         mean, std = self.position_mean_std()
         return float(np.linalg.norm(std[-1])), float(np.linalg.norm(mean[-1] - self.ground_truth_positions()[-1]))
+
+
+def prediction_radius(samples: int, k: float = 2.0) -> float:
+    """The radius r of the 2-D ellipse ``(x − m)ᵀ C⁻¹ (x − m) ≤ r²`` around the mean m and covariance C (ddof 1)
+    of ``samples`` Gaussian draws that holds one more draw of the same Gaussian with the probability of its ±kσ
+    ellipse, ``1 − e^{−k²/2}`` (86.5 % for k = 2): ``r² = (S+1)/S · 2(S−1)/(S−2) · F⁻¹(1 − e^{−k²/2}; 2, S−2)``
+    (Hotelling's T² of a new observation). It exceeds k (2.53 for S = 10, 2.15 for S = 30) because m and C are
+    estimated: with r = k, 10 samples hold a new draw with probability 0.74."""
+    if samples < 3:
+        raise ValueError(f"a prediction ellipse needs at least 3 samples, got {samples}")
+    s = samples
+    return float(np.sqrt((s + 1) / s * 2 * (s - 1) / (s - 2) * stats.f.ppf(1 - np.exp(-k * k / 2), 2, s - 2)))
+
+
+def ellipse_coverage(paths: np.ndarray, truth: np.ndarray, k: float = 2.0) -> float:
+    """Fraction of the F frames where ``truth`` (F, 2) lies inside the prediction ellipse of ``paths`` (S, F, 2):
+    ``(g − m)ᵀ C⁻¹ (g − m) ≤ r²``, m and C the paths' mean and covariance per frame, r
+    :func:`prediction_radius` (S, k), so that a truth drawn like the paths is inside with probability
+    ``1 − e^{−k²/2}``."""
+    m = paths.mean(0)
+    c = paths - m
+    cov = np.einsum("sni,snj->nij", c, c) / (len(paths) - 1) + 1e-12 * np.eye(2)
+    d = truth - m
+    return float(np.mean(np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov), d) <= prediction_radius(len(paths), k) ** 2))
 
 
 def rms(x: Tensor) -> Tensor:
@@ -238,10 +271,11 @@ def summarise(items: list[SequenceUncertainty], nominal: list[SequenceUncertaint
               on: list[Tensor] | None = None, paths: bool = True) -> dict:
     """Metrics over the hit intervals of ``items`` (pooled over sequences; ``on``: other interval masks, one
     per item): :func:`interval_measures`, Spearman(|error|, std), NLL, miscalibration; with ``paths`` the
-    whole-path figures per sequence (``band_coverage``, and the means over sequences of ``end_position_std``
-    and ``end_position_error``). With ``nominal`` (the same sequences undegraded) also, on the same
-    intervals, the ratios ``error_ratio``, ``std_ratio``, ``epistemic_std_ratio`` (degraded / nominal, per
-    output) and ``nominal_z_rms``."""
+    whole-path figures per sequence (``band_coverage``; ``band_coverage_expected``, the
+    :data:`EXPECTED_QUANTILES` of :meth:`SequenceUncertainty.expected_band_coverage`; and the means over
+    sequences of ``end_position_std`` and ``end_position_error``). With ``nominal`` (the same sequences
+    undegraded) also, on the same intervals, the ratios ``error_ratio``, ``std_ratio``,
+    ``epistemic_std_ratio`` (degraded / nominal, per output) and ``nominal_z_rms``."""
     masks = on if on is not None else [u.hits for u in items]
 
     def _cat(group: list[SequenceUncertainty], attr: str) -> Tensor:
@@ -258,6 +292,8 @@ def summarise(items: list[SequenceUncertainty], nominal: list[SequenceUncertaint
     if paths:
         ends = np.array([u.end_position() for u in items])
         out["band_coverage"] = {u.name: u.band_coverage() for u in items}
+        out["band_coverage_expected"] = {u.name: np.quantile(u.expected_band_coverage(), EXPECTED_QUANTILES).tolist()
+                                         for u in items}
         out["end_position_std"], out["end_position_error"] = float(ends[:, 0].mean()), float(ends[:, 1].mean())
         out["end_position"] = {u.name: {"std": float(s), "error": float(e)} for u, (s, e) in zip(items, ends)}
     if nominal is not None:

@@ -65,6 +65,8 @@ def test_quick_demo_summaries_are_ratios_of_the_same_intervals_and_the_paper_s_i
         assert set(report["summary"]) == set(CONDITIONS)
         for s in report["summary"].values():
             assert set(s["band_coverage"]) == {"04", "06", "07", "10"}
+            assert set(s["band_coverage_expected"]) == {"04", "06", "07", "10"}
+            assert all(0 <= q[0] <= q[1] <= q[2] <= 1 for q in s["band_coverage_expected"].values())
         for name, s in report["summary"].items():
             if name == "nominal":
                 continue

@@ -12,7 +12,9 @@ from examples.vio_mha.uncertainty import (
     ar1_normal,
     block_variance,
     correlated_normal,
+    ellipse_coverage,
     fit_noise_correlation,
+    prediction_radius,
     summarise,
 )
 
@@ -96,10 +98,11 @@ def test_std_ratio_compares_the_same_hit_intervals_degraded_and_nominal():
     assert s["rms_std"] == pytest.approx([0.2] * 6, rel=1e-5)
 
 
-def _known_band(a=1.0, step=(0.0, 0.0, 1.0), jumps=(0, 0, 0, 0, 0, 5, 5, 5, 5, 5, 5, 5, 5, 5, 5, 5)):
+def _known_band(a=0.5, step=(0.0, 0.0, 1.0), jumps=(0, 0, 0, 0, 0, 5, 5, 5, 5, 5, 5, 5, 5, 5, 5, 5)):
     """Four sampled paths without rotation: per step the samples move tz = 1 ± a and tx = ±a in the four sign
     combinations, so at frame k their x-z positions have mean (0, k) and covariance (4/3)(ak)² I (ddof 1). The
-    ground truth moves tx = ``jumps[k]``, tz = 1: inside the 2σ ellipse iff |x_k| / k ≤ 4a/√3."""
+    ground truth moves tx = ``jumps[k]``, tz = 1: inside the prediction ellipse of radius r iff
+    |x_k| / k ≤ 2ra/√3 (r = ``prediction_radius(4)``, 4.9)."""
     n = len(jumps)
     signs = torch.tensor([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=torch.float64)
     out = torch.zeros(4, n, 6, dtype=torch.float64)
@@ -111,7 +114,7 @@ def _known_band(a=1.0, step=(0.0, 0.0, 1.0), jumps=(0, 0, 0, 0, 0, 5, 5, 5, 5, 5
     u = item(out.float(), torch.ones(n, dtype=torch.bool), noise=torch.full((6,), 1e-12), targets=targets.float())
     x = np.cumsum(jumps)
     k = np.arange(1, n + 1)
-    return u, float(np.mean(np.abs(x) / k <= 4 * a / np.sqrt(3))), x, k
+    return u, float(np.mean(np.abs(x) / k <= 2 * prediction_radius(4) * a / np.sqrt(3))), x, k
 
 
 def test_band_coverage_counts_the_frames_whose_truth_lies_in_the_two_sigma_ellipse():
@@ -119,11 +122,50 @@ def test_band_coverage_counts_the_frames_whose_truth_lies_in_the_two_sigma_ellip
     assert 0 < expected < 1  # a case with frames inside and outside
     assert u.band_coverage() == pytest.approx(expected)
     std, error = u.end_position()
-    assert std == pytest.approx(np.sqrt(2 * 4 / 3) * k[-1], rel=1e-5)  # sqrt(trace) of (4/3)(ak)² I
+    assert std == pytest.approx(np.sqrt(2 * 4 / 3) * 0.5 * k[-1], rel=1e-5)  # sqrt(trace) of (4/3)(ak)² I
     assert error == pytest.approx(abs(x[-1]), rel=1e-5)
     s = summarise([u])
     assert s["band_coverage"] == {"07": pytest.approx(expected)}
     assert s["end_position_std"] == pytest.approx(std) and s["end_position_error"] == pytest.approx(error)
+
+
+@pytest.mark.parametrize("samples", [4, 10, 30])
+def test_the_prediction_ellipse_holds_a_new_gaussian_draw_with_the_two_sigma_probability(samples):
+    """Per frame S draws of a correlated 2-D Gaussian and one more (the truth): the truth lies inside the
+    prediction ellipse with probability 1 − e^{−2} = 0.8647 (Hotelling's T²); inside the naive 2σ ellipse of
+    the sample covariance less often (0.743 for S = 10)."""
+    rng = np.random.default_rng(0)
+    frames = 40_000
+    chol = np.array([[2.0, 0.0], [1.5, 0.5]])
+    paths = rng.standard_normal((samples, frames, 2)) @ chol.T + np.array([3.0, -1.0])
+    truth = rng.standard_normal((frames, 2)) @ chol.T + np.array([3.0, -1.0])
+    assert ellipse_coverage(paths, truth) == pytest.approx(1 - np.exp(-2), abs=0.008)
+    m, c = paths.mean(0), paths - paths.mean(0)
+    cov = np.einsum("sni,snj->nij", c, c) / (samples - 1)
+    d = truth - m
+    naive = np.mean(np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov), d) <= 4)
+    assert naive < 1 - np.exp(-2) - 0.02
+    if samples == 10:
+        assert naive == pytest.approx(0.743, abs=0.008)
+    with pytest.raises(ValueError, match="at least 3"):
+        prediction_radius(2)
+
+
+def test_the_expected_band_coverage_of_paths_drawn_like_the_truth_averages_the_two_sigma_probability():
+    """Each sampled path in turn as the truth, inside the band of the others: over independent frames its mean
+    is 1 − e^{−2}, and a path far from the others is covered less than the rest."""
+    rng = np.random.default_rng(1)
+    s, frames = 10, 20_000
+    u, _, _, _ = _known_band()
+    traj = np.tile(np.eye(4), (s, frames, 1, 1))
+    traj[:, :, [0, 2], 3] = rng.standard_normal((s, frames, 2))
+    u._trajectories = traj  # the cache that ``trajectories`` fills from the samples
+    cover = u.expected_band_coverage()
+    assert cover.shape == (s,)
+    assert cover.mean() == pytest.approx(1 - np.exp(-2), abs=0.01)
+    traj[0, :, 0, 3] += 3.0  # path 0 now lies 3 σ off in x
+    cover = u.expected_band_coverage()
+    assert cover[0] < cover[1:].min() - 0.2
 
 
 def test_ar1_noise_has_unit_variance_and_the_stated_lag_correlation():
