@@ -53,6 +53,8 @@ CONFIGS = [
     ("kfac exact glm, prior='layer'", {"structure": "kfac", "fisher": "exact"}, "glm", {"prior": "layer"}),
     ("full exact glm", {"structure": "full", "fisher": "exact"}, "glm"),
     ("full mc glm", {"structure": "full", "fisher": "mc"}, "glm"),
+    ("lowrank exact glm", {"structure": "lowrank", "fisher": "exact"}, "glm"),
+    ("lowrank exact glm, recipe", {"structure": "lowrank", "fisher": "exact"}, "glm", {"objective": "nll"}),
     ("kfac mc glm", {"structure": "kfac", "fisher": "mc"}, "glm"),
     ("kfac exact glm", {"structure": "kfac", "fisher": "exact"}, "glm"),
     ("ekfac mc glm", {"structure": "ekfac", "fisher": "mc"}, "glm"),
@@ -134,6 +136,8 @@ def ours(model, x, y, val, xt, yt, y_std, seed, strategies: bool = True,
         if kw.get("structure") == "full" and P > FULL_MAX_PARAMS:
             continue  # refused by fit_laplace: the dense P × P posterior
         for how, val_loader in (("tune(post)", None), ("tune(post, val)", [val])):
+            if val_loader is None and tune_kw and "objective" in tune_kw[0]:
+                continue  # a validation objective
             post = lt.fit_laplace(model, [(x, y)], progress=False, **kw)
             lt.tune(post, val_loader, method=method, seed=seed, progress=False, **(tune_kw[0] if tune_kw else {}))
             p = post.predict(xt, n_samples=100, seed=seed, method=method)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import warnings
-from typing import Iterable
+from typing import Iterable, Iterator
 
+import torch
 from torch import nn
 
 from .batches import eval_mode
-from .curvature.estimate import estimate, residual_variance
+from .curvature.estimate import Estimate, estimate, residual_variance
+from .curvature.lowrank import RowLimitError
 from .gaussian import GaussianLikelihood
 from .likelihood import Likelihood, TrainingResiduals, check_likelihood
 from .options import FisherType, Structure
@@ -17,8 +19,9 @@ from .posterior import Posterior
 from .subset import Subset, select_parameters
 
 #: ``structure="auto"`` takes the dense ``"full"`` posterior up to this many Bayesian parameters (its
-#: eigendecomposition takes a few seconds on 2 cores), ``"kfac"`` above: ``"ekfac"`` measured level with it on the
-#: over-parameterised UCI networks at about twice the fit cost (docs/tuning.md has the measurements)
+#: eigendecomposition takes a few seconds on 2 cores); above, the same posterior as ``"lowrank"`` while the
+#: Fisher's gradient rows fit its limits, else ``"kfac"`` (``"ekfac"`` measured level with KFAC on the
+#: over-parameterised UCI networks at about twice the fit cost; docs/tuning.md has the measurements)
 AUTO_FULL_MAX_PARAMS = 4096
 #: ``fisher="auto"`` takes the exact Fisher for a ``"full"`` posterior only up to this many output elements per
 #: sample (its cost is one backward vector per element), ``"mc"`` above (docs/api.md, "Dense outputs")
@@ -44,11 +47,14 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
             one noise per output, the ratios from the MAP residuals (``GaussianLikelihood(1 / mean squared
             residual)``, one forward pass over the data before the curvature pass; a one-shot iterator gets unit
             ratios).
-        structure: ``"auto"`` (default: ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters,
-            ``"kfac"`` above), ``"full"`` (dense ``N·F + τI``), ``"kfac"`` (Kronecker factors for Linear /
+        structure: ``"auto"`` (default: ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters;
+            above, ``"lowrank"`` while samples × output elements fit its limits, else ``"kfac"``), ``"full"``
+            (dense ``N·F + τI``), ``"lowrank"`` (the same, held as the Fisher's per-sample gradient rows: for any
+            number of parameters while samples × backward vectors are few), ``"kfac"`` (Kronecker factors for
+            Linear /
             Conv2d / recurrent / attention weights, diagonal elsewhere), ``"ekfac"`` (KFAC's eigenbasis with the
             Fisher's own eigenvalues in it, a second pass over the data) or ``"diag"`` (the paper's).
-        fisher: ``"auto"`` (default: ``"exact"`` for a ``"full"`` posterior of at most
+        fisher: ``"auto"`` (default: ``"exact"`` for a ``"full"`` or ``"lowrank"`` posterior of at most
             :data:`AUTO_EXACT_MAX_OUTPUTS` output elements per sample, ``"mc"`` otherwise), ``"mc"``
             (sampled targets, the true Fisher, the paper's), ``"empirical"`` or ``"exact"`` (GGN ``JᵀΛJ``, one
             backward vector per output element).
@@ -86,19 +92,29 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     if not isinstance(mc_samples, int) or mc_samples < 1:
         raise ValueError(f"mc_samples must be a positive integer, got {mc_samples!r}")
     names = select_parameters(model, subset)
-    if structure == "auto":
+    auto = structure == "auto"
+    if auto:
         params = dict(model.named_parameters())
         structure = Structure.FULL if sum(params[n].numel() for n in names) <= AUTO_FULL_MAX_PARAMS \
-            else Structure.KFAC
+            else Structure.LOWRANK if _rereadable(train_loader) else Structure.KFAC
     if output_noise and structure == Structure.EKFAC:  # its eigenbasis and Λ would both depend on the λ_d
-        raise ValueError("output_noise=True supports structure 'diag', 'kfac' and 'full', not 'ekfac'")
-    exact_max = None
-    if fisher == "auto":  # measured: the exact GGN helps a dense posterior, MC is as good for KFAC and cheaper
-        fisher = FisherType.EXACT if structure == Structure.FULL else FisherType.MC
-        exact_max = AUTO_EXACT_MAX_OUTPUTS  # the exact Fisher costs one backward vector per output element
-    with eval_mode(model):
-        est = estimate(model, train_loader, likelihood, names, structure, fisher, mc_samples, seed,
-                       progress, exact_max)
+        raise ValueError("output_noise=True supports structure 'diag', 'kfac', 'full' and 'lowrank', not 'ekfac'")
+
+    def run(structure: Structure | str, fisher: FisherType | str) -> Estimate:
+        exact_max = None
+        if fisher == "auto":  # measured: the exact GGN helps a dense posterior, MC is as good for KFAC and cheaper
+            fisher = FisherType.EXACT if structure in (Structure.FULL, Structure.LOWRANK) else FisherType.MC
+            exact_max = AUTO_EXACT_MAX_OUTPUTS  # the exact Fisher costs one backward vector per output element
+        with eval_mode(model):
+            return estimate(model, train_loader, likelihood, names, structure, fisher, mc_samples, seed, progress,
+                            exact_max)
+    try:
+        est = run(structure, fisher)
+    except RowLimitError:
+        if not (auto and structure == Structure.LOWRANK):
+            raise
+        structure = Structure.KFAC  # the rows stopped at the limit: a bounded share of one pass was spent
+        est = run(structure, fisher)
     residuals = TrainingResiduals(est.residual_variance, est.num_rows, est.evidence_statistics)
     output_curvature = None
     if output_noise:
@@ -108,6 +124,13 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
         est.blocks = output_curvature.blocks(output_curvature.precision)
     return Posterior(model, est.blocks, likelihood, est.num_samples, residuals, structure, est.fisher, scale=scale,
                      prior_precision=prior_precision, noise_scale=noise_scale, output_curvature=output_curvature)
+
+
+def _rereadable(loader: Iterable) -> bool:
+    """Whether ``structure="auto"`` may try ``"lowrank"``: a loader it can read again should the rows pass the
+    limits (not a one-shot iterator), in one process (the rows are not gathered across ranks)."""
+    distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
+    return not isinstance(loader, Iterator) and not distributed
 
 
 def _residual_likelihood(model: nn.Module, loader: Iterable, progress: bool) -> GaussianLikelihood:

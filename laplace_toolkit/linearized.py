@@ -19,6 +19,7 @@ from . import sampled_glm
 from .batches import Inputs, batch_size, frozen_parameters, map_inputs, parameters_at
 from .curvature.blocks import FullBlock
 from .curvature.chunks import samples_per_chunk
+from .curvature.lowrank import LowRankBlock
 from .curvature.output_jacobians import Linearisation, linearise
 from .options import GLMVariance
 from .predictive import Prediction, check_covariance_size, with_covariance
@@ -36,7 +37,7 @@ def linearise_chunks(posterior: Posterior, inputs: Inputs, chunk_size: int | Non
     B = batch_size(inputs)
     if chunk_size is None:
         # the largest piece per output element: a weight's gradient, or every parameter's for a full block
-        full = any(isinstance(b, FullBlock) for b in posterior.blocks)
+        full = any(isinstance(b, (FullBlock, LowRankBlock)) for b in posterior.blocks)
         widest = posterior.num_params if full else max(posterior.map_params[n].numel() for n in posterior.names)
         k = sampled_glm.output_elements(posterior, inputs)
         chunk_size = samples_per_chunk(k * widest)

@@ -42,6 +42,10 @@ class Structure(Option):
     A second pass over the data; never farther from the layer's Fisher (Frobenius) than KFAC."""
     FULL = "full"
     """The dense ``P × P`` Fisher of all Bayesian parameters (small models or a subset)."""
+    LOWRANK = "lowrank"
+    """The same Fisher held as its R per-sample gradient rows, ``F = Uᵀ U`` (R = samples × backward vectors):
+    the full posterior exactly, in O(R·P) memory and O(R²·P) time, for any number of parameters while R is
+    small (an over-parameterised network on little data)."""
 
 
 class FisherType(Option):

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from .curvature.blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
+from .curvature.lowrank import LowRankBlock
 from .options import FisherType
 
 
@@ -63,6 +64,8 @@ def _combine(pieces: list[Any], weights: list[float]) -> Block:
                               _weighted([p.G for p in pieces], weights))
     if isinstance(first, FullBlock):
         return FullBlock(first.names, first.shapes, _weighted([p.F for p in pieces], weights))
+    if isinstance(first, LowRankBlock):  # Σ_d w_d U_dᵀ U_d: the rows sqrt(w_d) U_d stacked
+        return LowRankBlock(first.names, first.shapes, torch.cat([w ** 0.5 * p.U for p, w in zip(pieces, weights)]))
     raise NotImplementedError(f"{type(first).__name__} does not support a noise per output")
 
 

@@ -24,13 +24,14 @@ from torch import Tensor, nn
 from . import gaussian, student_t  # noqa: F401 (registers the built-in likelihoods)
 from .curvature.blocks import DiagonalBlock, FullBlock, KroneckerBlock
 from .curvature.eigencorrected import EigenCorrectedBlock
+from .curvature.lowrank import LowRankBlock
 from .likelihood import REGISTRY, Likelihood, TrainingResiduals, likelihood_from_state
 from .output_noise import OutputCurvature
 
 FORMAT_VERSION = 4
 READABLE_VERSIONS = (1, 2, 3, 4)
 BLOCKS: dict[str, Any] = {"diag": DiagonalBlock, "kfac": KroneckerBlock, "ekfac": EigenCorrectedBlock,
-                          "full": FullBlock}
+                          "full": FullBlock, "lowrank": LowRankBlock}
 EXPECTED = f"a laplace_toolkit posterior (format {', '.join(map(str, READABLE_VERSIONS))})"
 REQUIRED = ("names", "shapes", "map_params", "blocks", "likelihood", "num_train", "structure", "fisher", "scale",
             "prior_precision")

@@ -9,6 +9,7 @@ from torch.func import functional_call, jacrev
 from laplace_toolkit.batches import batch_size, call, map_inputs
 from laplace_toolkit.curvature.blocks import FullBlock, KroneckerBlock
 from laplace_toolkit.curvature.eigencorrected import EigenCorrectedBlock
+from laplace_toolkit.curvature.lowrank import LowRankBlock
 
 
 def per_sample_jacobians(model: nn.Module, names: list[str], inputs) -> torch.Tensor:
@@ -126,7 +127,7 @@ def kron_as_dense(block: KroneckerBlock, names: list[str], sizes: dict[str, int]
 
 def dense_curvature(post) -> torch.Tensor:
     """The dense ``F`` ``[P, P]`` (float64) over ``post.names`` flattened in order, assembled from each block's stored
-    curvature (a diagonal, ``G ⊗ A`` or its eigenvalue-corrected form, or the full matrix)."""
+    curvature (a diagonal, ``G ⊗ A`` or its eigenvalue-corrected form, the full matrix, or its rows ``Uᵀ U``)."""
     sizes = {n: post.map_params[n].numel() for n in post.names}
     P = sum(sizes.values())
     offset = dict(zip(post.names, torch.tensor([0] + list(sizes.values())).cumsum(0).tolist()))
@@ -138,6 +139,8 @@ def dense_curvature(post) -> torch.Tensor:
         idx = torch.cat([torch.arange(offset[n], offset[n] + sizes[n]) for n in b.names])
         if isinstance(b, FullBlock):
             F[idx[:, None], idx[None, :]] += b.F.double()
+        elif isinstance(b, LowRankBlock):
+            F[idx[:, None], idx[None, :]] += b.U.double().T @ b.U.double()
         else:
             F[idx, idx] += torch.cat([b.fisher[n].reshape(-1) for n in b.names]).double()
     return F

@@ -58,9 +58,10 @@ def _dense_output_covariance(post, x):
     return torch.einsum("bkp,pq,blq->bkl", J, dense_posterior_covariance(post), J)
 
 
-# the full block's contraction is the same for every model; the LSTM's full Fisher alone takes 20 s to fit
+# the full and low-rank blocks' contractions are the same for every model; the LSTM's full Fisher alone takes 20 s
 CASES = [(k, s) for k in ("mlp", "sequence", "conv", "lstm_mha", "embedding", "fallback")
-         for s in ("diag", "kfac", "full") if (k, s) != ("lstm_mha", "full")] + \
+         for s in ("diag", "kfac", "full", "lowrank")
+         if (k, s) not in {("lstm_mha", "full"), ("lstm_mha", "lowrank")}] + \
     [(k, "ekfac") for k in ("sequence", "conv", "lstm_mha", "embedding")]  # EKFAC: weights shared over positions
 
 
@@ -76,7 +77,7 @@ def test_glm_covariance_equals_dense_jacobians(kind, structure):
     assert pred.covariance.shape == (B, pred.mean[0].numel(), pred.mean[0].numel())
 
 
-@pytest.mark.parametrize("structure", ["diag", "kfac", "ekfac", "full"])
+@pytest.mark.parametrize("structure", ["diag", "kfac", "ekfac", "full", "lowrank"])
 @pytest.mark.parametrize("kind", ["mlp", "sequence"])
 def test_heteroscedastic_glm_covariance_is_the_means_block_plus_the_lognormal_noise(kind, structure):
     post, x = _fit(kind, structure, heteroscedastic=True)
@@ -92,7 +93,7 @@ def test_heteroscedastic_glm_covariance_is_the_means_block_plus_the_lognormal_no
     torch.testing.assert_close(pred.total_covariance, cov_mu + torch.diag_embed(noise))
 
 
-@pytest.mark.parametrize("structure", ["diag", "kfac", "full"])
+@pytest.mark.parametrize("structure", ["diag", "kfac", "full", "lowrank"])
 @pytest.mark.parametrize("heteroscedastic", [False, True])
 def test_the_diagonals_are_variance_and_total_variance(structure, heteroscedastic):
     """To rounding: the variance comes from the diagonal contractions, the covariance from the cross terms."""

@@ -87,7 +87,7 @@ def _pair(model, train, structure, fisher):
             lt.fit_laplace(model, train, likelihood=lt.GaussianLikelihood(), **kw))
 
 
-@pytest.mark.parametrize("structure", ["diag", "kfac", "full"])
+@pytest.mark.parametrize("structure", ["diag", "kfac", "full", "lowrank"])
 @pytest.mark.parametrize("fisher", ["mc", "empirical", "exact"])
 def test_a_user_likelihood_gives_the_built_in_posterior(structure, fisher):
     model, train, _, x = _problem()

@@ -1,5 +1,5 @@
 """The defaults (``structure="auto"``, ``fisher="auto"``, the GLM predictive, ``tune`` by the evidence) on an
-LSTM + attention model with sequence outputs, small (dense posterior) and large (KFAC)."""
+LSTM + attention model with sequence outputs, small (dense posterior) and large (low rank, or KFAC)."""
 
 import functools
 import warnings
@@ -23,13 +23,16 @@ def _problem(h: int, seed: int = 0):
     return model, [(x[:8], y[:8]), (x[8:16], y[8:16])], [(x[16:], y[16:])]
 
 
-@pytest.mark.parametrize("h,structure,fisher", [(4, "full", "exact"), (24, "kfac", "mc")])
-def test_defaults_on_a_recurrent_attention_sequence_model(h, structure, fisher):
+@pytest.mark.filterwarnings("ignore:the training loader is a one-shot iterator")
+@pytest.mark.parametrize("h,structure,fisher,one_shot", [(4, "full", "exact", False), (24, "lowrank", "exact", False),
+                                                     (24, "kfac", "mc", True)])
+def test_defaults_on_a_recurrent_attention_sequence_model(h, structure, fisher, one_shot):
     model, train, val = _problem(h)
     P = sum(p.numel() for p in model.parameters())
     assert (P <= AUTO_FULL_MAX_PARAMS) == (structure == "full")
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    post = lt.fit_laplace(model, train, progress=False)
+    # above full's limit: "lowrank" from a loader it can read again, "kfac" from a one-shot iterator
+    post = lt.fit_laplace(model, iter(train) if one_shot else train, progress=False)
     assert (post.structure, post.fisher, post.num_params) == (structure, fisher, P)
     for loader in (None, val):
         with warnings.catch_warnings(record=True) as caught:

@@ -67,7 +67,7 @@ def _check_against_finite_differences(post, method, x, **kw):
             assert abs(fd) > 1e-6, f"{m}: the finite difference is ~0 ({fd}), the check would be empty"
 
 
-CASES = [(k, s) for k in ("mlp", "sequence", "heteroscedastic", "inplace") for s in ("diag", "kfac", "full")]
+CASES = [(k, s) for k in ("mlp", "sequence", "heteroscedastic", "inplace") for s in ("diag", "kfac", "full", "lowrank")]
 
 
 @pytest.mark.parametrize("method", ["glm", "mc"])

@@ -82,7 +82,7 @@ def _type2_maximum(x, y):
     return math.exp(res.x[0]), math.exp(res.x[1]), -res.fun, X
 
 
-@pytest.mark.parametrize("structure", ["kfac", "full"])
+@pytest.mark.parametrize("structure", ["kfac", "full", "lowrank"])
 def test_learned_noise_and_prior_are_the_closed_form_type2_maximum(structure):
     x, y = _blr_problem()
     tau, s2, log_ml, X = _type2_maximum(x, y)
@@ -201,7 +201,7 @@ def _dense_predictive_log_likelihood(x, xv, yv, theta, N, tau, s2):
     return float((-0.5 * torch.log(2 * math.pi * var) - 0.5 * r ** 2 / var).sum())
 
 
-@pytest.mark.parametrize("structure", ["full", "kfac"])
+@pytest.mark.parametrize("structure", ["full", "kfac", "lowrank"])
 def test_predictive_tuning_is_the_dense_maximum_of_the_validation_likelihood(structure):
     model, x, y, xv, yv = _interpolating_linear_problem(n=20, seed=1)
     post = lt.fit_laplace(model, [(x, y)], structure=structure, fisher="exact", progress=False)

@@ -32,7 +32,7 @@ def _dense_exact_fisher(model, names, x):
     return torch.einsum("bkp,bk,bkq->pq", J, lam, J) / len(x)
 
 
-@pytest.mark.parametrize("structure", ["full", "diag"])
+@pytest.mark.parametrize("structure", ["full", "diag", "lowrank"])
 def test_exact_fisher_equals_the_dense_brute_force(structure):
     model, loader, x, _ = _problem()
     post = lt.fit_laplace(model, loader, likelihood=HET, structure=structure, fisher="exact", progress=False)

@@ -143,7 +143,7 @@ def _dense_glm_variance(post, x):
     return var.reshape(B, K)
 
 
-@pytest.mark.parametrize("structure", ["diag", "kfac", "full"])
+@pytest.mark.parametrize("structure", ["diag", "kfac", "full", "lowrank"])
 @pytest.mark.parametrize("kind", ["mlp", "conv", "lstm_mha", "gru", "dict", "custom"])
 def test_fast_glm_variance_equals_dense_jacobians(kind, structure):
     from tests.models import ConvBN, Custom, DictTupleModel, GRUHead, RecurrentAttention, mlp

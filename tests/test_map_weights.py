@@ -30,7 +30,7 @@ def _reinitialise(model):
             p.copy_(torch.randn_like(p))
 
 
-@pytest.mark.parametrize("structure", ["kfac", "full", "diag"])
+@pytest.mark.parametrize("structure", ["kfac", "full", "diag", "lowrank"])
 def test_both_predictives_use_the_stored_map_after_the_model_changed(structure):
     model, train, x = _toy()
     post = lt.fit_laplace(model, train, structure=structure, progress=False)

@@ -17,7 +17,7 @@ from tests.dense import dense_curvature, dense_fisher
 from tests.models import noisy_mlp_problem
 
 PREC = torch.tensor([2.0, 0.5], dtype=torch.float64)
-STRUCTURES = ("diag", "kfac", "full")
+STRUCTURES = ("diag", "kfac", "full", "lowrank")
 
 
 def _problem(seed: int = 0, n: int = 24):

@@ -33,7 +33,7 @@ def _score_outer_products(model, names, x, y, noise_scale):
     return g.T @ g / len(x)
 
 
-@pytest.mark.parametrize("structure", ["full", "diag"])
+@pytest.mark.parametrize("structure", ["full", "diag", "lowrank"])
 def test_empirical_fisher_once_the_noise_is_learned_is_the_score_at_that_noise(structure):
     model, train, x, y = _problem()
     post = lt.fit_laplace(model, train, likelihood=lt.GaussianLikelihood(LAM), structure=structure,
@@ -43,7 +43,7 @@ def test_empirical_fisher_once_the_noise_is_learned_is_the_score_at_that_noise(s
     assert abs(math.log10(s2)) > 0.3  # learned away from the fitting level σ² = 1, so 1/σ⁴ matters
     F = _score_outer_products(model, post.names, x, y, s2)
     prec = post.scale * F + post.prior_precision * torch.eye(F.shape[0], dtype=torch.float64)
-    if structure == "full":
+    if structure in ("full", "lowrank"):
         torch.testing.assert_close(flat(post.variance(), post.names), torch.diagonal(torch.linalg.inv(prec)))
         logdet = float(torch.logdet(prec))
     else:

@@ -51,7 +51,7 @@ def test_sample_is_reproducible_and_an_iterator():
     assert not torch.equal(a[0]["0.weight"], c[0]["0.weight"])
 
 
-@pytest.mark.parametrize("structure", ["diag", "kfac", "full"])
+@pytest.mark.parametrize("structure", ["diag", "kfac", "full", "lowrank"])
 def test_save_load_round_trip(tmp_path, structure):
     """Everything a posterior answers survives a save and a load beside a fresh model instance: the
     hyperparameters, the likelihood's vector precision, the noise, the evidence, both predictives."""

@@ -11,7 +11,8 @@ then ``add_rest`` (``torch.func`` per-sample gradients for what no tap covers). 
   the diagonal for the rest;
 - ``"ekfac"``: the Kronecker accumulator, then a second pass for the corrected eigenvalues
   (:class:`.eigencorrected.EigenvalueAccumulator`);
-- :class:`DenseAccumulator` (``"full"``): the dense ``F`` from ``torch.func`` per-sample gradients.
+- :class:`DenseAccumulator` (``"full"``): the dense ``F`` from ``torch.func`` per-sample gradients;
+- :class:`.lowrank.RowAccumulator` (``"lowrank"``): those gradients themselves, ``F = Uᵀ U``.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from torch import Tensor, nn
 from ..batches import Inputs
 from . import fallback, kernels
 from .blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
+from .lowrank import RowAccumulator
 from .taps import Tap, TapSet
 
 #: the largest Bayesian parameter count ``structure="full"`` accepts (a dense float32 P×P Fisher of 256 MB)
@@ -160,5 +162,6 @@ class DenseAccumulator:
 
 
 #: the accumulator of each structure
-ACCUMULATORS: dict[str, type[DiagonalAccumulator] | type[DenseAccumulator]] = {
-    "diag": DiagonalAccumulator, "kfac": KroneckerAccumulator, "ekfac": KroneckerAccumulator, "full": DenseAccumulator}
+ACCUMULATORS: dict[str, type[DiagonalAccumulator] | type[DenseAccumulator] | type[RowAccumulator]] = {
+    "diag": DiagonalAccumulator, "kfac": KroneckerAccumulator, "ekfac": KroneckerAccumulator, "full": DenseAccumulator,
+    "lowrank": RowAccumulator}

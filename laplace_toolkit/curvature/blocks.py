@@ -18,6 +18,8 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
+from .lowrank import LowRankBlock
+
 
 @dataclass
 class DiagonalBlock:
@@ -299,4 +301,4 @@ class FullBlock:
         return cls(s["names"], s["shapes"], s["F"], (s["lam"], s["Q"]))
 
 
-Block = DiagonalBlock | KroneckerBlock | FullBlock
+Block = DiagonalBlock | KroneckerBlock | FullBlock | LowRankBlock

@@ -25,12 +25,13 @@ from ..likelihood import Likelihood
 from .accumulators import ACCUMULATORS, FULL_MAX_PARAMS, DenseAccumulator, DiagonalAccumulator
 from .blocks import Block
 from .eigencorrected import EigenvalueAccumulator
+from .lowrank import RowAccumulator
 from .taps import TapSet, attach
 
-Accumulator = DiagonalAccumulator | DenseAccumulator | EigenvalueAccumulator
+Accumulator = DiagonalAccumulator | DenseAccumulator | EigenvalueAccumulator | RowAccumulator
 
 FISHER_TYPES = ("mc", "empirical", "exact")
-STRUCTURES = ("diag", "kfac", "ekfac", "full")
+STRUCTURES = ("diag", "kfac", "ekfac", "full", "lowrank")
 __all__ = ["FISHER_TYPES", "FULL_MAX_PARAMS", "STRUCTURES", "Estimate", "estimate", "residual_variance"]
 
 
@@ -153,7 +154,7 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
             acc.all_reduce()
         if run.count == 0 or run.sums is None:
             raise ValueError("the training loader yielded no batch")
-        blocks = acc.blocks(run.count)
+        blocks: list[Block] = [*acc.blocks(run.count)]
         if structure == "ekfac":
             correct = EigenvalueAccumulator(blocks, taps)
             again = _run_pass(model, loader, likelihood, names, taps, correct, run.fisher, mc_samples, seed, rank,

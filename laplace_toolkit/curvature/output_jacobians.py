@@ -11,7 +11,8 @@ Each block's share of ``J Σ Jᵀ`` is then a small contraction (notation of :mo
   eigenvalue-corrected block (EKFAC) is the same with its ``D = N·Λ + τ``;
 - diagonal block: ``Σ_p σ²_p (∂_p e_kᵀ f)²`` from each tap's layer rule (:meth:`~.layers.LayerRule.jacobian_piece`),
   and from ``torch.func`` for the parameters no tap covers;
-- full block: ``Σ_i (J Q)²_i / (N·λ_i + τ)`` with per-sample gradients from ``torch.func``.
+- full block: ``Σ_i (J Q)²_i / (N·λ_i + τ)`` with per-sample gradients from ``torch.func``; a low-rank block
+  (:mod:`.lowrank`) adds what lies outside its eigenvectors' span, ``(‖J‖² − ‖J W‖²) / τ``.
 
 The joint covariance of a sample's K output elements adds the cross terms of the same contractions,
 ``(J Σ Jᵀ)_kl = Σ_blocks J_bk Σ_b J_blᵀ`` ``[B, K, K]``:
@@ -42,6 +43,7 @@ from . import fallback
 from .blocks import Block, DiagonalBlock, FullBlock, KroneckerBlock
 from .layers.base import weighted_gram
 from .layers.linear import gradient_gram, squared_weighted_sum
+from .lowrank import LowRankBlock
 from .taps import Tap, attach
 
 Contraction = Callable[[float, float], Tensor]  # (N·c, τ) -> a share of J Σ Jᵀ
@@ -104,6 +106,22 @@ def _diagonal_tap_piece(block: DiagonalBlock, tap: Tap, covariance: bool) -> Pie
                  None if cross is None else lambda Nc, tau: cross(variances(Nc, tau)))
 
 
+def _lowrank_piece(block: LowRankBlock, grads: Tensor, covariance: bool) -> Piece:
+    """From per-sample gradients ``[K, B, P]`` of every parameter: ``Σ_i a_i² / (N·λ_i + τ) + rest / τ``
+    (:meth:`.lowrank.LowRankBlock.rotated`), in float64; the cross terms alike."""
+    g = grads.double()
+    a, rest = block.rotated(g)
+    cross = None
+    if covariance:
+        gd = g if block.d is None else g * block.d
+        rest_gram = weighted_gram(gd, torch.ones(gd.shape[-1], dtype=gd.dtype, device=gd.device)) \
+            - weighted_gram(a, torch.ones(a.shape[-1], dtype=a.dtype, device=a.device))
+
+        def cross(Nc: float, tau: float) -> Tensor:
+            return (weighted_gram(a, 1.0 / (Nc * block.lam + tau)) + rest_gram / tau).to(grads)
+    return Piece(lambda Nc, tau: ((a ** 2) @ (1.0 / (Nc * block.lam + tau)) + rest / tau).to(grads), cross)
+
+
 def _gradient_piece(block: DiagonalBlock | FullBlock, names: list[str], grads: Tensor, covariance: bool) -> Piece:
     """From per-sample gradients ``[K, B, P]`` over ``names`` (flattened in that order)."""
     if isinstance(block, FullBlock):
@@ -127,7 +145,7 @@ def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: I
     terms only with ``covariance``; with ``differentiable`` the outputs and every piece keep their autograd graph
     to ``inputs`` (the taps' ``keep_graph``: the backward over the unit vectors runs with ``create_graph``)."""
     owner: dict[str, Block] = {n: b for b in blocks for n in b.names}
-    full = [b for b in blocks if isinstance(b, FullBlock)]
+    full = [b for b in blocks if isinstance(b, (FullBlock, LowRankBlock))]
     tapped = set() if full else set(names)
     with attach(model, tapped, differentiable) as taps:
         output = taps.forward(model, inputs)
@@ -164,7 +182,10 @@ def linearise(model: nn.Module, blocks: list[Block], names: list[str], inputs: I
                 if mine:
                     assert not isinstance(block, KroneckerBlock)  # every Kronecker layer is tapped
                     cols = torch.cat([columns[n] for n in mine])
-                    lin.pieces.append(_gradient_piece(block, mine, grads[..., cols], covariance))
+                    if isinstance(block, LowRankBlock):
+                        lin.pieces.append(_lowrank_piece(block, grads[..., cols], covariance))
+                    else:
+                        lin.pieces.append(_gradient_piece(block, mine, grads[..., cols], covariance))
     if lin.mean.shape[0] != B:
         raise ValueError(f"the model output has {lin.mean.shape[0]} samples for {B} inputs")
     return lin

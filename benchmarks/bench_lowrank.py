@@ -1,0 +1,57 @@
+"""What ``structure="lowrank"`` costs beside KFAC on the over-parameterised UCI network of ``bench_uci.py``
+(2 × 100 ReLU, 11,601 parameters, split 0's 411 training points of housing): the fit, ``tune(post)``,
+``tune(post, val)`` and a GLM prediction of the 50 test points, medians in one process (the MAP network is
+``bench_uci.py``'s, trained here).
+
+    python benchmarks/bench_lowrank.py [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+import bench_uci  # noqa: E402
+
+import laplace_toolkit as lt  # noqa: E402
+
+
+def median_seconds(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore")
+    torch.set_num_threads(2)
+    x_all, y_all = bench_uci.load("housing")
+    x, y, xv, yv, xt, _, _ = bench_uci.split_data(x_all, y_all, 0)
+    model = bench_uci.train(x, y, 0, width=100, depth=2)
+    print(f"{'structure':<16} {'fit':>8} {'tune(post)':>11} {'tune(post, val)':>16} {'predict':>8}   (seconds)")
+    for structure, fisher in (("lowrank", "exact"), ("kfac", "mc")):
+        def fit():
+            return lt.fit_laplace(model, [(x, y)], structure=structure, fisher=fisher, progress=False)
+        post = fit()
+        fit_s = median_seconds(fit, args.repeats)
+        tune_s = median_seconds(lambda: lt.tune(post, progress=False), args.repeats)
+        val_s = median_seconds(lambda: lt.tune(post, [(xv, yv)], progress=False), args.repeats)
+        pred_s = median_seconds(lambda: post.predict(xt), args.repeats)
+        print(f"{structure + ' ' + fisher:<16} {fit_s:8.3f} {tune_s:11.2f} {val_s:16.2f} {pred_s:8.3f}")
+
+
+if __name__ == "__main__":
+    main()
