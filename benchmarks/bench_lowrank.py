@@ -9,9 +9,7 @@
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 import warnings
 from pathlib import Path
 
@@ -19,17 +17,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 import bench_uci  # noqa: E402
+from common import median_time  # noqa: E402
 
 import laplace_toolkit as lt  # noqa: E402
-
-
-def median_seconds(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def main() -> None:
@@ -46,10 +36,10 @@ def main() -> None:
         def fit():
             return lt.fit_laplace(model, [(x, y)], structure=structure, fisher=fisher, progress=False)
         post = fit()
-        fit_s = median_seconds(fit, args.repeats)
-        tune_s = median_seconds(lambda: lt.tune(post, progress=False), args.repeats)
-        val_s = median_seconds(lambda: lt.tune(post, [(xv, yv)], progress=False), args.repeats)
-        pred_s = median_seconds(lambda: post.predict(xt), args.repeats)
+        fit_s = median_time(fit, args.repeats, warmup=0)
+        tune_s = median_time(lambda: lt.tune(post, progress=False), args.repeats, warmup=0)
+        val_s = median_time(lambda: lt.tune(post, [(xv, yv)], progress=False), args.repeats, warmup=0)
+        pred_s = median_time(lambda: post.predict(xt), args.repeats, warmup=0)
         print(f"{structure + ' ' + fisher:<16} {fit_s:8.3f} {tune_s:11.2f} {val_s:16.2f} {pred_s:8.3f}")
 
 
