@@ -55,6 +55,7 @@ CONFIGS = [
     ("full mc glm", {"structure": "full", "fisher": "mc"}, "glm"),
     ("lowrank exact glm", {"structure": "lowrank", "fisher": "exact"}, "glm"),
     ("lowrank exact glm, recipe", {"structure": "lowrank", "fisher": "exact"}, "glm", {"objective": "nll"}),
+    ("lowrank exact glm, loo", {"structure": "lowrank", "fisher": "exact"}, "glm", {"objective": "loo"}),
     ("kfac mc glm", {"structure": "kfac", "fisher": "mc"}, "glm"),
     ("kfac exact glm", {"structure": "kfac", "fisher": "exact"}, "glm"),
     ("ekfac mc glm", {"structure": "ekfac", "fisher": "mc"}, "glm"),
@@ -136,8 +137,9 @@ def ours(model, x, y, val, xt, yt, y_std, seed, strategies: bool = True,
         if kw.get("structure") == "full" and P > FULL_MAX_PARAMS:
             continue  # refused by fit_laplace: the dense P × P posterior
         for how, val_loader in (("tune(post)", None), ("tune(post, val)", [val])):
-            if val_loader is None and tune_kw and "objective" in tune_kw[0]:
-                continue  # a validation objective
+            objective = (tune_kw[0] if tune_kw else {}).get("objective")
+            if (objective == "loo") != (val_loader is None) and objective is not None:
+                continue  # "loo" scores the training data, the others are validation objectives
             post = lt.fit_laplace(model, [(x, y)], progress=False, **kw)
             lt.tune(post, val_loader, method=method, seed=seed, progress=False, **(tune_kw[0] if tune_kw else {}))
             p = post.predict(xt, n_samples=100, seed=seed, method=method)

@@ -18,10 +18,11 @@ from .output_noise import fit_output_curvature
 from .posterior import Posterior
 from .subset import Subset, select_parameters
 
-#: ``structure="auto"`` takes the dense ``"full"`` posterior up to this many Bayesian parameters (its
-#: eigendecomposition takes a few seconds on 2 cores); above, the same posterior as ``"lowrank"`` while the
-#: Fisher's gradient rows fit its limits, else ``"kfac"`` (``"ekfac"`` measured level with KFAC on the
-#: over-parameterised UCI networks at about twice the fit cost; docs/tuning.md has the measurements)
+#: ``structure="auto"`` takes the full posterior as ``"lowrank"`` while the Fisher's gradient rows fit its limits
+#: (they give ``tune(post)`` the leave-one-out likelihood of the training data); past them the dense ``"full"``
+#: up to this many Bayesian parameters (its eigendecomposition takes a few seconds on 2 cores), else ``"kfac"``
+#: (``"ekfac"`` measured level with KFAC on the over-parameterised UCI networks at about twice the fit cost;
+#: docs/tuning.md has the measurements)
 AUTO_FULL_MAX_PARAMS = 4096
 #: ``fisher="auto"`` takes the exact Fisher for a ``"full"`` posterior only up to this many output elements per
 #: sample (its cost is one backward vector per element), ``"mc"`` above (docs/api.md, "Dense outputs")
@@ -47,8 +48,8 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
             one noise per output, the ratios from the MAP residuals (``GaussianLikelihood(1 / mean squared
             residual)``, one forward pass over the data before the curvature pass; a one-shot iterator gets unit
             ratios).
-        structure: ``"auto"`` (default: ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters;
-            above, ``"lowrank"`` while samples × output elements fit its limits, else ``"kfac"``), ``"full"``
+        structure: ``"auto"`` (default: ``"lowrank"`` while samples × output elements fit its limits; else
+            ``"full"`` up to :data:`AUTO_FULL_MAX_PARAMS` Bayesian parameters, ``"kfac"`` above), ``"full"``
             (dense ``N·F + τI``), ``"lowrank"`` (the same, held as the Fisher's per-sample gradient rows: for any
             number of parameters while samples × backward vectors are few), ``"kfac"`` (Kronecker factors for
             Linear /
@@ -95,8 +96,9 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     auto = structure == "auto"
     if auto:
         params = dict(model.named_parameters())
-        structure = Structure.FULL if sum(params[n].numel() for n in names) <= AUTO_FULL_MAX_PARAMS \
-            else Structure.LOWRANK if _rereadable(train_loader) else Structure.KFAC
+        small = sum(params[n].numel() for n in names) <= AUTO_FULL_MAX_PARAMS
+        fallback = Structure.FULL if small else Structure.KFAC
+        structure = Structure.LOWRANK if _rereadable(train_loader) else fallback
     if output_noise and structure == Structure.EKFAC:  # its eigenbasis and Λ would both depend on the λ_d
         raise ValueError("output_noise=True supports structure 'diag', 'kfac', 'full' and 'lowrank', not 'ekfac'")
 
@@ -113,7 +115,7 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
     except RowLimitError:
         if not (auto and structure == Structure.LOWRANK):
             raise
-        structure = Structure.KFAC  # the rows stopped at the limit: a bounded share of one pass was spent
+        structure = fallback  # the rows stopped at the limit: a bounded share of one pass was spent
         est = run(structure, fisher)
     residuals = TrainingResiduals(est.residual_variance, est.num_rows, est.evidence_statistics)
     output_curvature = None
@@ -128,7 +130,8 @@ def fit_laplace(model: nn.Module, train_loader: Iterable,
 
 def _rereadable(loader: Iterable) -> bool:
     """Whether ``structure="auto"`` may try ``"lowrank"``: a loader it can read again should the rows pass the
-    limits (not a one-shot iterator), in one process (the rows are not gathered across ranks)."""
+    limits (not a one-shot iterator), in one process (the rows are not gathered across ranks); else it takes
+    ``"full"`` or ``"kfac"`` at once."""
     distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
     return not isinstance(loader, Iterator) and not distributed
 

@@ -2,6 +2,8 @@
 and N (``scale``), one small function per strategy:
 
 - ``"evidence"`` (``tune(post)``): τ and σ² maximise the Laplace evidence of the training data (:mod:`.evidence`).
+- ``"loo"``: τ and σ² maximise the exact leave-one-out likelihood of the training data under the linearised
+  network (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the exact Fisher of a Gaussian).
 - ``"evidence+nll"``: τ and σ² maximise ``log p(D_train) + log p(D_val | D_train)``, the evidence plus the
   log predictive likelihood of the validation data.
 - ``"predictive"``: τ and σ² maximise ``log p(D_val | D_train)`` alone, the conditional marginal likelihood,
@@ -42,6 +44,7 @@ from .evidence import (
     widened_noise_range,
 )
 from .layer_prior import layer_statistics
+from .leave_one_out import leave_one_out, leave_one_out_unavailable
 from .output_noise import set_output_noise
 from .posterior import DEFAULT_METHOD, Posterior
 from .study import best_trial, run_study
@@ -72,7 +75,11 @@ CV_FOLDS = 5
 #: their fits stop at this tolerance in decades of τ and σ² (the ranking of the two needs no more)
 CV_TOL = 1e-2
 #: the deterministic strategies, by their ``objective`` name
-STRATEGIES = ("evidence", "evidence+nll", "predictive", "auto")
+STRATEGIES = ("evidence", "loo", "evidence+nll", "predictive", "auto")
+#: ``"loo"`` starts its Nelder–Mead searches on a grid this many decades apart in τ and σ²
+LOO_GRID_DECADES = 0.5
+#: ... and from this many of the grid's local maxima, the best first
+LOO_STARTS = 3
 #: ``tune``'s prior: one τ for every parameter, or one τ_l per layer learned by the evidence
 PRIORS = ("scalar", "layer")
 #: ``tune``'s noise: one level σ² with the ratios between the outputs fixed, or each output's σ_d² by the evidence
@@ -245,6 +252,39 @@ def _tune_evidence(search: SearchBox, layer: bool) -> TuneResult:
                       objective="evidence")
 
 
+def _grid(bounds: tuple[float, float], step: float) -> list[float]:
+    """Points ``step`` apart (in the units of ``bounds``) from ``bounds[0]`` to ``bounds[1]``, both ends included."""
+    count = max(1, math.ceil((bounds[1] - bounds[0]) / step))
+    return [bounds[0] + (bounds[1] - bounds[0]) * i / count for i in range(count + 1)]
+
+
+def _grid_maxima(search: SearchBox, f, step: float, count: int) -> list[tuple[float, float]]:
+    """The ``count`` lowest local minima of ``f(τ, σ²)`` on a grid ``step`` decades apart over the search box
+    (points no higher than their neighbours), lowest first."""
+    axes = [_grid(b, step) for b in search.bounds] + [[0.0]]
+    values = torch.tensor([[f(*search.point([a, b])) for b in axes[1]] for a in axes[0]], dtype=torch.float64)
+    values = torch.nan_to_num(values, nan=math.inf)
+    padded = torch.nn.functional.pad(values[None, None], (1, 1, 1, 1), value=math.inf)[0, 0]
+    neighbours = torch.stack([padded[1 + i:padded.shape[0] - 1 + i, 1 + j:padded.shape[1] - 1 + j]
+                              for i in (-1, 0, 1) for j in (-1, 0, 1) if (i, j) != (0, 0)]).amin(0)
+    minima = [(float(values[i, j]), i, j) for i, j in (values <= neighbours).nonzero().tolist()]
+    return [search.point([axes[0][i], axes[1][j]]) for _, i, j in sorted(minima)[:count]]
+
+
+def _tune_leave_one_out(search: SearchBox) -> TuneResult:
+    """``"loo"``: the maximum of the leave-one-out likelihood of the training data
+    (:class:`laplace_toolkit.leave_one_out.LeaveOneOut`), by Nelder–Mead from each of the :data:`LOO_STARTS`
+    best local maxima on a :data:`LOO_GRID_DECADES` grid over the search box (the surface can have several)."""
+    post = search.posterior
+    loo = leave_one_out(post)
+    f = lambda t, s: -loo.log_likelihood(t, s)  # noqa: E731
+    initial = f(post.prior_precision, post.noise_scale)
+    tau, s2, value = search.minimise(f, _grid_maxima(search, f, LOO_GRID_DECADES, LOO_STARTS))
+    post.prior_precision, post.noise_scale = tau, s2
+    return TuneResult(post.scale, tau, value, initial, None, s2, objective="loo",
+                      layer_prior_precision=_layer_priors(post))
+
+
 def _tune_output_noise(post: Posterior, objective: object, prior: str, learn_noise: bool,
                        prior_range: tuple[float, float]) -> TuneResult:
     """``noise="output"``: τ and each output's σ_d² at the maximum of the evidence
@@ -275,8 +315,11 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
          prior: str = "scalar", noise: str = "shared") -> TuneResult:
     """Tune the posterior's hyperparameters and set them on it; the obvious call needs no keyword.
 
-    ``tune(post)``: τ and the noise level σ² maximise the Laplace evidence (no validation data; N stays); it
-    warns (:class:`InterpolationWarning`) when that σ² is ≥ :data:`INTERPOLATION_RATIO` × the training residual σ².
+    ``tune(post)``: τ and the noise level σ² maximise the leave-one-out likelihood of the training data
+    (``objective="loo"``, where the posterior holds what it needs: ``"lowrank"``, the default structure where its
+    rows fit, with the exact Fisher of a :class:`GaussianLikelihood`), else the Laplace evidence
+    (``"evidence"``), which warns (:class:`InterpolationWarning`) when its σ² is ≥ :data:`INTERPOLATION_RATIO` ×
+    the training residual σ². No validation data; N stays.
     ``tune(post, val_loader)``: τ and σ² by ``objective="auto"``: the evidence plus the validation log
     likelihood, or the validation log likelihood alone, whichever cross-validates better on the validation
     rows (the second wins when the MAP interpolates its training data; N stays).
@@ -292,10 +335,11 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
             ``"output"``: each output's σ_d² and τ by the evidence (``objective="evidence"``, ``prior="scalar"``;
             a posterior fitted with ``fit_laplace(..., output_noise=True)``); ``noise_scale`` is then the
             geometric mean of the σ_d² and ``posterior.noise_variance`` holds them.
-        objective: default ``"evidence"`` without and ``"auto"`` with ``val_loader``. Deterministic
-            strategies over (τ, σ²): ``"evidence"``, ``"evidence+nll"`` (``log p(D_train) + log p(D_val |
-            D_train)``), ``"predictive"`` (``log p(D_val | D_train)``, τ ≤ ``P / ‖θ*‖²`` and σ² ≥ the training
-            residual σ²), ``"auto"`` (one of the last two by
+        objective: default ``"loo"`` (where available, else ``"evidence"``) without and ``"auto"`` with
+            ``val_loader``. Deterministic strategies over (τ, σ²): ``"evidence"``, ``"loo"`` (``Σ_i log p(y_i |
+            D_−i)`` of the training data, :mod:`laplace_toolkit.leave_one_out`), ``"evidence+nll"``
+            (``log p(D_train) + log p(D_val | D_train)``), ``"predictive"`` (``log p(D_val | D_train)``,
+            τ ≤ ``P / ‖θ*‖²`` and σ² ≥ the training residual σ²), ``"auto"`` (one of the last two by
             :data:`CV_FOLDS`-fold cross-validation). The paper's recipe, an Optuna study over (N, τ) by a
             validation objective alone (σ² fixed): ``"nll"`` (Gaussian NLL of ``total_variance``), ``"crps"``,
             ``"calibration"`` (miscalibration area), or a callable ``(Prediction, targets) -> float``;
@@ -333,7 +377,8 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     if not isinstance(n_trials, int) or n_trials < 1:
         raise ValueError(f"n_trials must be a positive integer, got {n_trials!r}")
     if objective is None:
-        objective = "evidence" if val_loader is None else "auto"
+        objective = "auto" if val_loader is not None else \
+            "loo" if noise == "shared" and leave_one_out_unavailable(posterior) is None else "evidence"
     method = DEFAULT_METHOD if method is None else method
     learn_noise = learn_noise and posterior.likelihood.learns_noise  # a heteroscedastic model has no σ² to learn
     if prior not in PRIORS:
@@ -352,6 +397,14 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         if objective == "evidence":
             posterior.layer_prior_precision = None  # one τ (kept) unless the layers' are learned
             return _tune_evidence(search, prior == "layer")
+        if objective == "loo":
+            if val_loader is not None:
+                raise ValueError("objective='loo' scores the training data by leaving each sample out; it takes no "
+                                 "val_loader (the validation strategies are 'auto', 'evidence+nll' and 'predictive')")
+            posterior.layer_prior_precision = None
+            if prior == "layer":
+                _set_layer_priors(search)
+            return _tune_leave_one_out(search)
         if val_loader is None:
             raise ValueError(f"objective={objective!r} needs a val_loader")
         posterior.layer_prior_precision = None

@@ -1,5 +1,6 @@
-"""The defaults (``structure="auto"``, ``fisher="auto"``, the GLM predictive, ``tune`` by the evidence) on an
-LSTM + attention model with sequence outputs, small (dense posterior) and large (low rank, or KFAC)."""
+"""The defaults (``structure="auto"``, ``fisher="auto"``, the GLM predictive, ``tune`` by the leave-one-out
+likelihood or the evidence) on an LSTM + attention model with sequence outputs, small and large (low rank; full or
+KFAC from a one-shot iterator)."""
 
 import functools
 import warnings
@@ -24,14 +25,14 @@ def _problem(h: int, seed: int = 0):
 
 
 @pytest.mark.filterwarnings("ignore:the training loader is a one-shot iterator")
-@pytest.mark.parametrize("h,structure,fisher,one_shot", [(4, "full", "exact", False), (24, "lowrank", "exact", False),
-                                                     (24, "kfac", "mc", True)])
+@pytest.mark.parametrize("h,structure,fisher,one_shot", [(4, "lowrank", "exact", False), (4, "full", "exact", True),
+                                                     (24, "lowrank", "exact", False), (24, "kfac", "mc", True)])
 def test_defaults_on_a_recurrent_attention_sequence_model(h, structure, fisher, one_shot):
     model, train, val = _problem(h)
     P = sum(p.numel() for p in model.parameters())
-    assert (P <= AUTO_FULL_MAX_PARAMS) == (structure == "full")
+    # "lowrank" from a loader it can read again; from a one-shot iterator "full" up to its limit, "kfac" above
+    assert structure == ("lowrank" if not one_shot else "full" if P <= AUTO_FULL_MAX_PARAMS else "kfac")
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    # above full's limit: "lowrank" from a loader it can read again, "kfac" from a one-shot iterator
     post = lt.fit_laplace(model, iter(train) if one_shot else train, progress=False)
     assert (post.structure, post.fisher, post.num_params) == (structure, fisher, P)
     for loader in (None, val):
@@ -39,6 +40,8 @@ def test_defaults_on_a_recurrent_attention_sequence_model(h, structure, fisher, 
             warnings.simplefilter("always")
             r = lt.tune(post, loader)
         assert (post.prior_precision, post.noise_scale) == (r.prior_precision, r.noise_scale)
+        if loader is None:  # the leave-one-out likelihood where the posterior holds the rows, else the evidence
+            assert r.objective == ("loo" if structure == "lowrank" else "evidence")
         # 29,378 KFAC parameters on 160 training outputs: the evidence takes the held-out error for noise
         interpolating = loader is None and structure == "kfac"
         assert any(issubclass(w.category, lt.InterpolationWarning) for w in caught) == interpolating

@@ -41,7 +41,9 @@ def problem():
     xv, yv = _data(20, seed=1)
     xt, yt = _data(15, seed=2)
     models = [_trained(s) for s in SEEDS]
-    ens = lt.fit_ensemble(models, [(x[:20], y[:20]), (x[20:], y[20:])], progress=False)
+    # the evidence's τ leaves the members' spread a sizeable part of the variance, which the tests need
+    ens = lt.fit_ensemble(models, [(x[:20], y[:20]), (x[20:], y[20:])], tune_kwargs={"objective": "evidence"},
+                          progress=False)
     return ens, models, (x, y), (xv, yv), (xt, yt)
 
 

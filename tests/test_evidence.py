@@ -95,7 +95,7 @@ def test_learned_noise_and_prior_are_the_closed_form_type2_maximum(structure):
     post = lt.fit_laplace(model, [(x[:40], y[:40]), (x[40:], y[40:])], structure=structure, fisher="exact",
                           progress=False)
     assert post.log_evidence(None, tau, s2) == pytest.approx(log_ml, rel=1e-10)
-    result = lt.tune(post)
+    result = lt.tune(post, objective="evidence")
     assert result.prior_precision == pytest.approx(tau, rel=1e-3)
     assert result.noise_scale == pytest.approx(s2, rel=1e-3)
     assert (post.prior_precision, post.noise_scale) == (result.prior_precision, result.noise_scale)
@@ -139,7 +139,7 @@ def test_evidence_plus_validation_tuning_is_the_grid_optimum(method):
 def test_evidence_tuning_is_the_grid_optimum_for_a_diagonal_posterior():
     model, train, _ = _mlp_problem()
     post = lt.fit_laplace(model, train, structure="diag", fisher="mc", progress=False)
-    result = lt.tune(post)
+    result = lt.tune(post, objective="evidence")
     lt0, ls0 = math.log10(result.prior_precision), math.log10(result.noise_scale)
     grid = [(lt0 + a / 10, ls0 + b / 20) for a in range(-20, 21) for b in range(-20, 21)]
     values = [post.log_evidence(None, 10 ** a, 10 ** b) for a, b in grid]
@@ -168,7 +168,7 @@ def test_mc_validation_objective_equals_predict_at_the_same_hyperparameters():
 def test_learn_noise_false_keeps_the_noise():
     model, train, val = _mlp_problem()
     post = lt.fit_laplace(model, train, structure="kfac", fisher="exact", noise_scale=0.5, progress=False)
-    r = lt.tune(post, learn_noise=False)
+    r = lt.tune(post, objective="evidence", learn_noise=False)
     assert post.noise_scale == 0.5 and r.noise_scale == 0.5
     r = lt.tune(post, val, learn_noise=False)
     assert post.noise_scale == 0.5

@@ -81,7 +81,7 @@ def test_the_maximiser_matches_a_brute_force_maximisation(structure):
     post, model, loader = _fit(structure)
     setup = _dense_setup(post, model, loader, structure)
     N = post.scale
-    result = lt.tune(post, prior="layer")
+    result = lt.tune(post, objective="evidence", prior="layer")
     res = optimize.minimize(lambda z: -_dense_evidence(setup, N, [10 ** z[0], 10 ** z[1]], 10 ** z[2]),
                             [0.0, 0.0, 0.0], method="Nelder-Mead",
                             options={"xatol": 1e-9, "fatol": 1e-13, "maxiter": 20000, "maxfev": 20000})
@@ -94,7 +94,7 @@ def test_the_maximiser_matches_a_brute_force_maximisation(structure):
     assert result.layer_prior_precision == got
     assert result.prior_precision == pytest.approx(math.sqrt(brute_taus[0] * brute_taus[1]), rel=1e-4)
     # the per-layer maximum is at least the one-τ maximum (the same function restricted to τ_1 = τ_2)
-    scalar = lt.tune(post)
+    scalar = lt.tune(post, objective="evidence")
     assert -result.value >= -scalar.value - 1e-9
     assert post.hyperparameters.prior_ratios is None  # prior="scalar" is one τ again
 
@@ -125,7 +125,7 @@ def test_independent_layers_reach_the_closed_form_maximum(structure):
     post = lt.fit_laplace(model, [(x, y)], structure=structure, fisher="exact", progress=False)
     assert torch.allclose(dense_curvature(post), torch.eye(4, dtype=torch.float64))
     post.noise_scale = 0.05
-    lt.tune(post, prior="layer", learn_noise=False)
+    lt.tune(post, objective="evidence", prior="layer", learn_noise=False)
     a = post.scale / 0.05
     for layer, w in (("a", model.a.weight), ("b", model.b.weight)):
         m, P = float((w.detach() ** 2).sum()), 2
@@ -185,7 +185,7 @@ def test_every_predictive_uses_the_layer_priors_and_one_percent_in_one_layer_mov
 
 def test_layer_priors_are_saved_loaded_and_shown(tmp_path):
     post, model, loader = _fit("full")
-    lt.tune(post, prior="layer")
+    lt.tune(post, objective="evidence", prior="layer")
     taus = post.layer_prior_precision
     assert taus["0"] != pytest.approx(taus["2"], rel=1e-3)
     assert "layer_prior_precision={'0': " in repr(post)

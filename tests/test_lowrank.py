@@ -58,13 +58,20 @@ def test_variance_samples_logdet_and_glm_match_the_dense_posterior():
     torch.testing.assert_close(d.T @ d / 20000, cov, atol=0.05 * cov.diagonal().max().item(), rtol=0)
 
 
-def test_it_is_the_full_posterior_through_evidence_tuning_and_both_predictives():
-    model, loader, x = _problem()
+#: 172 parameters on 24 rows (the Gram matrix's side), and 20 on 24 (``Uᵀ U``'s side)
+WIDTHS = pytest.mark.parametrize("width", [10, 2])
+
+
+@WIDTHS
+def test_it_is_the_full_posterior_through_evidence_tuning_and_both_predictives(width):
+    model, loader, x = _problem(width=width)
+    assert (width == 2) == (sum(p.numel() for p in model.parameters()) < 24)
     fits = {s: lt.fit_laplace(model, loader, structure=s, progress=False) for s in ("full", "lowrank")}
     full, low = fits["full"], fits["lowrank"]
     for tau, s2 in [(1.0, None), (0.03, 0.5), (30.0, 2e-3)]:
-        assert low.log_evidence(None, tau, s2) == pytest.approx(full.log_evidence(None, tau, s2), rel=1e-9, abs=1e-8)
-    r_full, r_low = lt.tune(full, progress=False), lt.tune(low, progress=False)
+        # eigenvalues under 1e-10 of the largest count as zero: at most ~1e-8 in log det here
+        assert low.log_evidence(None, tau, s2) == pytest.approx(full.log_evidence(None, tau, s2), rel=1e-9, abs=1e-6)
+    r_full, r_low = (lt.tune(p, objective="evidence", progress=False) for p in (full, low))
     assert r_low.prior_precision == pytest.approx(r_full.prior_precision, rel=1e-5)
     assert r_low.noise_scale == pytest.approx(r_full.noise_scale, rel=1e-5)
     val = [(x[:6] + 0.1, torch.randn(6, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64))]
@@ -79,12 +86,13 @@ def test_it_is_the_full_posterior_through_evidence_tuning_and_both_predictives()
     torch.testing.assert_close(mc_low.variance, mc_full.variance, rtol=0.15, atol=0.0)
 
 
-def test_layer_priors_match_the_full_posterior():
-    model, loader, _ = _problem()
+@WIDTHS
+def test_layer_priors_match_the_full_posterior(width):
+    model, loader, _ = _problem(width=width)
     full = lt.fit_laplace(model, loader, structure="full", progress=False)
     low = lt.fit_laplace(model, loader, structure="lowrank", progress=False)
-    lt.tune(full, prior="layer", progress=False)
-    lt.tune(low, prior="layer", progress=False)
+    lt.tune(full, objective="evidence", prior="layer", progress=False)
+    lt.tune(low, objective="evidence", prior="layer", progress=False)
     for layer, tau in full.layer_prior_precision.items():
         assert low.layer_prior_precision[layer] == pytest.approx(tau, rel=1e-4)
     low.layer_prior_precision = full.layer_prior_precision  # the same hyperparameters: the same Σ and log det

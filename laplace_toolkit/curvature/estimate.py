@@ -125,6 +125,9 @@ def _run_pass(model: nn.Module, loader: Iterable, likelihood: Likelihood, names:
         done.rows += rows
         done.dtype = output.dtype
         vectors, ws = likelihood.backward_vectors(output.detach(), targets, fisher, mc_samples, generator)
+        keep_residuals = getattr(acc, "add_residuals", None)  # the accumulators that keep per-row residuals
+        if keep_residuals is not None:
+            keep_residuals(vectors, targets - likelihood.mean(output.detach()), ws)
         acc.add_taps(taps, output, vectors, ws)
         del output  # the forward graph, before the fallback's own passes
         acc.add_rest(taps, inputs, vectors, ws)

@@ -2,15 +2,20 @@
 
 The Fisher of every structure is ``F = mean_n Σ_k w_k ĝ_nk ĝ_nkᵀ`` (:mod:`.accumulators`). Stacking the R rows
 ``u = sqrt(w_k / n) ĝ_nk`` gives ``F = Uᵀ U`` with ``U`` ``[R, P]``, of rank at most R (samples × backward
-vectors). Where R is far below P — an over-parameterised network on a few hundred points — the R × R Gram
-matrix ``U Uᵀ = V diag(λ) Vᵀ`` gives F's non-zero eigenpairs ``(λ, W = Uᵀ V λ^{-1/2})`` in O(R²P), and with them
-the full posterior exactly:
+vectors). Where R is below P — an over-parameterised network on a few hundred points — the R × R Gram
+matrix ``U Uᵀ = V diag(λ) Vᵀ`` gives F's non-zero eigenpairs ``(λ, W = Uᵀ V λ^{-1/2})`` in O(R²P) (where R > P,
+``Uᵀ U`` itself, as ``"full"`` does), and with them the full posterior exactly:
 
     Σ = (N·F + τI)⁻¹ = W diag(1 / (N·λ + τ)) Wᵀ + (I − W Wᵀ) / τ,
     log det(N·F + τI) = Σ_i log(N·λ_i + τ) + (P − r) log τ.
 
 So this is ``"full"`` past its parameter limit, in memory R·P instead of P². With prior ratios ``R = diag(ρ)``
 the same holds for ``D F D`` with ``D = diag(ρ^{-1/2})`` (rows ``U D``) and ``Σ = D Σ̃ D``.
+
+The rows are sample-major (the K rows of sample i are rows ``iK … iK + K − 1``), and each keeps the training
+residual it was computed at, ``sqrt(w_k) v_nkᵀ (y_n − mean(f(x_n; θ*)))``: with the exact Fisher of a Gaussian
+these are the whitened Jacobian rows and residuals of the linearised network, all the leave-one-out of
+:mod:`laplace_toolkit.leave_one_out` needs.
 """
 
 from __future__ import annotations
@@ -37,13 +42,15 @@ class RowLimitError(ValueError):
 
 
 def thin_eigenpairs(U: Tensor) -> tuple[Tensor, Tensor]:
-    """The non-zero eigenpairs of ``Uᵀ U`` from the Gram matrix ``U Uᵀ``: ``λ`` ``[r]``, ``W`` ``[P, r]`` with
-    orthonormal columns, both float64; ``U`` ``[R, P]``."""
+    """The non-zero eigenpairs of ``Uᵀ U``: ``λ`` ``[r]``, ``W`` ``[P, r]`` with orthonormal columns, both float64;
+    ``U`` ``[R, P]``. From the R × R Gram matrix ``U Uᵀ = V diag(λ) Vᵀ`` (``W = Uᵀ V λ^{-1/2}``) when R ≤ P, else
+    from ``Uᵀ U`` itself: O(min(R, P)³)."""
     U64 = U.double()
-    lam, V = torch.linalg.eigh(U64 @ U64.T)
+    gram = U64.shape[0] <= U64.shape[1]
+    lam, V = torch.linalg.eigh(U64 @ U64.T if gram else U64.T @ U64)
     keep = lam > RELATIVE_RANK_TOLERANCE * lam.max().clamp_min(torch.finfo(torch.float64).tiny)
     lam, V = lam[keep], V[:, keep]
-    return lam, (U64.T @ V) * torch.rsqrt(lam)
+    return (lam, (U64.T @ V) * torch.rsqrt(lam)) if gram else (lam, V)
 
 
 class LowRankBlock:
@@ -51,10 +58,12 @@ class LowRankBlock:
     flattened parameters), with its non-zero eigenpairs ``(λ, W)``: the full posterior in O(R·P) memory."""
 
     def __init__(self, names: list[str], shapes: list[torch.Size], U: Tensor,
-                 eig: tuple[Tensor, Tensor] | None = None, ratio_root: Tensor | None = None):
+                 eig: tuple[Tensor, Tensor] | None = None, ratio_root: Tensor | None = None,
+                 residuals: Tensor | None = None):
         self._names = list(names)
         self.shapes = [torch.Size(s) for s in shapes]
         self.U = U
+        self.residuals = residuals  # [R]: each row's training residual (module docstring), None when unknown
         self.d = ratio_root  # ρ^{-1/2} [P] float64, None without prior ratios
         if eig is None:
             eig = thin_eigenpairs(U if ratio_root is None else U.double() * ratio_root)
@@ -129,39 +138,45 @@ class LowRankBlock:
         return out if self.d is None else out - 2.0 * torch.log(self.d).sum()
 
     def log_det_layer_prior(self, scale: Tensor, priors: dict[str, Tensor]) -> Tensor:
-        """``log det(N·Uᵀ U + T) = Σ_p log t_p + log det(I + N·U T⁻¹ Uᵀ)``, ``T = diag(τ_p)``: an R × R float64
-        Cholesky factor per call, O(R²P) (differentiable)."""
+        """``log det(N·Uᵀ U + T) = Σ_p log t_p + log det(I + N·U T⁻¹ Uᵀ)``, ``T = diag(τ_p)``: one float64
+        Cholesky factor per call of the smaller of that R × R matrix and the P × P ``N·Uᵀ U + T``,
+        O(min(R, P)²·max(R, P)) (differentiable)."""
         t = torch.cat([priors[n].expand(s.numel()) for n, s in zip(self._names, self.shapes)]).double()
         U = self.U.double()
-        M = scale * (U / t) @ U.T + torch.eye(U.shape[0], dtype=torch.float64, device=U.device)
+        if U.shape[0] > U.shape[1]:
+            M, rest = scale * U.T @ U + torch.diag(t), torch.zeros((), dtype=torch.float64, device=U.device)
+        else:
+            M = scale * (U / t) @ U.T + torch.eye(U.shape[0], dtype=torch.float64, device=U.device)
+            rest = torch.log(t).sum()
         L, info = torch.linalg.cholesky_ex(0.5 * (M + M.T))
         if int(info) != 0:
-            raise FloatingPointError(f"log det(I + N·U T⁻¹ Uᵀ): Cholesky failed at column {int(info)}")
-        return torch.log(t).sum() + 2.0 * torch.log(torch.diagonal(L)).sum()
+            raise FloatingPointError(f"log det(N·Uᵀ U + T): Cholesky failed at column {int(info)}")
+        return rest + 2.0 * torch.log(torch.diagonal(L)).sum()
 
     def with_prior_ratios(self, ratios: dict[str, float]) -> "LowRankBlock":
         """This block with the precision ``N·F + τ·diag(ρ)``, ρ per parameter name: the eigenpairs of the rows
         ``U D``, O(R²P)."""
         rho = torch.cat([torch.full((s.numel(),), float(ratios[n]), dtype=torch.float64)
                          for n, s in zip(self._names, self.shapes)]).to(self.U.device)
-        block = LowRankBlock(self._names, self.shapes, self.U, ratio_root=torch.rsqrt(rho))
+        block = LowRankBlock(self._names, self.shapes, self.U, ratio_root=torch.rsqrt(rho), residuals=self.residuals)
         block.base_eig = self.base_eig
         return block
 
     def state_dict(self) -> dict:
         base = self.base_eig if self.base_eig is not None else thin_eigenpairs(self.U)
         return {"kind": "lowrank", "names": list(self._names), "shapes": [list(s) for s in self.shapes],
-                "U": self.U, "lam": base[0], "W": base[1]}
+                "U": self.U, "lam": base[0], "W": base[1], "residuals": self.residuals}
 
     @classmethod
     def from_state(cls, s: dict) -> "LowRankBlock":
         """Rebuild from :meth:`state_dict` without a new eigendecomposition."""
-        return cls(s["names"], s["shapes"], s["U"], (s["lam"], s["W"]))
+        return cls(s["names"], s["shapes"], s["U"], (s["lam"], s["W"]), residuals=s.get("residuals"))
 
 
 class RowAccumulator:
-    """The rows ``sqrt(w_k) ĝ_nk`` of every sample and backward vector, from ``torch.func`` per-sample gradients
-    over all Bayesian parameters (flattened in the order of ``names``); divided by ``sqrt(n)`` at the end."""
+    """The rows ``sqrt(w_k) ĝ_nk`` of every sample and backward vector, sample-major, from ``torch.func``
+    per-sample gradients over all Bayesian parameters (flattened in the order of ``names``); divided by
+    ``sqrt(n)`` at the end. :meth:`add_residuals` keeps each row's training residual beside it."""
 
     def __init__(self, model: nn.Module, names: list[str], taps: TapSet):
         params = dict(model.named_parameters())
@@ -169,6 +184,7 @@ class RowAccumulator:
         self.shapes = [params[n].shape for n in names]
         self.total = sum(s.numel() for s in self.shapes)
         self.rows: list[Tensor] = []
+        self.residuals: list[Tensor] = []
         self.count = 0
 
     def add_taps(self, taps: TapSet, output: Tensor, vectors: Tensor, ws: Sequence[float]) -> None:
@@ -185,7 +201,17 @@ class RowAccumulator:
         self.count += new
         wt = torch.tensor(ws, dtype=vectors.dtype, device=vectors.device)
         g = fallback.per_sample_gradients(self.model, self.names, inputs, vectors)  # [K, B, P]
-        self.rows.append((g * wt.sqrt().view(-1, 1, 1)).reshape(-1, g.shape[-1]).detach())
+        self.rows.append((g * wt.sqrt().view(-1, 1, 1)).transpose(0, 1).reshape(-1, g.shape[-1]).detach())
+
+    def add_residuals(self, vectors: Tensor, residual: Tensor, ws: Sequence[float]) -> None:
+        """Each row's ``sqrt(w_k) v_nkᵀ r_n`` for ``vectors`` ``[K, B, *out]`` and the residuals ``r`` ``[B, *out]``
+        (``y − mean(f(x; θ*))``), in the order of the rows; none when ``r`` is not shaped like the output (a model
+        that predicts its own noise)."""
+        if residual.shape != vectors.shape[1:]:
+            return
+        wt = torch.tensor(ws, dtype=vectors.dtype, device=vectors.device)
+        per_row = (vectors * residual.to(vectors)[None]).flatten(2).sum(-1) * wt.sqrt()[:, None]  # [K, B]
+        self.residuals.append(per_row.T.reshape(-1).detach())
 
     def all_reduce(self) -> None:
         raise NotImplementedError("structure='lowrank' under torch.distributed: its rows differ per rank and are "
@@ -195,4 +221,5 @@ class RowAccumulator:
         U = torch.cat(self.rows) / count ** 0.5
         if not torch.isfinite(U).all():
             raise FloatingPointError("the Fisher's gradient rows contain NaN or inf")
-        return [LowRankBlock(self.names, self.shapes, U)]
+        residuals = torch.cat(self.residuals) if len(self.residuals) == len(self.rows) else None
+        return [LowRankBlock(self.names, self.shapes, U, residuals=residuals)]

@@ -1,0 +1,108 @@
+"""The leave-one-out likelihood of the training data (:mod:`laplace_toolkit.leave_one_out`) against a brute-force
+refit: for each sample, the linearised network's Gaussian posterior from the other samples (dense float64), and
+its predictive density of the sample left out."""
+
+import pytest
+import torch
+from torch import nn
+
+import laplace_toolkit as lt
+from laplace_toolkit.leave_one_out import leave_one_out, leave_one_out_unavailable
+from tests.dense import dense_prior, per_sample_jacobians
+
+PRECISION = torch.tensor([1.0, 4.0], dtype=torch.float64)
+
+
+def _problem(n=12, seed=0):
+    """A 3-8-8-2 tanh MLP (122 parameters) on 12 samples in batches of 5, 5, 2: fewer rows than parameters."""
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    model = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 8), nn.Tanh(), nn.Linear(8, 2)).double()
+    x = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    y = torch.randn(n, 2, generator=g, dtype=torch.float64)
+    return model, [(x[:5], y[:5]), (x[5:10], y[5:10]), (x[10:], y[10:])], x, y
+
+
+def _fit(model, loader, **kw):
+    return lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(PRECISION), structure="lowrank",
+                          fisher="exact", progress=False, **kw)
+
+
+def brute_force(post, x, y, tau, s2, N):
+    """``Σ_i log N(y_i; J_i m_−i + f_i − J_i θ*, J_i A_−i⁻¹ J_iᵀ + σ²Λ⁻¹)``, ``A_−i = diag(τ_p) + (N/n)/σ²
+    Σ_{j≠i} J_jᵀ Λ J_j`` and ``m_−i = A_−i⁻¹ (N/n)/σ² Σ_{j≠i} J_jᵀ Λ (y_j − f_j + J_j θ*)``."""
+    post.prior_precision = tau
+    prior = dense_prior(post)
+    n = x.shape[0]
+    J = per_sample_jacobians(post.model, post.names, x)  # [n, 2, P]
+    with torch.no_grad():
+        f = post.model(x)
+    theta = torch.cat([post.map_params[k].reshape(-1) for k in post.names])
+    linear_targets = y - f + torch.einsum("nkp,p->nk", J, theta)
+    w = (N / n) / s2
+    total = 0.0
+    for i in range(n):
+        others = [j for j in range(n) if j != i]
+        A = torch.diag(prior) + w * torch.einsum("nkp,k,nkq->pq", J[others], PRECISION, J[others])
+        m = torch.linalg.solve(A, w * torch.einsum("nkp,k,nk->p", J[others], PRECISION, linear_targets[others]))
+        mean = J[i] @ m + f[i] - J[i] @ theta
+        cov = J[i] @ torch.linalg.solve(A, J[i].T) + torch.diag(s2 / PRECISION)
+        total += float(torch.distributions.MultivariateNormal(mean, cov).log_prob(y[i]))
+    return total
+
+
+@pytest.mark.parametrize("tau, s2, N", [(1.0, 0.5, 12.0), (0.1, 2.0, 12.0), (3.0, 0.2, 30.0), (20.0, 0.05, 4.0)])
+def test_matches_a_refit_without_each_sample(tau, s2, N):
+    model, loader, x, y = _problem()
+    post = _fit(model, loader)
+    assert post.blocks[0].U.shape[0] < post.num_params
+    torch.testing.assert_close(leave_one_out(post).log_likelihood(tau, s2, N), brute_force(post, x, y, tau, s2, N),
+                               rtol=1e-9, atol=1e-9)
+
+
+def test_matches_a_refit_with_a_prior_per_layer():
+    model, loader, x, y = _problem(seed=1)
+    post = _fit(model, loader)
+    post.layer_prior_precision = {"0": 0.3, "2": 2.0, "4": 7.0}
+    tau = post.prior_precision
+    loo = leave_one_out(post)
+    torch.testing.assert_close(loo.log_likelihood(tau, 0.3), brute_force(post, x, y, tau, 0.3, 12.0),
+                               rtol=1e-9, atol=1e-9)
+
+
+def test_tune_loo_finds_the_maximum_of_a_dense_grid():
+    model, loader, x, y = _problem(seed=3)
+    post = _fit(model, loader)
+    loo = leave_one_out(post)
+    result = lt.tune(post, objective="loo", progress=False)
+    assert result.objective == "loo"
+    assert (post.prior_precision, post.noise_scale) == (result.prior_precision, result.noise_scale)
+    torch.testing.assert_close(-result.value, loo.log_likelihood(post.prior_precision, post.noise_scale))
+    grid = [loo.log_likelihood(10 ** a, 10 ** b) for a in torch.linspace(-4, 4, 33).tolist()
+            for b in torch.linspace(-3, 1, 17).tolist()]
+    assert -result.value >= max(grid) - 1e-6
+
+
+def test_the_residuals_survive_save_and_load(tmp_path):
+    model, loader, x, y = _problem()
+    post = _fit(model, loader)
+    post.save(tmp_path / "p.pt")
+    again = lt.load_posterior(tmp_path / "p.pt", model)
+    torch.testing.assert_close(leave_one_out(again).log_likelihood(1.0, 0.5),
+                               leave_one_out(post).log_likelihood(1.0, 0.5))
+
+
+@pytest.mark.parametrize("kw, reason", [({"structure": "full"}, "structure='lowrank'"),
+                                        ({"fisher": "mc"}, "fisher='exact'")])
+def test_refused_where_the_rows_are_not_the_jacobian(kw, reason):
+    model, loader, _, _ = _problem()
+    post = lt.fit_laplace(model, loader, **{"structure": "lowrank", "fisher": "exact", "progress": False, **kw})
+    assert reason in str(leave_one_out_unavailable(post))
+    with pytest.raises(ValueError, match=reason):
+        lt.tune(post, objective="loo", progress=False)
+
+
+def test_refuses_a_validation_loader():
+    model, loader, _, _ = _problem()
+    with pytest.raises(ValueError, match="takes no val_loader"):
+        lt.tune(_fit(model, loader), loader, objective="loo", progress=False)
