@@ -1,6 +1,7 @@
-"""When does ``tune(post)`` warn that the MAP interpolates? The ratio of the evidence's σ² to the MAP's training
-residual σ² (``lt.InterpolationWarning`` from ``laplace_toolkit.tuning.INTERPOLATION_RATIO`` up) with the default
-posterior, on the MAP networks of ``bench_ood.py`` (laplace-torch's 1-D showcase) and ``bench_uci.py``.
+"""When does ``tune(post)`` warn, where it tunes by the evidence, that the MAP interpolates? The ratio of the
+evidence's σ² to the MAP's training residual σ² (``lt.InterpolationWarning`` from
+``laplace_toolkit.tuning.INTERPOLATION_RATIO`` up) with the default posterior tuned by ``objective="evidence"``,
+on the MAP networks of ``bench_ood.py`` (laplace-torch's 1-D showcase) and ``bench_uci.py``.
 
     python benchmarks/bench_interpolation.py [--seeds 5] [--splits 2] [--width 100 --depth 2]
 """
@@ -26,7 +27,7 @@ def ratio(model, x, y) -> tuple[float, bool]:
     post = lt.fit_laplace(model, [(x, y)], progress=False)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        lt.tune(post, progress=False)
+        lt.tune(post, objective="evidence", progress=False)
     return post.noise_scale / post.residual_noise_scale(), any(
         issubclass(w.category, lt.InterpolationWarning) for w in caught)
 

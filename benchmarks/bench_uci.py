@@ -66,6 +66,7 @@ CONFIGS = [
 #: the default posterior tuned by each strategy of ``tune`` with validation data: (label, tune keywords)
 STRATEGIES = [
     ("tune(post, val, objective='evidence+nll')", {"objective": "evidence+nll"}),
+    ("tune(post, val, objective='loo+nll')", {"objective": "loo+nll"}),
     ("tune(post, val, objective='predictive')", {"objective": "predictive"}),
     ("tune(post, val, objective='nll') (paper's recipe)", {"objective": "nll"}),
 ]

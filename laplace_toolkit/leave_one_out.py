@@ -58,15 +58,18 @@ class LeaveOneOut:
     """The parts of ``K⁻¹`` that do not depend on (τ, σ², N): ``K = n·V diag(λ) Vᵀ / τ + s·I``.
 
     ``V`` ``[n, k, r]``: the eigenvectors of the rows' Gram matrix per sample (k rows each); ``lam`` ``[r]``;
-    ``Vz`` ``[r]`` and ``z`` ``[n, k]``: the targets and their coordinates; ``log_whitening``:
-    ``½ Σ_rows log Λ_row`` (whitened density → density of y).
+    ``Vz`` ``[r]``: the targets' coordinates; ``z_null`` ``[n, k]`` and ``null`` ``[n, k, k]``: the targets' part
+    outside V's span, ``(I − V Vᵀ) z``, and the blocks of that projector (zero when V spans every row, so that
+    ``K⁻¹`` never subtracts terms of order 1/s); ``log_whitening``: ``½ Σ_rows log Λ_row`` (whitened density →
+    density of y).
     """
 
     posterior: "Posterior"
     V: Tensor
     lam: Tensor
-    z: Tensor
     Vz: Tensor
+    z_null: Tensor
+    null: Tensor
     log_whitening: float
 
     def log_likelihood(self, prior_precision: float, noise_scale: float, scale: float | None = None) -> float:
@@ -75,12 +78,15 @@ class LeaveOneOut:
         n, k, _ = self.V.shape
         N = post.scale if scale is None else scale
         s = n / (N * post.likelihood.fisher_scale(noise_scale, post.fisher))
-        h = 1.0 / (n * self.lam / prior_precision + s) - 1.0 / s  # K⁻¹ = I/s + V diag(h) Vᵀ
-        alpha = self.z / s + torch.einsum("nkr,r->nk", self.V, h * self.Vz)
-        M = torch.einsum("nkr,r,njr->nkj", self.V, h, self.V) + torch.eye(k, dtype=torch.float64) / s
-        C = torch.linalg.inv(M)  # [n, k, k]: Cov[z_I | z_−I] with the noise s
+        g = 1.0 / (n * self.lam / prior_precision + s)  # K⁻¹ = V diag(g) Vᵀ + (I − V Vᵀ) / s
+        alpha = torch.einsum("nkr,r->nk", self.V, g * self.Vz) + self.z_null / s
+        M = torch.einsum("nkr,r,njr->nkj", self.V, g, self.V) + self.null / s  # [K⁻¹]_II
+        L, info = torch.linalg.cholesky_ex(0.5 * (M + M.transpose(1, 2)))
+        if bool((info != 0).any()):
+            return -math.inf
+        C = torch.cholesky_inverse(L)  # [n, k, k]: Cov[z_I | z_−I] with the noise s
         e = torch.einsum("nkj,nj->nk", C, alpha)
-        C = C + (noise_scale - s) * torch.eye(k, dtype=torch.float64)  # the held-out point's own noise σ²
+        C = C + (noise_scale - s) * torch.eye(k, dtype=torch.float64, device=C.device)  # its own noise σ²
         L, info = torch.linalg.cholesky_ex(0.5 * (C + C.transpose(1, 2)))
         if bool((info != 0).any()):
             return -math.inf
@@ -91,12 +97,16 @@ class LeaveOneOut:
 
 def leave_one_out(post: "Posterior") -> LeaveOneOut:
     """The leave-one-out likelihood of ``post``'s training data as a function of (τ, σ², N); ``ValueError`` when
-    :func:`leave_one_out_unavailable` gives a reason. One pass over the rows, O(R·P·r)."""
+    :func:`leave_one_out_unavailable` gives a reason. One pass over the rows, O(R·P·r), kept on the posterior
+    until its block changes (new prior ratios)."""
     reason = leave_one_out_unavailable(post)
     if reason is not None:
         raise ValueError(f"the leave-one-out likelihood is not available: {reason}")
     block = post.blocks[0]
     assert isinstance(block, LowRankBlock) and block.residuals is not None
+    cached = getattr(post, "_leave_one_out", None)  # (block, LeaveOneOut): valid while the block is the same
+    if cached is not None and cached[0] is block:
+        return cached[1]
     n = post.num_train
     rows = block.U.double() if block.d is None else block.U.double() * block.d
     V = (rows @ block.W) * torch.rsqrt(block.lam)  # [R, r]: the Gram matrix's eigenvectors (U D)(U D)ᵀ = V λ Vᵀ
@@ -106,4 +116,14 @@ def leave_one_out(post: "Posterior") -> LeaveOneOut:
     assert isinstance(post.likelihood, GaussianLikelihood)
     ratios = post.likelihood.ratios(post.residual_variance)  # λ_d [D], the rows of a sample cycle through them
     log_whitening = 0.5 * n * float(torch.log(ratios).repeat(k // ratios.numel() + 1)[:k].sum())
-    return LeaveOneOut(post, V.reshape(n, k, -1), block.lam, z.reshape(n, k), V.T @ z, log_whitening)
+    Vz = V.T @ z
+    Vb = V.reshape(n, k, -1)
+    if V.shape[1] == V.shape[0]:  # V is square and orthogonal: nothing lies outside its span
+        z_null = torch.zeros(n, k, dtype=torch.float64, device=V.device)
+        null = torch.zeros(n, k, k, dtype=torch.float64, device=V.device)
+    else:
+        z_null = (z - V @ Vz).reshape(n, k)
+        null = torch.eye(k, dtype=torch.float64, device=V.device) - torch.einsum("nkr,njr->nkj", Vb, Vb)
+    loo = LeaveOneOut(post, Vb, block.lam, Vz, z_null, null, log_whitening)
+    setattr(post, "_leave_one_out", (block, loo))  # noqa: B010 (a cache the posterior class does not declare)
+    return loo

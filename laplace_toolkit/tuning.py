@@ -1,11 +1,14 @@
 """Tuning the hyperparameters of a posterior: τ (``prior_precision``), the noise level σ² (``noise_scale``)
 and N (``scale``), one small function per strategy:
 
-- ``"evidence"`` (``tune(post)``): τ and σ² maximise the Laplace evidence of the training data (:mod:`.evidence`).
-- ``"loo"``: τ and σ² maximise the exact leave-one-out likelihood of the training data under the linearised
-  network (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the exact Fisher of a Gaussian).
+- ``"loo"`` (``tune(post)`` where the posterior holds it): τ and σ² maximise the exact leave-one-out likelihood of
+  the training data under the linearised network (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the
+  exact Fisher of a Gaussian).
+- ``"evidence"`` (``tune(post)`` elsewhere): τ and σ² maximise the Laplace evidence of the training data
+  (:mod:`.evidence`).
 - ``"evidence+nll"``: τ and σ² maximise ``log p(D_train) + log p(D_val | D_train)``, the evidence plus the
-  log predictive likelihood of the validation data.
+  log predictive likelihood of the validation data; ``"loo+nll"`` the same with the leave-one-out likelihood in
+  place of the evidence.
 - ``"predictive"``: τ and σ² maximise ``log p(D_val | D_train)`` alone, the conditional marginal likelihood,
   with τ ≤ ``P / ‖θ*‖²`` (:func:`largest_supported_prior`) and σ² ≥ the MAP's training residual σ².
   When the MAP interpolates its training data, the evidence explains the held-out error as noise (KFAC's
@@ -44,7 +47,7 @@ from .evidence import (
     widened_noise_range,
 )
 from .layer_prior import layer_statistics
-from .leave_one_out import leave_one_out, leave_one_out_unavailable
+from .leave_one_out import LeaveOneOut, leave_one_out, leave_one_out_unavailable
 from .output_noise import set_output_noise
 from .posterior import DEFAULT_METHOD, Posterior
 from .study import best_trial, run_study
@@ -75,7 +78,7 @@ CV_FOLDS = 5
 #: their fits stop at this tolerance in decades of τ and σ² (the ranking of the two needs no more)
 CV_TOL = 1e-2
 #: the deterministic strategies, by their ``objective`` name
-STRATEGIES = ("evidence", "loo", "evidence+nll", "predictive", "auto")
+STRATEGIES = ("evidence", "loo", "evidence+nll", "loo+nll", "predictive", "auto")
 #: ``"loo"`` starts its Nelder–Mead searches on a grid this many decades apart in τ and σ²
 LOO_GRID_DECADES = 0.5
 #: ... and from this many of the grid's local maxima, the best first
@@ -158,37 +161,58 @@ def _rows_ll(ev: ValidationEvaluator, tau: float, s2: float, rows: Tensor | None
     return float(ll.sum() if rows is None else ll[rows].sum())
 
 
-FITS = {"evidence+nll": _fit_evidence_nll, "predictive": _fit_predictive}
+def _fit_loo_nll(search: SearchBox, ev: ValidationEvaluator, rows: Tensor | None,
+                 start: tuple[float, float], tol: float = 1e-4) -> tuple[float, float, float]:
+    """``−Σ_i log p(y_i | D_train,−i) − Σ_rows log p(y_val | D_train)`` (the leave-one-out likelihood of the
+    training data, :mod:`.leave_one_out`, plus the validation rows') minimised from the leave-one-out maximum."""
+    loo = leave_one_out(search.posterior)
+    return search.minimise(lambda t, s: -loo.log_likelihood(t, s) - _rows_ll(ev, t, s, rows), [start], tol)
 
 
-def _cross_validate(search: SearchBox, ev: ValidationEvaluator, start: tuple[float, float], seed: int) -> str:
-    """The candidate of :data:`FITS` whose fits on K − 1 folds of the validation rows give the held-out fold the
-    highest log likelihood, summed over the K folds (``"evidence+nll"`` on a tie or with under 2·K rows)."""
-    rows = len(ev.row_log_likelihoods(search.posterior.scale, *start))
+FITS = {"evidence+nll": _fit_evidence_nll, "loo+nll": _fit_loo_nll, "predictive": _fit_predictive}
+
+
+#: ``"auto"``'s candidates, the first kept on a tie. ``"loo+nll"`` in place of ``"evidence+nll"`` was measured:
+#: 0.045 better on the 1 × 50 UCI housing network, 0.025 worse on the 2 × 100 one (docs/tuning.md)
+AUTO_CANDIDATES = ("evidence+nll", "predictive")
+
+
+def _cross_validate(search: SearchBox, ev: ValidationEvaluator, starts: dict[str, tuple[float, float]],
+                    seed: int) -> str:
+    """The candidate of :data:`AUTO_CANDIDATES` whose fits on K − 1 folds of the validation rows give the held-out
+    fold the highest log likelihood, summed over the K folds (the first on a tie or with under 2·K rows)."""
+    first, second = AUTO_CANDIDATES
+    rows = len(ev.row_log_likelihoods(search.posterior.scale, *starts[first]))
     if rows < 2 * CV_FOLDS:
-        return "evidence+nll"
+        return first
     fold = torch.randperm(rows, generator=torch.Generator().manual_seed(seed)) % CV_FOLDS
-    held_out = {name: 0.0 for name in FITS}
+    held_out = {first: 0.0, second: 0.0}
     for k in range(CV_FOLDS):
-        for name, fit in FITS.items():
-            tau, s2, _ = fit(search, ev, fold != k, start, CV_TOL)
+        for name in held_out:
+            tau, s2, _ = FITS[name](search, ev, fold != k, starts[name], CV_TOL)
             held_out[name] += _rows_ll(ev, tau, s2, fold == k)
-    return "predictive" if held_out["predictive"] > held_out["evidence+nll"] else "evidence+nll"
+    return second if held_out[second] > held_out[first] else first
 
 
 def _tune_with_validation(search: SearchBox, ev: ValidationEvaluator, objective: str, seed: int) -> TuneResult:
-    """The strategies that use the validation data (``"evidence+nll"``, ``"predictive"``, ``"auto"``)."""
+    """The strategies that use the validation data (``"evidence+nll"``, ``"loo+nll"``, ``"predictive"``,
+    ``"auto"``)."""
     post = search.posterior
     start = _evidence_start(search)
+    starts = {"evidence+nll": start, "predictive": start}
+    if objective == "loo+nll":
+        starts["loo+nll"] = _loo_maximum(search, leave_one_out(post))[:2]
     if search.learn_noise:
         search = SearchBox(post, search.prior_bounds, True, widened_noise_range(post, ev.residual_noise_scale()))
     if objective == "auto":
-        objective = _cross_validate(search, ev, start, seed)
+        objective = _cross_validate(search, ev, starts, seed)
     fit = FITS[objective]
     initial = -_rows_ll(ev, post.prior_precision, post.noise_scale, None)
     if objective == "evidence+nll":
         initial -= post.log_evidence()
-    tau, s2, value = fit(search, ev, None, start)
+    elif objective == "loo+nll":
+        initial -= leave_one_out(post).log_likelihood(post.prior_precision, post.noise_scale)
+    tau, s2, value = fit(search, ev, None, starts[objective])
     post.prior_precision, post.noise_scale = tau, s2
     return TuneResult(post.scale, tau, value, initial, None, s2, objective=objective,
                       layer_prior_precision=_layer_priors(post))
@@ -271,15 +295,21 @@ def _grid_maxima(search: SearchBox, f, step: float, count: int) -> list[tuple[fl
     return [search.point([axes[0][i], axes[1][j]]) for _, i, j in sorted(minima)[:count]]
 
 
+def _loo_maximum(search: SearchBox, loo: LeaveOneOut) -> tuple[float, float, float]:
+    """``(τ, σ², −log L_loo)`` at the maximum of the leave-one-out likelihood over the search box, by Nelder–Mead
+    from each of the :data:`LOO_STARTS` best local maxima on a :data:`LOO_GRID_DECADES` grid."""
+    f = lambda t, s: -loo.log_likelihood(t, s)  # noqa: E731
+    return search.minimise(f, _grid_maxima(search, f, LOO_GRID_DECADES, LOO_STARTS))
+
+
 def _tune_leave_one_out(search: SearchBox) -> TuneResult:
     """``"loo"``: the maximum of the leave-one-out likelihood of the training data
     (:class:`laplace_toolkit.leave_one_out.LeaveOneOut`), by Nelder–Mead from each of the :data:`LOO_STARTS`
     best local maxima on a :data:`LOO_GRID_DECADES` grid over the search box (the surface can have several)."""
     post = search.posterior
     loo = leave_one_out(post)
-    f = lambda t, s: -loo.log_likelihood(t, s)  # noqa: E731
-    initial = f(post.prior_precision, post.noise_scale)
-    tau, s2, value = search.minimise(f, _grid_maxima(search, f, LOO_GRID_DECADES, LOO_STARTS))
+    initial = -loo.log_likelihood(post.prior_precision, post.noise_scale)
+    tau, s2, value = _loo_maximum(search, loo)
     post.prior_precision, post.noise_scale = tau, s2
     return TuneResult(post.scale, tau, value, initial, None, s2, objective="loo",
                       layer_prior_precision=_layer_priors(post))
@@ -318,8 +348,9 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     ``tune(post)``: τ and the noise level σ² maximise the leave-one-out likelihood of the training data
     (``objective="loo"``, where the posterior holds what it needs: ``"lowrank"``, the default structure where its
     rows fit, with the exact Fisher of a :class:`GaussianLikelihood`), else the Laplace evidence
-    (``"evidence"``), which warns (:class:`InterpolationWarning`) when its σ² is ≥ :data:`INTERPOLATION_RATIO` ×
-    the training residual σ². No validation data; N stays.
+    (``"evidence"``, also the default with ``prior="layer"`` or ``noise="output"``), which warns
+    (:class:`InterpolationWarning`) when its σ² is ≥ :data:`INTERPOLATION_RATIO` × the training residual σ².
+    No validation data; N stays.
     ``tune(post, val_loader)``: τ and σ² by ``objective="auto"``: the evidence plus the validation log
     likelihood, or the validation log likelihood alone, whichever cross-validates better on the validation
     rows (the second wins when the MAP interpolates its training data; N stays).
@@ -335,15 +366,16 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
             ``"output"``: each output's σ_d² and τ by the evidence (``objective="evidence"``, ``prior="scalar"``;
             a posterior fitted with ``fit_laplace(..., output_noise=True)``); ``noise_scale`` is then the
             geometric mean of the σ_d² and ``posterior.noise_variance`` holds them.
-        objective: default ``"loo"`` (where available, else ``"evidence"``) without and ``"auto"`` with
-            ``val_loader``. Deterministic strategies over (τ, σ²): ``"evidence"``, ``"loo"`` (``Σ_i log p(y_i |
-            D_−i)`` of the training data, :mod:`laplace_toolkit.leave_one_out`), ``"evidence+nll"``
-            (``log p(D_train) + log p(D_val | D_train)``), ``"predictive"`` (``log p(D_val | D_train)``,
-            τ ≤ ``P / ‖θ*‖²`` and σ² ≥ the training residual σ²), ``"auto"`` (one of the last two by
-            :data:`CV_FOLDS`-fold cross-validation). The paper's recipe, an Optuna study over (N, τ) by a
-            validation objective alone (σ² fixed): ``"nll"`` (Gaussian NLL of ``total_variance``), ``"crps"``,
-            ``"calibration"`` (miscalibration area), or a callable ``(Prediction, targets) -> float``;
-            always minimised.
+        objective: default ``"loo"`` (where available and with ``prior="scalar"``, ``noise="shared"``; else
+            ``"evidence"``) without and ``"auto"`` with ``val_loader``. Deterministic strategies over (τ, σ²):
+            ``"evidence"``, ``"loo"`` (``Σ_i log p(y_i | D_−i)`` of the training data,
+            :mod:`laplace_toolkit.leave_one_out`), ``"evidence+nll"`` (``log p(D_train) + log p(D_val |
+            D_train)``), ``"loo+nll"`` (the leave-one-out likelihood plus ``log p(D_val | D_train)``),
+            ``"predictive"`` (``log p(D_val | D_train)``, τ ≤ ``P / ‖θ*‖²`` and σ² ≥ the training residual σ²),
+            ``"auto"`` (``"evidence+nll"`` or ``"predictive"`` by :data:`CV_FOLDS`-fold cross-validation). The
+            paper's recipe, an Optuna study over (N, τ) by a validation objective alone (σ² fixed): ``"nll"``
+            (Gaussian NLL of ``total_variance``), ``"crps"``, ``"calibration"`` (miscalibration area), or a
+            callable ``(Prediction, targets) -> float``; always minimised.
         method: the predictive the validation objective is computed with, ``"glm"`` or ``"mc"`` (default: the
             posterior's default predictive, :data:`laplace_toolkit.posterior.DEFAULT_METHOD`).
         learn_noise: learn σ² with τ (the deterministic strategies); false keeps ``posterior.noise_scale``.
@@ -378,7 +410,8 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         raise ValueError(f"n_trials must be a positive integer, got {n_trials!r}")
     if objective is None:
         objective = "auto" if val_loader is not None else \
-            "loo" if noise == "shared" and leave_one_out_unavailable(posterior) is None else "evidence"
+            "loo" if (noise, prior) == ("shared", "scalar") and leave_one_out_unavailable(posterior) is None \
+            else "evidence"
     method = DEFAULT_METHOD if method is None else method
     learn_noise = learn_noise and posterior.likelihood.learns_noise  # a heteroscedastic model has no σ² to learn
     if prior not in PRIORS:

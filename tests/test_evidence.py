@@ -267,32 +267,35 @@ def test_largest_supported_prior_weighs_each_layer_by_its_prior_ratio():
                                                           rel=1e-12)
 
 
-def test_auto_picks_the_strategy_that_cross_validates_better():
+@pytest.mark.parametrize("structure", ["full", "lowrank"])
+def test_auto_picks_the_strategy_that_cross_validates_better(structure):
     """``objective="auto"`` refits both candidates on 4 of 5 folds of the validation rows (the folds of the
     documented seeded permutation) and keeps the one whose held-out folds' log likelihood, computed densely, is
     higher; its result equals that strategy's own call."""
+    from laplace_toolkit.tuning import AUTO_CANDIDATES as candidates
     from laplace_toolkit.tuning import CV_FOLDS
 
     model, x, y, xv, yv = _interpolating_linear_problem(seed=2)
     theta = model.weight.detach()[0]
     fold = torch.randperm(len(xv), generator=torch.Generator().manual_seed(0)) % CV_FOLDS
     held_out = {}
-    for name in ("evidence+nll", "predictive"):
+    for name in candidates:
         total = 0.0
         for k in range(CV_FOLDS):
-            post = lt.fit_laplace(model, [(x, y)], structure="full", progress=False)
+            post = lt.fit_laplace(model, [(x, y)], structure=structure, progress=False)
             r = lt.tune(post, [(xv[fold != k], yv[fold != k])], objective=name)
             total += _dense_predictive_log_likelihood(x, xv[fold == k], yv[fold == k], theta, post.scale,
                                                       r.prior_precision, r.noise_scale)
         held_out[name] = total
     expected = max(held_out, key=held_out.__getitem__)
-    post = lt.fit_laplace(model, [(x, y)], structure="full", progress=False)
+    post = lt.fit_laplace(model, [(x, y)], structure=structure, progress=False)
     auto = lt.tune(post, [(xv, yv)])
     assert auto.objective == expected
-    same = lt.tune(lt.fit_laplace(model, [(x, y)], structure="full", progress=False), [(xv, yv)], objective=expected)
+    same = lt.tune(lt.fit_laplace(model, [(x, y)], structure=structure, progress=False), [(xv, yv)],
+                   objective=expected)
     assert (auto.prior_precision, auto.noise_scale, auto.value) == (same.prior_precision, same.noise_scale,
                                                                    same.value)
     # under 2·K validation rows there is nothing to cross-validate: the evidence keeps its voice
-    few = lt.tune(lt.fit_laplace(model, [(x, y)], structure="full", progress=False), [(xv[:2 * CV_FOLDS - 1],
-                                                                                      yv[:2 * CV_FOLDS - 1])])
-    assert few.objective == "evidence+nll"
+    few = lt.tune(lt.fit_laplace(model, [(x, y)], structure=structure, progress=False), [(xv[:2 * CV_FOLDS - 1],
+                                                                                         yv[:2 * CV_FOLDS - 1])])
+    assert few.objective == candidates[0]

@@ -83,6 +83,25 @@ def test_tune_loo_finds_the_maximum_of_a_dense_grid():
     assert -result.value >= max(grid) - 1e-6
 
 
+def test_tune_loo_nll_finds_the_maximum_of_a_dense_grid():
+    """``objective="loo+nll"``: the leave-one-out likelihood of the training data plus the validation rows' log
+    likelihood (each checked against its own dense oracle), at least the best point of a dense grid."""
+    from laplace_toolkit.tuning import ValidationEvaluator
+
+    model, loader, x, y = _problem(seed=4)
+    g = torch.Generator().manual_seed(9)
+    val = [(torch.randn(10, 3, generator=g, dtype=torch.float64), torch.randn(10, 2, generator=g, dtype=torch.float64))]
+    post = _fit(model, loader)
+    loo, ev = leave_one_out(post), ValidationEvaluator(post, val)
+    score = lambda t, s: loo.log_likelihood(t, s) + ev.log_likelihood(post.scale, t, s)  # noqa: E731
+    result = lt.tune(post, val, objective="loo+nll", progress=False)
+    assert result.objective == "loo+nll"
+    torch.testing.assert_close(-result.value, score(post.prior_precision, post.noise_scale))
+    grid = [score(10 ** a, 10 ** b) for a in torch.linspace(-4, 4, 33).tolist()
+            for b in torch.linspace(-3, 1, 17).tolist()]
+    assert -result.value >= max(grid) - 1e-6
+
+
 def test_the_residuals_survive_save_and_load(tmp_path):
     model, loader, x, y = _problem()
     post = _fit(model, loader)
