@@ -15,8 +15,9 @@ over prior precision and noise). Install the bench peers without torchvision (se
 
 ``--ensemble M``: a Laplace ensemble of M MAP networks per split (the split's own network and M − 1 more,
 trained by the same function from the seeds ``split + 1000·m``), each fitted and tuned with the library's
-defaults (``lt.fit_ensemble(models, train, [val])``, i.e. ``tune(post, val)``), scored by the mixture's own
-density (``ens.nll``, what deep ensembles papers report) and by the Gaussian of its moments.
+defaults (``lt.fit_ensemble(models, train, [val])``, i.e. ``tune(post, val)``, and again without validation data,
+``tune(post)``), scored by the mixture's own density (``ens.nll``, what deep ensembles papers report) and by the
+Gaussian of its moments.
 
     python benchmarks/bench_uci.py --splits 10
     python benchmarks/bench_uci.py --splits 10 --width 100 --depth 2
@@ -162,14 +163,18 @@ def ours(model, x, y, val, xt, yt, y_std, seed, strategies: bool = True,
 def ensemble(first, x, y, val, xt, yt, y_std, split: int, members: int, width: int,
              depth: int) -> dict[str, tuple[float, float]]:
     """The Laplace ensemble of ``first`` and ``members − 1`` more MAP networks (seeds ``split + 1000·m``), each
-    fitted and tuned by ``tune(post, val)``: (mixture NLL, RMSE) and (Gaussian NLL of its moments, RMSE)."""
+    fitted and tuned by ``tune(post, val)``, and again by ``tune(post)``: (mixture NLL, RMSE) and (Gaussian NLL of
+    its moments, RMSE)."""
     models = [first] + [train(x, y, split + 1000 * m, width=width, depth=depth) for m in range(1, members)]
-    ens = lt.fit_ensemble(models, [(x, y)], [val], tune_kwargs={"seed": split}, progress=False)
-    pred = ens.predict(xt)
-    gaussian, rmse = scores(pred.mean, pred.total_variance, yt, y_std)
-    label = f"Laplace ensemble of {members}, tune(post, val)"
-    return {f"{label}: mixture NLL": (float(ens.nll(xt, yt)) + math.log(y_std), rmse),
-            f"{label}: Gaussian of its moments": (gaussian, rmse)}
+    out = {}
+    for how, val_loader in (("tune(post, val)", [val]), ("tune(post)", None)):
+        ens = lt.fit_ensemble(models, [(x, y)], val_loader, tune_kwargs={"seed": split}, progress=False)
+        pred = ens.predict(xt)
+        gaussian, rmse = scores(pred.mean, pred.total_variance, yt, y_std)
+        label = f"Laplace ensemble of {members}, {how}"
+        out[f"{label}: mixture NLL"] = (float(ens.nll(xt, yt)) + math.log(y_std), rmse)
+        out[f"{label}: Gaussian of its moments"] = (gaussian, rmse)
+    return out
 
 
 def laplace_torch(model, x, y, xt, yt, y_std) -> dict[str, tuple[float, float]]:

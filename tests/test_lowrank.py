@@ -154,3 +154,20 @@ def test_auto_takes_lowrank_past_full_and_kfac_once_the_rows_pass_the_limits(mon
     torch.testing.assert_close(auto.predict(x).variance, kfac.predict(x).variance)
     with pytest.raises(ValueError, match="structure='lowrank'"):  # asked for by name, it is refused instead
         lt.fit_laplace(model, loader, structure="lowrank", progress=False)
+
+
+def test_auto_takes_lowrank_below_full_and_full_once_the_rows_pass_the_limits(monkeypatch):
+    """Up to full's limit ``"auto"`` takes the same posterior as the rows while they fit (so that ``tune(post)``
+    has the leave-one-out likelihood), and ``"full"`` once they pass the limits or from a one-shot iterator."""
+    model, loader, x = _problem()
+    auto = lt.fit_laplace(model, loader, progress=False)
+    full = lt.fit_laplace(model, loader, structure="full", progress=False)
+    assert (auto.structure, auto.fisher) == ("lowrank", "exact")
+    torch.testing.assert_close(auto.predict(x).variance, full.predict(x).variance)
+    assert lt.fit_laplace(model, iter(loader), likelihood=lt.GaussianLikelihood(), progress=False).structure == "full"
+    monkeypatch.setattr("laplace_toolkit.curvature.lowrank.LOWRANK_MAX_ROWS", 10)  # the second batch passes it
+    again = lt.fit_laplace(model, loader, progress=False)
+    assert (again.structure, again.fisher) == ("full", "exact")
+    torch.testing.assert_close(again.predict(x).variance, full.predict(x).variance)
+    assert lt.tune(auto, progress=False).objective == "loo"
+    assert lt.tune(full, progress=False).objective == "evidence"
