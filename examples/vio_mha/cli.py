@@ -197,7 +197,8 @@ def cmd_demo(args) -> int:
 def _uncertainty_args(p) -> None:
     p.add_argument("--structure", choices=["diag", "kfac", "full"], help="posterior structure (default: the "
                    "configuration's, diag)")
-    p.add_argument("--trials", type=int, help="Optuna trials tuning N and τ (default 15)")
+    p.add_argument("--trials", type=int,
+                   help="Optuna trials tuning N and τ (default 15; the paper configuration searches τ on a grid)")
     p.add_argument("--samples", type=int, help="posterior samples T for the predictions (default 30)")
     p.add_argument("--tune-samples", type=int, help="posterior samples per tuning trial (default 10)")
     p.add_argument("--objective", choices=["evidence", "evidence+nll", "nll", "crps", "calibration"],

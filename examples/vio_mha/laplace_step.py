@@ -8,8 +8,8 @@ Configurations (docs/vio.md explains them):
   predictive variance is epistemic + the network's noise for the frame;
 - ``paper``: the paper's experiment as the paper ran it — ``mha`` trained on nominal data only (checkpoint
   ``mha_nominal.pt``), the diagonal Laplace over every parameter fitted on the nominal training windows, the
-  MC predictive with the epistemic variance alone, N and τ tuned on nominal held-out windows by the NLL of
-  that epistemic variance;
+  MC predictive with the epistemic variance alone, τ tuned on nominal held-out windows by the NLL of that
+  epistemic variance on a log grid (``search="grid"``, :func:`tune_on_grid`), N the number of training windows;
 - ``constant_noise``: ``mha`` (corruptions mixed in) with one learned noise per output added to the
   epistemic variance (not in the demo; ``uncertainty --config constant_noise``).
 
@@ -20,6 +20,7 @@ corruption, on the intervals that corruption hit (``uncertainty.summarise``).
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -47,7 +48,9 @@ class UncertaintyConfig:
     validation data; ``"evidence+nll"`` adds the log likelihood of nominal held-out windows (MC predictive,
     ``tune_samples`` samples); ``"nll"`` / ``"crps"`` / ``"calibration"`` tune N and τ in Optuna on them
     (``trials`` trials of ``tune_samples`` posterior samples), ``"epistemic_nll"`` likewise by the Gaussian
-    NLL of the epistemic variance alone. ``noise``: ``"model"`` adds the noise (the network's own or the
+    NLL of the epistemic variance alone. ``search``: ``"optuna"`` samples (N, τ) in ``trials`` Optuna trials,
+    ``"grid"`` keeps N at the fit's (the number of training windows) and searches τ on a log grid
+    (:func:`tune_on_grid`, ``trials`` ignored). ``noise``: ``"model"`` adds the noise (the network's own or the
     likelihood's constant) to the epistemic variance, ``"none"`` reports the epistemic variance alone.
     ``checkpoint``: the training checkpoint's name (``CKPT/<checkpoint>.pt``); ``training``: the windows the
     posterior is fitted on, ``"mixed"`` (each from one degradation preset, as the network was trained) or
@@ -63,6 +66,7 @@ class UncertaintyConfig:
     structure: str = "diag"
     fisher: str = "mc"
     objective: str = "nll"
+    search: str = "optuna"
     trials: int = 15
     tune_samples: int = 10
     samples: int = 30
@@ -75,7 +79,7 @@ class UncertaintyConfig:
 
 MAIN = UncertaintyConfig()
 PAPER = UncertaintyConfig(name="paper", model="mha", checkpoint="mha_nominal", training="nominal", noise="none",
-                          objective="epistemic_nll")
+                          objective="epistemic_nll", search="grid")
 CONSTANT_NOISE = UncertaintyConfig(name="constant_noise", model="mha", checkpoint="mha")
 CONFIGURATIONS = {c.name: c for c in (MAIN, PAPER, CONSTANT_NOISE)}
 
@@ -88,6 +92,41 @@ def _likelihood(model) -> lt.Likelihood | None:
 def epistemic_nll(prediction: lt.Prediction, targets: torch.Tensor) -> float:
     """Validation objective of an epistemic-only predictive: the Gaussian NLL with the epistemic variance."""
     return float(metrics.gaussian_nll(prediction.mean, prediction.variance.clamp_min(1e-30), targets))
+
+
+#: :func:`tune_on_grid`'s coarse grid: log10 τ over the library's default range, one decade apart ...
+COARSE_GRID = tuple(float(v) for v in range(-4, 11))
+#: ... then between the coarse grid's best and its neighbours, a quarter decade apart
+FINE_STEPS = (-0.75, -0.5, -0.25, 0.25, 0.5, 0.75)
+
+
+def tune_on_grid(post: lt.Posterior, val, objective, n_samples: int, seed: int, progress: bool = True,
+                 coarse=COARSE_GRID, fine=FINE_STEPS) -> list[tuple[float, float]]:
+    """τ minimising ``objective`` on the validation windows ``val`` over a log grid, N kept: ``coarse``
+    (log10 τ), then ``fine`` steps (decades) around the coarse grid's best; the posterior is left at the best
+    point seen (the starting one included). Returns every (τ, objective value) evaluated, in order.
+
+    Why a grid: an epistemic-only objective has a cliff in τ (below it the prior's width of the parameters the
+    data leave free swamps the predictive) and a best band about a decade wide, which a few random trials over
+    the 14 decades of the default range miss (docs/vio.md)."""
+    import optuna
+
+    log_n = math.log10(post.scale)
+    seen: list[tuple[float, float]] = []
+    for stage in ("coarse", "fine"):
+        if stage == "coarse":
+            grid = [float(v) for v in coarse]
+        else:
+            best = math.log10(min(seen, key=lambda tv: tv[1])[0])
+            grid = [best + d for d in fine]
+        sampler = optuna.samplers.GridSampler({"log10_scale": [log_n], "log10_prior": grid}, seed=seed)
+        result = lt.tune(post, val, n_trials=len(grid) + 1, objective=objective, n_samples=n_samples, seed=seed,
+                         progress=progress, method="mc", sampler=sampler,
+                         prior_range=(10.0 ** (min(grid) - 1), 10.0 ** (max(grid) + 1)))
+        assert result.study is not None
+        seen += [(10.0 ** t.params["log10_prior"], float(t.value)) for t in result.study.trials
+                 if t.value is not None and not t.user_attrs.get("start") and not t.user_attrs.get("non_finite")]
+    return seen
 
 
 def fit_and_tune(data, model, config: UncertaintyConfig, progress: bool = True) -> tuple[lt.Posterior, dict]:
@@ -109,8 +148,11 @@ def fit_and_tune(data, model, config: UncertaintyConfig, progress: bool = True) 
                 progress=progress, method="mc")
     else:
         objective = epistemic_nll if config.objective == "epistemic_nll" else config.objective
-        lt.tune(post, val, n_trials=config.trials, objective=objective, n_samples=config.tune_samples,
-                seed=config.seed, progress=progress, method="mc")
+        if config.search == "grid":
+            tune_on_grid(post, val, objective, config.tune_samples, config.seed, progress)
+        else:
+            lt.tune(post, val, n_trials=config.trials, objective=objective, n_samples=config.tune_samples,
+                    seed=config.seed, progress=progress, method="mc")
     tuned = {"N": post.scale, "prior_precision": post.prior_precision, "noise_scale": post.noise_scale}
     return post, {"fit_seconds": fit_s, "tune_seconds": time.perf_counter() - t0, "default": default,
                   "tuned": tuned}
@@ -244,6 +286,9 @@ def uncertainty_markdown(report: dict) -> str:
     how = {"evidence": "τ by the evidence (no validation data)",
            "evidence+nll": "τ by the evidence plus the log likelihood of nominal held-out windows"}.get(
         c["objective"], f"N and τ by validation {c['objective']} on nominal held-out windows in {c['trials']} trials")
+    if c.get("search") == "grid" and c["objective"] not in ("evidence", "evidence+nll"):
+        how = (f"τ by validation {c['objective']} on nominal held-out windows over a log grid (one decade apart "
+               f"from 1e-4 to 1e10, then a quarter decade apart around the best), N the fit's")
     variance = "epistemic variance only" if c.get("noise") == "none" else "epistemic + noise variance"
     corr = report.get("noise_correlation") or {"rho": [0.0] * 6, "bias": [0.0] * 6}
     if isinstance(corr, list):  # a report written before the bias share existed: ρ alone

@@ -221,3 +221,35 @@ def test_short_sequences_fit_the_ar1_alone_at_the_length_they_hold():
     fitted = fit_noise_correlation(z)
     np.testing.assert_allclose(fitted.rho.numpy(), truth.numpy(), atol=0.1)
     assert fitted.bias.abs().max() == 0
+
+
+def test_the_grid_search_finds_tau_where_a_dense_scan_puts_the_objectives_minimum():
+    # an objective of the epistemic variance alone, least where its mean is 10^-1.3: a dense scan of τ with
+    # the posterior's own predictive is the oracle, and the coarse-then-fine grid must land within its step
+    from examples.vio_mha.laplace_step import tune_on_grid
+
+    torch.manual_seed(0)
+    x, y = torch.randn(64, 3), torch.randn(64, 1)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+    post = lt.fit_laplace(model, [(x, y)], structure="diag", fisher="mc", progress=False)
+    val = [(x[:32], y[:32])]
+
+    def objective(prediction, targets):
+        return float((torch.log10(prediction.variance.mean()) + 1.3) ** 2)
+
+    def value(tau):
+        post.prior_precision = tau
+        return objective(post.predict(x[:32], n_samples=10, seed=0, method="mc"), y[:32])
+
+    scale = post.scale
+    dense = [10.0 ** (k / 20) for k in range(-80, 201)]
+    best_dense = min(dense, key=value)
+    post.prior_precision = 1.0
+    seen = tune_on_grid(post, val, objective, n_samples=10, seed=0, progress=False)
+    taus = sorted(t for t, _ in seen)
+    assert post.scale == pytest.approx(scale)  # N kept
+    assert post.prior_precision == min(seen, key=lambda tv: tv[1])[0]  # left at the best point it saw
+    assert len(taus) == 15 + 6 and taus[0] == pytest.approx(1e-4) and taus[-1] == pytest.approx(1e10)
+    assert abs(np.log10(post.prior_precision) - np.log10(best_dense)) <= 0.125 + 1e-9
+    for tau, v in seen:  # the values it compared are the objective of the posterior's own predictive
+        assert v == pytest.approx(value(tau), rel=1e-4, abs=1e-6)
