@@ -20,7 +20,7 @@ well the others predict it, which an interpolating MAP cannot game by explaining
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import torch
@@ -71,28 +71,60 @@ class LeaveOneOut:
     z_null: Tensor
     null: Tensor
     log_whitening: float
+    _squares: Tensor | None = field(default=None, repr=False)  # V², made on the first call with k = 1
 
     def log_likelihood(self, prior_precision: float, noise_scale: float, scale: float | None = None) -> float:
         """``Σ_i log p(y_i | D_−i)`` at τ, σ² and N (default the posterior's)."""
+        return float(self.log_likelihoods([prior_precision], [noise_scale], scale)[0])
+
+    def log_likelihoods(self, prior_precisions, noise_scales, scale: float | None = None) -> Tensor:
+        """``Σ_i log p(y_i | D_−i)`` at each pair ``(τ_j, σ²_j)`` ``[J]`` (N: default the posterior's), ``−inf``
+        where a covariance is not positive definite. With one output row per sample the J values share two
+        matrix products, ``[J, r] @ [r, n]``; otherwise they are computed one by one."""
         post = self.posterior
         n, k, _ = self.V.shape
         N = post.scale if scale is None else scale
-        s = n / (N * post.likelihood.fisher_scale(noise_scale, post.fisher))
-        g = 1.0 / (n * self.lam / prior_precision + s)  # K⁻¹ = V diag(g) Vᵀ + (I − V Vᵀ) / s
+        taus = torch.as_tensor(prior_precisions, dtype=torch.float64, device=self.V.device).reshape(-1)
+        s2 = torch.as_tensor(noise_scales, dtype=torch.float64, device=self.V.device).reshape(-1)
+        s = torch.tensor([n / (N * post.likelihood.fisher_scale(float(v), post.fisher)) for v in s2.tolist()],
+                         dtype=torch.float64, device=self.V.device)  # [J]: the tempered noise
+        g = 1.0 / (n * self.lam[None] / taus[:, None] + s[:, None])  # [J, r]: K⁻¹ = V diag(g) Vᵀ + (I − V Vᵀ) / s
+        if k == 1:
+            return self._one_row_per_sample(g, s, s2)
+        return torch.stack([self._blocks(g[j], float(s[j]), float(s2[j])) for j in range(len(taus))])
+
+    def _one_row_per_sample(self, g: Tensor, s: Tensor, s2: Tensor) -> Tensor:
+        """:meth:`log_likelihoods` with k = 1: ``[K⁻¹]_ii`` and ``(K⁻¹ z)_i`` for every pair at once, ``[J, n]``."""
+        if self._squares is None:
+            self._squares = self.V[:, 0].square()  # [n, r], kept for the next call
+        V = self.V[:, 0]
+        alpha = (g * self.Vz) @ V.T + self.z_null[None, :, 0] / s[:, None]  # (K⁻¹ z)_i
+        M = g @ self._squares.T + self.null[None, :, 0, 0] / s[:, None]  # [K⁻¹]_ii
+        C = 1.0 / M  # Var[z_i | z_−i] with the noise s
+        var = C + (s2 - s)[:, None]  # ... with its own noise σ²
+        e = C * alpha
+        n = self.V.shape[0]
+        ll = -0.5 * (n * math.log(2 * math.pi) + torch.log(var).sum(1) + (e.square() / var).sum(1))
+        ll = torch.where(((M > 0) & (var > 0)).all(1), ll, torch.full_like(ll, -math.inf))
+        return torch.nan_to_num(ll, nan=-math.inf) + self.log_whitening
+
+    def _blocks(self, g: Tensor, s: float, noise_scale: float) -> Tensor:
+        """:meth:`log_likelihoods` at one pair with k rows per sample: k × k blocks of ``K⁻¹``."""
+        n, k, _ = self.V.shape
         alpha = torch.einsum("nkr,r->nk", self.V, g * self.Vz) + self.z_null / s
         M = torch.einsum("nkr,r,njr->nkj", self.V, g, self.V) + self.null / s  # [K⁻¹]_II
         L, info = torch.linalg.cholesky_ex(0.5 * (M + M.transpose(1, 2)))
         if bool((info != 0).any()):
-            return -math.inf
+            return torch.tensor(-math.inf, dtype=torch.float64)
         C = torch.cholesky_inverse(L)  # [n, k, k]: Cov[z_I | z_−I] with the noise s
         e = torch.einsum("nkj,nj->nk", C, alpha)
         C = C + (noise_scale - s) * torch.eye(k, dtype=torch.float64, device=C.device)  # its own noise σ²
         L, info = torch.linalg.cholesky_ex(0.5 * (C + C.transpose(1, 2)))
         if bool((info != 0).any()):
-            return -math.inf
+            return torch.tensor(-math.inf, dtype=torch.float64)
         w = torch.linalg.solve_triangular(L, e[..., None], upper=False)[..., 0]
         logdet = 2.0 * torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum()
-        return float(-0.5 * (n * k * math.log(2 * math.pi) + logdet + (w ** 2).sum())) + self.log_whitening
+        return (-0.5 * (n * k * math.log(2 * math.pi) + logdet + (w ** 2).sum())).cpu() + self.log_whitening
 
 
 def leave_one_out(post: "Posterior") -> LeaveOneOut:

@@ -283,10 +283,12 @@ def _grid(bounds: tuple[float, float], step: float) -> list[float]:
 
 
 def _grid_maxima(search: SearchBox, f, step: float, count: int) -> list[tuple[float, float]]:
-    """The ``count`` lowest local minima of ``f(τ, σ²)`` on a grid ``step`` decades apart over the search box
-    (points no higher than their neighbours), lowest first."""
+    """The ``count`` lowest local minima on a grid ``step`` decades apart over the search box (points no higher
+    than their neighbours), lowest first; ``f(τs, σ²s)`` gives the values ``[J]`` at J points at once."""
     axes = [_grid(b, step) for b in search.bounds] + [[0.0]]
-    values = torch.tensor([[f(*search.point([a, b])) for b in axes[1]] for a in axes[0]], dtype=torch.float64)
+    points = [search.point([a, b]) for a in axes[0] for b in axes[1]]
+    values = torch.as_tensor(f([p[0] for p in points], [p[1] for p in points]), dtype=torch.float64).cpu()
+    values = values.reshape(len(axes[0]), len(axes[1]))
     values = torch.nan_to_num(values, nan=math.inf)
     padded = torch.nn.functional.pad(values[None, None], (1, 1, 1, 1), value=math.inf)[0, 0]
     neighbours = torch.stack([padded[1 + i:padded.shape[0] - 1 + i, 1 + j:padded.shape[1] - 1 + j]
@@ -298,8 +300,8 @@ def _grid_maxima(search: SearchBox, f, step: float, count: int) -> list[tuple[fl
 def _loo_maximum(search: SearchBox, loo: LeaveOneOut) -> tuple[float, float, float]:
     """``(τ, σ², −log L_loo)`` at the maximum of the leave-one-out likelihood over the search box, by Nelder–Mead
     from each of the :data:`LOO_STARTS` best local maxima on a :data:`LOO_GRID_DECADES` grid."""
-    f = lambda t, s: -loo.log_likelihood(t, s)  # noqa: E731
-    return search.minimise(f, _grid_maxima(search, f, LOO_GRID_DECADES, LOO_STARTS))
+    starts = _grid_maxima(search, lambda taus, s2s: -loo.log_likelihoods(taus, s2s), LOO_GRID_DECADES, LOO_STARTS)
+    return search.minimise(lambda t, s: -loo.log_likelihood(t, s), starts)
 
 
 def _tune_leave_one_out(search: SearchBox) -> TuneResult:

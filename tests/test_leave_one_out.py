@@ -13,22 +13,24 @@ from tests.dense import dense_prior, per_sample_jacobians
 PRECISION = torch.tensor([1.0, 4.0], dtype=torch.float64)
 
 
-def _problem(n=12, seed=0):
-    """A 3-8-8-2 tanh MLP (122 parameters) on 12 samples in batches of 5, 5, 2: fewer rows than parameters."""
+def _problem(n=12, seed=0, outputs=2, hidden=8):
+    """A 3-8-8-2 tanh MLP (122 parameters; ``outputs`` and ``hidden`` change its sizes) on 12 samples in batches
+    of 5, 5, 2: fewer rows than parameters."""
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
-    model = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 8), nn.Tanh(), nn.Linear(8, 2)).double()
+    model = nn.Sequential(nn.Linear(3, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(),
+                          nn.Linear(hidden, outputs)).double()
     x = torch.randn(n, 3, generator=g, dtype=torch.float64)
-    y = torch.randn(n, 2, generator=g, dtype=torch.float64)
+    y = torch.randn(n, outputs, generator=g, dtype=torch.float64)
     return model, [(x[:5], y[:5]), (x[5:10], y[5:10]), (x[10:], y[10:])], x, y
 
 
-def _fit(model, loader, **kw):
-    return lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(PRECISION), structure="lowrank",
+def _fit(model, loader, precision=PRECISION, **kw):
+    return lt.fit_laplace(model, loader, likelihood=lt.GaussianLikelihood(precision), structure="lowrank",
                           fisher="exact", progress=False, **kw)
 
 
-def brute_force(post, x, y, tau, s2, N):
+def brute_force(post, x, y, tau, s2, N, precision=PRECISION):
     """``Σ_i log N(y_i; J_i m_−i + f_i − J_i θ*, J_i A_−i⁻¹ J_iᵀ + σ²Λ⁻¹)``, ``A_−i = diag(τ_p) + (N/n)/σ²
     Σ_{j≠i} J_jᵀ Λ J_j`` and ``m_−i = A_−i⁻¹ (N/n)/σ² Σ_{j≠i} J_jᵀ Λ (y_j − f_j + J_j θ*)``."""
     post.prior_precision = tau
@@ -43,10 +45,10 @@ def brute_force(post, x, y, tau, s2, N):
     total = 0.0
     for i in range(n):
         others = [j for j in range(n) if j != i]
-        A = torch.diag(prior) + w * torch.einsum("nkp,k,nkq->pq", J[others], PRECISION, J[others])
-        m = torch.linalg.solve(A, w * torch.einsum("nkp,k,nk->p", J[others], PRECISION, linear_targets[others]))
+        A = torch.diag(prior) + w * torch.einsum("nkp,k,nkq->pq", J[others], precision, J[others])
+        m = torch.linalg.solve(A, w * torch.einsum("nkp,k,nk->p", J[others], precision, linear_targets[others]))
         mean = J[i] @ m + f[i] - J[i] @ theta
-        cov = J[i] @ torch.linalg.solve(A, J[i].T) + torch.diag(s2 / PRECISION)
+        cov = J[i] @ torch.linalg.solve(A, J[i].T) + torch.diag(s2 / precision)
         total += float(torch.distributions.MultivariateNormal(mean, cov).log_prob(y[i]))
     return total
 
@@ -58,6 +60,21 @@ def test_matches_a_refit_without_each_sample(tau, s2, N):
     assert post.blocks[0].U.shape[0] < post.num_params
     torch.testing.assert_close(leave_one_out(post).log_likelihood(tau, s2, N), brute_force(post, x, y, tau, s2, N),
                                rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("n, hidden", [(12, 8), (24, 2)])
+def test_one_output_at_many_pairs_at_once_matches_a_refit_without_each_sample(n, hidden):
+    # one row per sample: the J pairs share two matrix products (LeaveOneOut.log_likelihoods); with 24 samples
+    # and 17 parameters the rows' span leaves a null space
+    model, loader, x, y = _problem(n=n, outputs=1, hidden=hidden)
+    one = torch.tensor([1.0], dtype=torch.float64)
+    post = _fit(model, loader, precision=one)
+    assert (leave_one_out(post).V.shape[2] < n) == (n == 24)
+    pairs = [(1.0, 0.5), (0.1, 2.0), (20.0, 0.05)]
+    for N in (float(n), 30.0):
+        values = leave_one_out(post).log_likelihoods([t for t, _ in pairs], [v for _, v in pairs], N)
+        expected = [brute_force(post, x, y, t, v, N, precision=one) for t, v in pairs]
+        torch.testing.assert_close(values, torch.tensor(expected, dtype=torch.float64), rtol=1e-9, atol=1e-9)
 
 
 def test_matches_a_refit_with_a_prior_per_layer():
