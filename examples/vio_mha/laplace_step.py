@@ -289,6 +289,9 @@ def uncertainty_markdown(report: dict) -> str:
     if c.get("search") == "grid" and c["objective"] not in ("evidence", "evidence+nll"):
         how = (f"τ by validation {c['objective']} on nominal held-out windows over a log grid (one decade apart "
                f"from 1e-4 to 1e10, then a quarter decade apart around the best), N the fit's")
+    if "default" in report and all(math.isclose(report["default"][k], tuned[k], rel_tol=1e-9)
+                                   for k in ("N", "prior_precision")):
+        how += " (the fit's starting point: no candidate scored better)"
     variance = "epistemic variance only" if c.get("noise") == "none" else "epistemic + noise variance"
     corr = report.get("noise_correlation") or {"rho": [0.0] * 6, "bias": [0.0] * 6}
     if isinstance(corr, list):  # a report written before the bias share existed: ρ alone

@@ -44,6 +44,8 @@ def test_quick_demo_writes_table_figures_and_report(demo):
     for name in ("main", "paper"):  # the report prints what the JSON holds
         saved = json.loads((demo / "uncertainty" / name / "uncertainty.json").read_text())
         assert uncertainty_markdown(saved) in report
+        kept = all(np.isclose(saved["default"][k], saved["tuned"][k], rtol=1e-9) for k in ("N", "prior_precision"))
+        assert ("the fit's starting point: no candidate scored better" in uncertainty_markdown(saved)) == kept
     assert sweep_markdown(json.loads((demo / "sweep" / "sweep.json").read_text())) in report
     table = (demo / "table.md").read_text()
     for model in ("DeepVO", "VINet", "VIO Soft", "MHA", "MHA (NLL)", "constant velocity"):
