@@ -17,7 +17,9 @@ over prior precision and noise). Install the bench peers without torchvision (se
 trained by the same function from the seeds ``split + 1000·m``), each fitted and tuned with the library's
 defaults (``lt.fit_ensemble(models, train, [val])``, i.e. ``tune(post, val)``, and again without validation data,
 ``tune(post)``), scored by the mixture's own density (``ens.nll``, what deep ensembles papers report) and by the
-Gaussian of its moments.
+Gaussian of its moments; then the same for M heteroscedastic networks (a mean and a log-variance output trained
+by the Gaussian NLL, as deep ensembles train theirs) with ``HeteroscedasticGaussianLikelihood``, and those
+networks' plain mixture without a posterior (the deep ensemble itself).
 
     python benchmarks/bench_uci.py --splits 10
     python benchmarks/bench_uci.py --splits 10 --width 100 --depth 2
@@ -83,20 +85,20 @@ def load(name: str) -> tuple[torch.Tensor, torch.Tensor]:
     return x, y
 
 
-def mlp(inputs: int, width: int = 50, depth: int = 1) -> nn.Sequential:
-    """``depth`` hidden layers of ``width`` ReLU units and one linear output."""
+def mlp(inputs: int, width: int = 50, depth: int = 1, outputs: int = 1) -> nn.Sequential:
+    """``depth`` hidden layers of ``width`` ReLU units and a linear output layer of ``outputs``."""
     layers: list[nn.Module] = []
     for i in range(depth):
         layers += [nn.Linear(inputs if i == 0 else width, width), nn.ReLU()]
-    return nn.Sequential(*layers, nn.Linear(width, 1))
+    return nn.Sequential(*layers, nn.Linear(width, outputs))
 
 
 def train(x, y, seed: int, epochs: int = 2000, loss=None, extra: list[nn.Parameter] = (), width: int = 50,
-          depth: int = 1) -> nn.Module:
+          depth: int = 1, outputs: int = 1) -> nn.Module:
     """The MAP network (:func:`mlp`), trained with ``loss(output, y)`` (default: the mean squared error) and
     Adam; ``extra`` parameters (e.g. a noise scale) are trained with it, without weight decay."""
     torch.manual_seed(seed)
-    model = mlp(x.shape[1], width, depth)
+    model = mlp(x.shape[1], width, depth, outputs)
     groups = [{"params": list(model.parameters()), "weight_decay": 1e-4}]
     opt = torch.optim.Adam(groups + ([{"params": list(extra), "weight_decay": 0.0}] if extra else []), lr=3e-3)
     loss = loss or nn.functional.mse_loss
@@ -105,6 +107,16 @@ def train(x, y, seed: int, epochs: int = 2000, loss=None, extra: list[nn.Paramet
         loss(model(x), y).backward()
         opt.step()
     return model
+
+
+#: the heteroscedastic ensemble members' training epochs (full batch, Adam, as :func:`train`)
+HETEROSCEDASTIC_EPOCHS = 500
+
+
+def gaussian_nll(output: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The Gaussian NLL (up to a constant) of a network whose two outputs are a mean and a log-variance."""
+    mean, log_var = output[:, :1], output[:, 1:]
+    return 0.5 * (log_var + (y - mean) ** 2 * torch.exp(-log_var)).mean()
 
 
 def split_data(x_all: torch.Tensor, y_all: torch.Tensor, split: int) -> tuple:
@@ -164,16 +176,29 @@ def ensemble(first, x, y, val, xt, yt, y_std, split: int, members: int, width: i
              depth: int) -> dict[str, tuple[float, float]]:
     """The Laplace ensemble of ``first`` and ``members − 1`` more MAP networks (seeds ``split + 1000·m``), each
     fitted and tuned by ``tune(post, val)``, and again by ``tune(post)``: (mixture NLL, RMSE) and (Gaussian NLL of
-    its moments, RMSE)."""
+    its moments, RMSE); the same for ``members`` heteroscedastic networks (a mean and a log-variance output trained
+    by the Gaussian NLL, :data:`HETEROSCEDASTIC_EPOCHS` epochs: the deep-ensembles network) with
+    :class:`~laplace_toolkit.HeteroscedasticGaussianLikelihood`, and their MAPs' plain mixture."""
     models = [first] + [train(x, y, split + 1000 * m, width=width, depth=depth) for m in range(1, members)]
+    noisy = [train(x, y, split + 1000 * m, epochs=HETEROSCEDASTIC_EPOCHS, loss=gaussian_nll, width=width, depth=depth,
+                   outputs=2) for m in range(members)]
     out = {}
-    for how, val_loader in (("tune(post, val)", [val]), ("tune(post)", None)):
-        ens = lt.fit_ensemble(models, [(x, y)], val_loader, tune_kwargs={"seed": split}, progress=False)
-        pred = ens.predict(xt)
-        gaussian, rmse = scores(pred.mean, pred.total_variance, yt, y_std)
-        label = f"Laplace ensemble of {members}, {how}"
-        out[f"{label}: mixture NLL"] = (float(ens.nll(xt, yt)) + math.log(y_std), rmse)
-        out[f"{label}: Gaussian of its moments"] = (gaussian, rmse)
+    for kind, nets, likelihood in (("", models, None),
+                                   (" heteroscedastic", noisy, lt.HeteroscedasticGaussianLikelihood())):
+        for how, val_loader in (("tune(post, val)", [val]), ("tune(post)", None)):
+            ens = lt.fit_ensemble(nets, [(x, y)], val_loader, tune_kwargs={"seed": split}, progress=False,
+                                  likelihood=likelihood)
+            pred = ens.predict(xt)
+            gaussian, rmse = scores(pred.mean, pred.total_variance, yt, y_std)
+            label = f"Laplace ensemble of {members}{kind}, {how}"
+            out[f"{label}: mixture NLL"] = (float(ens.nll(xt, yt)) + math.log(y_std), rmse)
+            out[f"{label}: Gaussian of its moments"] = (gaussian, rmse)
+    with torch.no_grad():  # the deep ensemble itself: the heteroscedastic MAPs' Gaussians, no posterior
+        outputs = torch.stack([net(xt) for net in noisy])
+        log_p = torch.distributions.Normal(outputs[..., :1], torch.exp(0.5 * outputs[..., 1:])).log_prob(yt[None])
+        mixture = -float((torch.logsumexp(log_p, 0) - math.log(members)).mean()) + math.log(y_std)
+        out[f"deep ensemble of {members} heteroscedastic MAPs (no posterior): mixture NLL"] = (
+            mixture, float(((outputs[..., :1].mean(0) - yt) ** 2).mean().sqrt()) * y_std)
     return out
 
 
