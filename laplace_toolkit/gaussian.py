@@ -117,6 +117,11 @@ class GaussianLikelihood(SharedNoise):
             return eps.to(output.device) * prec.sqrt(), [1.0 / mc_samples] * mc_samples
         return exact_vectors(prec.sqrt(), output)
 
+    def working_residuals(self, output: Tensor, target: Tensor) -> Tensor:
+        """``Λ⁻¹ ∂ log p(y | f)/∂f = y − f`` (the linearised model's target is ``f + y − f``), shaped like the
+        output."""
+        return target - output
+
     def fisher_scale(self, noise_scale: float, fisher: FisherType | str) -> float:
         """``1/σ²`` (``1/σ⁴`` for the empirical Fisher, whose vectors carry the precision twice)."""
         return 1.0 / (noise_scale ** 2 if fisher == FisherType.EMPIRICAL else noise_scale)
@@ -215,6 +220,13 @@ class HeteroscedasticGaussianLikelihood:
         eps = torch.randn((mc_samples, *mu.shape), generator=generator, dtype=output.dtype).to(output.device)
         # y = μ + e^{s/2} ε: the NLL's gradient in (μ, s) is (−e^{−s/2} ε, ½(1 − ε²))
         return torch.cat([-eps * inv.sqrt(), 0.5 * (1 - eps ** 2)], -1), [1.0 / mc_samples] * mc_samples
+
+    def working_residuals(self, output: Tensor, target: Tensor) -> Tensor:
+        """``Λ⁻¹ ∂ log p(y | f)/∂f`` with the output Fisher ``Λ = diag(e^{−s}, ½)``: ``[y − μ, (y − μ)² e^{−s} − 1]``,
+        shaped like the output (the targets of the linearised model, Gaussian in ``(μ, s)``, are ``f`` plus these)."""
+        mu, s = self.split(output)
+        r = target - mu
+        return torch.cat([r, r ** 2 * torch.exp(-s) - 1], -1)
 
     def fisher_scale(self, noise_scale: float, fisher: FisherType | str) -> float:
         """1: the Fisher does not depend on a shared noise level."""

@@ -13,6 +13,19 @@ the second with the tempered noise s, replaced by σ² for the held-out predicti
 ``U = J̃ / sqrt(n)`` with their residuals, and its eigenpairs give ``K⁻¹`` for every (τ, σ²) in O(R·r)
 (R rows, r their rank). The value is ``Σ_i log p(y_i | D_−i)`` in the units of y.
 
+A model that predicts its own noise (:class:`~laplace_toolkit.HeteroscedasticGaussianLikelihood`, or any
+likelihood with ``learns_noise`` false, a diagonal output Fisher and ``working_residuals``) is the same linear
+model with the likelihood's Laplace approximation in every output element: each row k of sample i has the target
+``sqrt(Λ_k) (f_k(x_i; θ*) + r_k) `` with ``r = Λ⁻¹ ∂ log p(y_i | f)/∂f`` the working residual (for a mean and a
+log-variance output ``(y − μ, (y − μ)² e^{−s} − 1)``), and noise s = n/N. The left-out rows' latent moments in the
+units of the output,
+
+    E[f_I | D_−i] = f_I(θ*) + r_I − Λ_I^{-1/2} e_I,      Var[f_k | D_−i] = ([K⁻¹]_II⁻¹ − s·I)_kk / Λ_k,
+
+with ``e_I = [K⁻¹]_II⁻¹ (K⁻¹ z)_I``, go through the likelihood's ``glm_prediction`` (for the heteroscedastic one,
+mean μ and variance ``Var μ + exp(E s + ½ Var s)``), and sample i scores ``log N(y_i; mean, total variance)`` per
+target element: the linearised predictive of a test point, at a training point the fit did not see.
+
 This is what ``tune(post, objective="loo")`` maximises: unlike the evidence it scores each training point by how
 well the others predict it, which an interpolating MAP cannot game by explaining its error as noise.
 """
@@ -26,7 +39,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from .curvature.lowrank import LowRankBlock
+from .curvature.lowrank import LinearisationPoint, LowRankBlock
 from .gaussian import GaussianLikelihood
 
 if TYPE_CHECKING:
@@ -37,17 +50,24 @@ __all__ = ["LeaveOneOut", "leave_one_out", "leave_one_out_unavailable"]
 
 def leave_one_out_unavailable(post: "Posterior") -> str | None:
     """Why the leave-one-out likelihood cannot be computed for ``post``, or None when it can: it needs one
-    ``"lowrank"`` block that kept its residuals, the ``"exact"`` Fisher and a :class:`GaussianLikelihood`."""
+    ``"lowrank"`` block that kept its residuals, the ``"exact"`` Fisher, and a :class:`GaussianLikelihood` or a
+    likelihood whose model predicts its noise, with ``working_residuals`` and a diagonal output Fisher."""
     blocks = post.blocks
     if len(blocks) != 1 or not isinstance(blocks[0], LowRankBlock):
         return f"it needs structure='lowrank' (the posterior's is {post.structure!r})"
+    if str(post.fisher) != "exact":
+        return f"it needs fisher='exact' (the posterior's is {str(post.fisher)!r}), whose rows are the Jacobian's"
+    name = type(post.likelihood).__name__
+    gaussian = type(post.likelihood) is GaussianLikelihood
+    if not gaussian and (post.likelihood.learns_noise or not hasattr(post.likelihood, "working_residuals")):
+        return (f"it needs a GaussianLikelihood, or a likelihood whose model predicts its own noise and that "
+                f"defines working_residuals (the posterior's is {name})")
     if blocks[0].residuals is None:
         return "the low-rank block holds no training residuals (a posterior saved by an older version, or each " \
                "output's noise combined)"
-    if str(post.fisher) != "exact":
-        return f"it needs fisher='exact' (the posterior's is {str(post.fisher)!r}), whose rows are the Jacobian's"
-    if type(post.likelihood) is not GaussianLikelihood:
-        return f"it needs a GaussianLikelihood (the posterior's is {type(post.likelihood).__name__})"
+    if not gaussian and blocks[0].linearisation is None:
+        return (f"the low-rank block holds no linearisation point for {name} (its output Fisher is not "
+                f"diagonal, its samples' outputs differ in shape, or the posterior was saved by an older version)")
     if blocks[0].U.shape[0] % post.num_train:
         return f"its {blocks[0].U.shape[0]} rows are not a whole number per sample of {post.num_train}"
     return None
@@ -61,7 +81,9 @@ class LeaveOneOut:
     ``Vz`` ``[r]``: the targets' coordinates; ``z_null`` ``[n, k]`` and ``null`` ``[n, k, k]``: the targets' part
     outside V's span, ``(I − V Vᵀ) z``, and the blocks of that projector (zero when V spans every row, so that
     ``K⁻¹`` never subtracts terms of order 1/s); ``log_whitening``: ``½ Σ_rows log Λ_row`` (whitened density →
-    density of y).
+    density of y); ``point``: the block's :class:`~laplace_toolkit.curvature.lowrank.LinearisationPoint` where the
+    likelihood is not a :class:`GaussianLikelihood` (the module docstring's second case), else None, and then
+    ``residuals`` ``[n·k]``, the rows' whitened working residuals ``z − J̃ θ*``.
     """
 
     posterior: "Posterior"
@@ -71,6 +93,8 @@ class LeaveOneOut:
     z_null: Tensor
     null: Tensor
     log_whitening: float
+    point: LinearisationPoint | None = None
+    residuals: Tensor | None = None
     _squares: Tensor | None = field(default=None, repr=False)  # V², made on the first call with k = 1
 
     def log_likelihood(self, prior_precision: float, noise_scale: float, scale: float | None = None) -> float:
@@ -89,6 +113,8 @@ class LeaveOneOut:
         s = torch.tensor([n / (N * post.likelihood.fisher_scale(float(v), post.fisher)) for v in s2.tolist()],
                          dtype=torch.float64, device=self.V.device)  # [J]: the tempered noise
         g = 1.0 / (n * self.lam[None] / taus[:, None] + s[:, None])  # [J, r]: K⁻¹ = V diag(g) Vᵀ + (I − V Vᵀ) / s
+        if self.point is not None:
+            return torch.stack([self._predicted(g[j], float(s[j]), float(s2[j])) for j in range(len(taus))])
         if k == 1:
             return self._one_row_per_sample(g, s, s2)
         return torch.stack([self._blocks(g[j], float(s[j]), float(s2[j])) for j in range(len(taus))])
@@ -111,13 +137,10 @@ class LeaveOneOut:
     def _blocks(self, g: Tensor, s: float, noise_scale: float) -> Tensor:
         """:meth:`log_likelihoods` at one pair with k rows per sample: k × k blocks of ``K⁻¹``."""
         n, k, _ = self.V.shape
-        alpha = torch.einsum("nkr,r->nk", self.V, g * self.Vz) + self.z_null / s
-        M = torch.einsum("nkr,r,njr->nkj", self.V, g, self.V) + self.null / s  # [K⁻¹]_II
-        L, info = torch.linalg.cholesky_ex(0.5 * (M + M.transpose(1, 2)))
-        if bool((info != 0).any()):
+        left = self._left_out(g, s)
+        if left is None:
             return torch.tensor(-math.inf, dtype=torch.float64)
-        C = torch.cholesky_inverse(L)  # [n, k, k]: Cov[z_I | z_−I] with the noise s
-        e = torch.einsum("nkj,nj->nk", C, alpha)
+        e, C = left
         C = C + (noise_scale - s) * torch.eye(k, dtype=torch.float64, device=C.device)  # its own noise σ²
         L, info = torch.linalg.cholesky_ex(0.5 * (C + C.transpose(1, 2)))
         if bool((info != 0).any()):
@@ -125,6 +148,41 @@ class LeaveOneOut:
         w = torch.linalg.solve_triangular(L, e[..., None], upper=False)[..., 0]
         logdet = 2.0 * torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum()
         return (-0.5 * (n * k * math.log(2 * math.pi) + logdet + (w ** 2).sum())).cpu() + self.log_whitening
+
+
+    def _left_out(self, g: Tensor, s: float) -> tuple[Tensor, Tensor] | None:
+        """Per sample, ``e_I = [K⁻¹]_II⁻¹ (K⁻¹ z)_I`` ``[n, k]`` and ``[K⁻¹]_II⁻¹`` ``[n, k, k]`` (None where a block
+        of ``K⁻¹`` is not positive definite)."""
+        alpha = torch.einsum("nkr,r->nk", self.V, g * self.Vz) + self.z_null / s
+        M = torch.einsum("nkr,r,njr->nkj", self.V, g, self.V) + self.null / s  # [K⁻¹]_II
+        L, info = torch.linalg.cholesky_ex(0.5 * (M + M.transpose(1, 2)))
+        if bool((info != 0).any()):
+            return None
+        C = torch.cholesky_inverse(L)  # [n, k, k]: Cov[z_I | z_−I] with the noise s
+        return torch.einsum("nkj,nj->nk", C, alpha), C
+
+    def _predicted(self, g: Tensor, s: float, noise_scale: float) -> Tensor:
+        """:meth:`log_likelihoods` at one pair for a likelihood with a :class:`LinearisationPoint`: each sample's
+        left-out latent moments (module docstring) through ``likelihood.glm_prediction``, scored per element."""
+        point, likelihood, residuals = self.point, self.posterior.likelihood, self.residuals
+        assert point is not None and residuals is not None
+        left = self._left_out(g, s)
+        if left is None:
+            return torch.tensor(-math.inf, dtype=torch.float64)
+        e, C = left
+        shape = (self.V.shape[0], *point.sample_shape)
+        mean = (point.outputs + (residuals - e.reshape(-1)) / point.weights).reshape(shape)
+        latent = (torch.diagonal(C, dim1=1, dim2=2) - s).clamp_min(0.0)  # ≥ 0 but for rounding
+        variance = (latent.reshape(-1) / point.weights.square()).reshape(shape)
+        noise = likelihood.noise_variance(noise_scale, torch.zeros(point.targets.shape[-1], dtype=torch.float64,
+                                                                    device=mean.device))
+        pred = likelihood.glm_prediction(mean, variance, noise)
+        var = pred.total_variance
+        if not bool((var > 0).all()):
+            return torch.tensor(-math.inf, dtype=torch.float64)
+        ll = -0.5 * (math.log(2 * math.pi) * var.numel() + torch.log(var).sum()
+                     + ((point.targets - pred.mean).square() / var).sum())
+        return torch.nan_to_num(ll, nan=-math.inf).cpu()
 
 
 def leave_one_out(post: "Posterior") -> LeaveOneOut:
@@ -145,9 +203,13 @@ def leave_one_out(post: "Posterior") -> LeaveOneOut:
     theta = torch.cat([post.map_params[name].reshape(-1) for name in block.names]).to(block.U).double()
     z = block.residuals.double() + (block.U.double() @ theta) * math.sqrt(n)  # Λ^{1/2}(y − f) + J̃ θ*
     k = z.numel() // n
-    assert isinstance(post.likelihood, GaussianLikelihood)
-    ratios = post.likelihood.ratios(post.residual_variance)  # λ_d [D], the rows of a sample cycle through them
-    log_whitening = 0.5 * n * float(torch.log(ratios).repeat(k // ratios.numel() + 1)[:k].sum())
+    point = None if type(post.likelihood) is GaussianLikelihood else block.linearisation
+    if point is None:
+        assert isinstance(post.likelihood, GaussianLikelihood)
+        ratios = post.likelihood.ratios(post.residual_variance)  # λ_d [D], the rows of a sample cycle through them
+        log_whitening = 0.5 * n * float(torch.log(ratios).repeat(k // ratios.numel() + 1)[:k].sum())
+    else:
+        log_whitening = 0.0  # the densities are computed in the units of y
     Vz = V.T @ z
     Vb = V.reshape(n, k, -1)
     if V.shape[1] == V.shape[0]:  # V is square and orthogonal: nothing lies outside its span
@@ -156,6 +218,7 @@ def leave_one_out(post: "Posterior") -> LeaveOneOut:
     else:
         z_null = (z - V @ Vz).reshape(n, k)
         null = torch.eye(k, dtype=torch.float64, device=V.device) - torch.einsum("nkr,njr->nkj", Vb, Vb)
-    loo = LeaveOneOut(post, Vb, block.lam, Vz, z_null, null, log_whitening)
+    loo = LeaveOneOut(post, Vb, block.lam, Vz, z_null, null, log_whitening, point,
+                      None if point is None else block.residuals.double())
     setattr(post, "_leave_one_out", (block, loo))  # noqa: B010 (a cache the posterior class does not declare)
     return loo

@@ -5,6 +5,11 @@ save / load ask of ``p(y | f)``. A new noise model is one class with these metho
 Notation: ``f`` a model output ``[B, ...]``, ``y`` its targets (shape :meth:`Likelihood.target_shape`), σ² the
 posterior's ``noise_scale`` (a hyperparameter like τ, learned by :func:`laplace_toolkit.tune`; ``1`` means the
 likelihood as constructed). The Fisher is stored at σ² = 1 and scaled by :meth:`Likelihood.fisher_scale`.
+
+One optional method, outside the protocol: ``working_residuals(output, target)``, ``Λ⁻¹ ∂ log p(y | f)/∂f`` at
+σ² = 1 shaped like the output (Λ the exact output Fisher), the residual of the linearised model's Gaussian
+targets. With it, a likelihood whose model predicts its own noise (``learns_noise`` false) and whose output
+Fisher is diagonal gets the leave-one-out likelihood of :mod:`.leave_one_out` (``tune(post)``'s default).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@ and N (``scale``), one small function per strategy:
 
 - ``"loo"`` (``tune(post)`` where the posterior holds it): τ and σ² maximise the exact leave-one-out likelihood of
   the training data under the linearised network (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the
-  exact Fisher of a Gaussian).
+  exact Fisher of a Gaussian, or τ alone for a model that predicts its own noise).
 - ``"evidence"`` (``tune(post)`` elsewhere): τ and σ² maximise the Laplace evidence of the training data
   (:mod:`.evidence`).
 - ``"evidence+nll"``: τ and σ² maximise ``log p(D_train) + log p(D_val | D_train)``, the evidence plus the
@@ -349,7 +349,8 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
 
     ``tune(post)``: τ and the noise level σ² maximise the leave-one-out likelihood of the training data
     (``objective="loo"``, where the posterior holds what it needs: ``"lowrank"``, the default structure where its
-    rows fit, with the exact Fisher of a :class:`GaussianLikelihood`), else the Laplace evidence
+    rows fit, with the exact Fisher of a :class:`GaussianLikelihood`, or of a model that predicts its own noise
+    such as a ``HeteroscedasticGaussianLikelihood``'s, where τ alone is tuned), else the Laplace evidence
     (``"evidence"``, also the default with ``prior="layer"`` or ``noise="output"``), which warns
     (:class:`InterpolationWarning`) when its σ² is ≥ :data:`INTERPOLATION_RATIO` × the training residual σ².
     No validation data; N stays.

@@ -3,8 +3,9 @@
 Each batch reaches an accumulator in two steps, so that the model's graph is freed between them:
 ``add_taps`` while the forward graph is alive (the taps' backward pass and their closed-form kernels),
 then ``add_rest`` (``torch.func`` per-sample gradients for what no tap covers); an accumulator with an
-``add_residuals(vectors, residual, ws)`` method is also given each batch's training residuals ``y − mean(f)``
-(``"lowrank"`` keeps one per gradient row). All sums run over samples;
+``add_residuals(vectors, residual, ws, output, targets)`` method is also given each batch's training
+residuals (the likelihood's ``working_residuals``, else ``y − mean(f)``; ``"lowrank"`` keeps one per gradient
+row). All sums run over samples;
 ``blocks(count)`` divides by the sample count. The Fisher of every structure is
 ``F = mean_n Σ_k w_k ĝ_nk ĝ_nkᵀ`` with ``ĝ_nk`` the per-sample gradient of ``v_kᵀ f(x_n)``:
 

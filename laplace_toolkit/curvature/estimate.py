@@ -127,7 +127,10 @@ def _run_pass(model: nn.Module, loader: Iterable, likelihood: Likelihood, names:
         vectors, ws = likelihood.backward_vectors(output.detach(), targets, fisher, mc_samples, generator)
         keep_residuals = getattr(acc, "add_residuals", None)  # the accumulators that keep per-row residuals
         if keep_residuals is not None:
-            keep_residuals(vectors, targets - likelihood.mean(output.detach()), ws)
+            fixed = output.detach()
+            working = getattr(likelihood, "working_residuals", None)  # optional: Λ⁻¹ ∂ log p / ∂f
+            keep_residuals(vectors, working(fixed, targets) if working is not None
+                           else targets - likelihood.mean(fixed), ws, fixed, targets)
         acc.add_taps(taps, output, vectors, ws)
         del output  # the forward graph, before the fallback's own passes
         acc.add_rest(taps, inputs, vectors, ws)

@@ -13,13 +13,16 @@ So this is ``"full"`` past its parameter limit, in memory R·P instead of P². W
 the same holds for ``D F D`` with ``D = diag(ρ^{-1/2})`` (rows ``U D``) and ``Σ = D Σ̃ D``.
 
 The rows are sample-major (the K rows of sample i are rows ``iK … iK + K − 1``), and each keeps the training
-residual it was computed at, ``sqrt(w_k) v_nkᵀ (y_n − mean(f(x_n; θ*)))``: with the exact Fisher of a Gaussian
-these are the whitened Jacobian rows and residuals of the linearised network, all the leave-one-out of
-:mod:`laplace_toolkit.leave_one_out` needs.
+residual it was computed at, ``sqrt(w_k) v_nkᵀ r_n`` with ``r`` the likelihood's working residual
+``Λ⁻¹ ∂ log p(y | f)/∂f`` at θ* (``y − f`` for a Gaussian): with the exact Fisher these are the whitened Jacobian
+rows and residuals of the linearised network. Where the output Fisher is diagonal (each backward vector one
+output element), :class:`LinearisationPoint` keeps what turns them back into the units of y. Together they are
+all the leave-one-out likelihood of :mod:`laplace_toolkit.leave_one_out` needs.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
@@ -53,17 +56,39 @@ def thin_eigenpairs(U: Tensor) -> tuple[Tensor, Tensor]:
     return (lam, (U64.T @ V) * torch.rsqrt(lam)) if gram else (lam, V)
 
 
+@dataclass
+class LinearisationPoint:
+    """Where each gradient row of a diagonal output Fisher was taken, in the units of the output: ``outputs``
+    ``[R]`` the MAP's output element ``f_k(x_n; θ*)`` of each row, ``weights`` ``[R]`` the row's whitening
+    ``sqrt(w_k Λ_k)`` (row = weight · ``∂f_k/∂θ``), ``targets`` ``[n, *target]`` the training targets, and
+    ``sample_shape`` the shape of one sample's output. Rows are sample-major, as the block's."""
+
+    outputs: Tensor
+    weights: Tensor
+    targets: Tensor
+    sample_shape: tuple[int, ...]
+
+    def state_dict(self) -> dict:
+        return {"outputs": self.outputs, "weights": self.weights, "targets": self.targets,
+                "sample_shape": list(self.sample_shape)}
+
+    @classmethod
+    def from_state(cls, s: dict) -> "LinearisationPoint":
+        return cls(s["outputs"], s["weights"], s["targets"], tuple(s["sample_shape"]))
+
+
 class LowRankBlock:
     """Every Bayesian parameter in one Fisher ``F = Uᵀ U`` held as its rows ``U`` ``[R, P]`` (the concatenated
     flattened parameters), with its non-zero eigenpairs ``(λ, W)``: the full posterior in O(R·P) memory."""
 
     def __init__(self, names: list[str], shapes: list[torch.Size], U: Tensor,
                  eig: tuple[Tensor, Tensor] | None = None, ratio_root: Tensor | None = None,
-                 residuals: Tensor | None = None):
+                 residuals: Tensor | None = None, linearisation: LinearisationPoint | None = None):
         self._names = list(names)
         self.shapes = [torch.Size(s) for s in shapes]
         self.U = U
         self.residuals = residuals  # [R]: each row's training residual (module docstring), None when unknown
+        self.linearisation = linearisation  # None when the output Fisher is not diagonal, or unknown
         self.d = ratio_root  # ρ^{-1/2} [P] float64, None without prior ratios
         if eig is None:
             eig = thin_eigenpairs(U if ratio_root is None else U.double() * ratio_root)
@@ -158,25 +183,30 @@ class LowRankBlock:
         ``U D``, O(R²P)."""
         rho = torch.cat([torch.full((s.numel(),), float(ratios[n]), dtype=torch.float64)
                          for n, s in zip(self._names, self.shapes)]).to(self.U.device)
-        block = LowRankBlock(self._names, self.shapes, self.U, ratio_root=torch.rsqrt(rho), residuals=self.residuals)
+        block = LowRankBlock(self._names, self.shapes, self.U, ratio_root=torch.rsqrt(rho), residuals=self.residuals,
+                             linearisation=self.linearisation)
         block.base_eig = self.base_eig
         return block
 
     def state_dict(self) -> dict:
         base = self.base_eig if self.base_eig is not None else thin_eigenpairs(self.U)
         return {"kind": "lowrank", "names": list(self._names), "shapes": [list(s) for s in self.shapes],
-                "U": self.U, "lam": base[0], "W": base[1], "residuals": self.residuals}
+                "U": self.U, "lam": base[0], "W": base[1], "residuals": self.residuals,
+                "linearisation": None if self.linearisation is None else self.linearisation.state_dict()}
 
     @classmethod
     def from_state(cls, s: dict) -> "LowRankBlock":
         """Rebuild from :meth:`state_dict` without a new eigendecomposition."""
-        return cls(s["names"], s["shapes"], s["U"], (s["lam"], s["W"]), residuals=s.get("residuals"))
+        point = s.get("linearisation")
+        return cls(s["names"], s["shapes"], s["U"], (s["lam"], s["W"]), residuals=s.get("residuals"),
+                   linearisation=None if point is None else LinearisationPoint.from_state(point))
 
 
 class RowAccumulator:
     """The rows ``sqrt(w_k) ĝ_nk`` of every sample and backward vector, sample-major, from ``torch.func``
     per-sample gradients over all Bayesian parameters (flattened in the order of ``names``); divided by
-    ``sqrt(n)`` at the end. :meth:`add_residuals` keeps each row's training residual beside it."""
+    ``sqrt(n)`` at the end. :meth:`add_residuals` keeps each row's training residual beside it, and where each
+    backward vector is one output element, the :class:`LinearisationPoint`."""
 
     def __init__(self, model: nn.Module, names: list[str], taps: TapSet):
         params = dict(model.named_parameters())
@@ -185,6 +215,8 @@ class RowAccumulator:
         self.total = sum(s.numel() for s in self.shapes)
         self.rows: list[Tensor] = []
         self.residuals: list[Tensor] = []
+        self.points: list[tuple[Tensor, Tensor, Tensor]] | None = []  # (outputs, weights, targets) per batch
+        self.sample_shape: tuple[int, ...] = ()
         self.count = 0
 
     def add_taps(self, taps: TapSet, output: Tensor, vectors: Tensor, ws: Sequence[float]) -> None:
@@ -203,15 +235,27 @@ class RowAccumulator:
         g = fallback.per_sample_gradients(self.model, self.names, inputs, vectors)  # [K, B, P]
         self.rows.append((g * wt.sqrt().view(-1, 1, 1)).transpose(0, 1).reshape(-1, g.shape[-1]).detach())
 
-    def add_residuals(self, vectors: Tensor, residual: Tensor, ws: Sequence[float]) -> None:
-        """Each row's ``sqrt(w_k) v_nkᵀ r_n`` for ``vectors`` ``[K, B, *out]`` and the residuals ``r`` ``[B, *out]``
-        (``y − mean(f(x; θ*))``), in the order of the rows; none when ``r`` is not shaped like the output (a model
-        that predicts its own noise)."""
+    def add_residuals(self, vectors: Tensor, residual: Tensor, ws: Sequence[float], output: Tensor | None = None,
+                      targets: Tensor | None = None) -> None:
+        """Each row's ``sqrt(w_k) v_nkᵀ r_n`` for ``vectors`` ``[K, B, *out]`` and the working residuals ``r``
+        ``[B, *out]``, in the order of the rows (none when ``r`` is not shaped like the output); with the batch's
+        ``output`` ``[B, *out]`` and ``targets``, and every vector one output element, also the rows'
+        :class:`LinearisationPoint` parts."""
         if residual.shape != vectors.shape[1:]:
             return
-        wt = torch.tensor(ws, dtype=vectors.dtype, device=vectors.device)
-        per_row = (vectors * residual.to(vectors)[None]).flatten(2).sum(-1) * wt.sqrt()[:, None]  # [K, B]
+        wt = torch.tensor(ws, dtype=vectors.dtype, device=vectors.device).sqrt()[:, None]  # [K, 1]
+        per_row = (vectors * residual.to(vectors)[None]).flatten(2).sum(-1) * wt  # [K, B]
         self.residuals.append(per_row.T.reshape(-1).detach())
+        picks = (vectors != 0).flatten(2)  # [K, B, elements]
+        if (output is None or targets is None or self.points is None or not bool((picks.sum(-1) == 1).all())
+                or (self.points and tuple(output.shape[1:]) != self.sample_shape)):
+            self.points = None  # the output Fisher is not diagonal, the samples' shapes differ, or no point given
+            return
+        outputs = (picks * output.detach().to(vectors).flatten(1)[None]).sum(-1)  # [K, B]: f_k at θ*
+        weights = vectors.abs().flatten(2).sum(-1) * wt  # [K, B]: sqrt(w_k Λ_k)
+        self.points.append((outputs.T.reshape(-1).double(), weights.T.reshape(-1).double(),
+                            targets.detach().double()))
+        self.sample_shape = tuple(output.shape[1:])
 
     def all_reduce(self) -> None:
         raise NotImplementedError("structure='lowrank' under torch.distributed: its rows differ per rank and are "
@@ -222,4 +266,8 @@ class RowAccumulator:
         if not torch.isfinite(U).all():
             raise FloatingPointError("the Fisher's gradient rows contain NaN or inf")
         residuals = torch.cat(self.residuals) if len(self.residuals) == len(self.rows) else None
-        return [LowRankBlock(self.names, self.shapes, U, residuals=residuals)]
+        point = None
+        if residuals is not None and self.points is not None and len(self.points) == len(self.rows):
+            outputs, weights, targets = (torch.cat(parts) for parts in zip(*self.points))
+            point = LinearisationPoint(outputs, weights, targets, self.sample_shape)
+        return [LowRankBlock(self.names, self.shapes, U, residuals=residuals, linearisation=point)]
