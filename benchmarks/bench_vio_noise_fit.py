@@ -12,6 +12,11 @@ repeated frames over the rest, what a repeated-frame gain could honestly raise t
 its own noise, z = r / sqrt(var), on the nominal validation and test sequences; per block length L the mean
 of (Σ z)² / L over non-overlapping blocks (1 for independent noise; an AR(1) levels off at (1 + ρ)/(1 − ρ), a
 bias that persists along a path keeps it growing with L), and the (ρ, β) fitted on each split.
+
+**Calibration per sequence**: the mean of z² per output (1 for a calibrated noise; ``z_rms`` is its root) on each
+nominal validation and test sequence, and over the mixed validation windows with each sequence predicted by the
+noise refitted without it (``fit_motion_noise`` on the others, every choice made again): how far one
+sequence's error level strays from a noise fitted on the rest.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from examples.vio_mha.evaluate import window_batches  # noqa: E402
 from examples.vio_mha.noise_head import (  # noqa: E402
     PENALTIES,
     _standardise,
+    fit_motion_noise,
     held_out_nll,
     motion_features,
     noise_fit_data,
@@ -85,6 +91,26 @@ def correlation(model, data: Data) -> None:
         print(f"  fitted ρ {_row(fitted.rho.tolist())}\n  fitted β {_row(fitted.bias.tolist())}")
 
 
+def calibration(model, data: Data) -> None:
+    for split in ("val", "test"):
+        print(f"{split}: mean z² per nominal sequence ({' '.join(LABELS)})")
+        for name, z in zip(getattr(data, split), standardised(model, getattr(data, split))):
+            print(f"  {name:8s} {_row((z ** 2).mean(0).tolist())}")
+        z = torch.cat(standardised(model, getattr(data, split)))
+        print(f"  {'all':8s} {_row((z ** 2).mean(0).tolist())}")
+    cfg = get_train_config("tiny")
+    loader = eval_loader(data.mixed("val"), cfg.val_window, cfg.batch_size)
+    _, mu, sq = noise_fit_data(model, loader)
+    sensors, groups = sensor_fit_data(loader), sequence_groups(loader)
+    held = torch.empty_like(sq)
+    for g in groups.unique().tolist():
+        out = groups == g
+        floor, gain, constant, _ = fit_motion_noise(mu[~out], sq[~out], groups[~out], sensors=sensors[~out])
+        s = torch.cat([motion_features(mu[out], floor), sensors[out]], 1) @ gain.T + constant
+        held[out] = sq[out] * torch.exp(-s)
+    print(f"mixed validation, each sequence by the noise fitted without it: mean z² {_row(held.mean(0).tolist())}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data-root", default="vio_out/synthetic")
@@ -95,6 +121,7 @@ def main() -> int:
     model = load_model(Path(args.checkpoints) / "mha_nll.pt")
     penalties(model, data)
     correlation(model, data)
+    calibration(model, data)
     return 0
 
 
