@@ -1,6 +1,7 @@
 """``structure="lowrank"``: the Fisher as its gradient rows ``F = Uᵀ U``, against a brute-force float64 reference
 and against ``structure="full"`` on the same model (the same posterior, so every quantity must agree)."""
 
+import importlib
 import math
 
 import pytest
@@ -171,3 +172,14 @@ def test_auto_takes_lowrank_below_full_and_full_once_the_rows_pass_the_limits(mo
     torch.testing.assert_close(again.predict(x).variance, full.predict(x).variance)
     assert lt.tune(auto, progress=False).objective == "loo"
     assert lt.tune(full, progress=False).objective == "evidence"
+
+
+@pytest.mark.parametrize("threshold, shown", [(1, True), (10_000, False)])
+def test_a_bar_names_the_gram_eigendecomposition_of_many_rows(monkeypatch, capsys, threshold, shown):
+    estimate = importlib.import_module("laplace_toolkit.curvature.estimate")  # the module, not the function
+
+    monkeypatch.setattr(estimate, "LARGE_GRAM_ROWS", threshold)
+    model, loader, _ = _problem()
+    rows = sum(y.numel() for _, y in loader)  # the exact Fisher: one row per output element
+    lt.fit_laplace(model, loader, structure="lowrank", fisher="exact", progress=True)
+    assert (f"eigendecomposition of the {rows} × {rows} Gram matrix" in capsys.readouterr().err) == shown

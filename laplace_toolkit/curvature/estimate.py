@@ -32,6 +32,9 @@ Accumulator = DiagonalAccumulator | DenseAccumulator | EigenvalueAccumulator | R
 
 FISHER_TYPES = ("mc", "empirical", "exact")
 STRUCTURES = ("diag", "kfac", "ekfac", "full", "lowrank")
+#: a low-rank fit with at least this many gradient rows shows a bar while its Gram matrix is decomposed
+LARGE_GRAM_ROWS = 2048
+
 __all__ = ["FISHER_TYPES", "FULL_MAX_PARAMS", "STRUCTURES", "Estimate", "estimate", "residual_variance"]
 
 
@@ -160,7 +163,13 @@ def estimate(model: nn.Module, loader: Iterable, likelihood: Likelihood, names: 
             acc.all_reduce()
         if run.count == 0 or run.sums is None:
             raise ValueError("the training loader yielded no batch")
-        blocks: list[Block] = [*acc.blocks(run.count)]
+        rows = getattr(acc, "count", 0) if structure == "lowrank" else 0
+        # the low-rank rows' R × R eigendecomposition is one call (tens of seconds near the row limit): a
+        # one-step bar says what runs meanwhile
+        with tqdm(total=1, desc=f"eigendecomposition of the {rows} × {rows} Gram matrix", leave=False,
+                  disable=not progress or rows < LARGE_GRAM_ROWS) as bar:
+            blocks: list[Block] = [*acc.blocks(run.count)]
+            bar.update()
         if structure == "ekfac":
             correct = EigenvalueAccumulator(blocks, taps)
             again = _run_pass(model, loader, likelihood, names, taps, correct, run.fisher, mc_samples, seed, rank,
