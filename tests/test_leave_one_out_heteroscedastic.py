@@ -129,13 +129,19 @@ def test_tune_takes_it_and_finds_the_maximum_of_a_dense_grid():
     assert -result.value >= max(grid) - 1e-6
 
 
-def test_survives_save_and_load(tmp_path):
-    model, loader, x, y = _problem()
-    post = _fit(model, loader)
-    post.save(tmp_path / "p.pt")
+def test_the_linearisation_point_survives_save_and_load(tmp_path):
+    model, loader, _, y = _problem()
+    _fit(model, loader).save(tmp_path / "p.pt")
     again = lt.load_posterior(tmp_path / "p.pt", model)
-    torch.testing.assert_close(leave_one_out(again).log_likelihood(1.0, 1.0),
-                               leave_one_out(post).log_likelihood(1.0, 1.0))
+    point = again.blocks[0].linearisation
+    with torch.no_grad():
+        out = model(torch.cat([x for x, _ in loader]))
+    torch.testing.assert_close(point.outputs, out.reshape(-1))  # sample-major, as the rows
+    torch.testing.assert_close(point.weights, torch.cat([torch.exp(-out[:, 2:] / 2), torch.full_like(out[:, 2:],
+                                                          0.5 ** 0.5)], 1).reshape(-1))
+    torch.testing.assert_close(point.targets, y)
+    torch.testing.assert_close(leave_one_out(again).log_likelihood(2.0, 1.0),
+                               leave_one_out(_fit(model, loader)).log_likelihood(2.0, 1.0))
 
 
 class WithoutWorkingResiduals(lt.HeteroscedasticGaussianLikelihood):
