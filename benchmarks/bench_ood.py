@@ -71,6 +71,7 @@ CONFIGS = [
     ("full exact glm", {"structure": "full", "fisher": "exact"}, "glm"),
     ("diag mc mc (paper)", {"structure": "diag", "fisher": "mc"}, "mc"),
     ("diag exact glm", {"structure": "diag", "fisher": "exact"}, "glm"),
+    ("defaults, cluster_loo", {}, None, {"objective": "cluster_loo"}),
 ]
 
 
@@ -79,6 +80,8 @@ def ours(model, x, y, val, tests, seed: int, configs=CONFIGS) -> dict[str, tuple
     out = {}
     for label, kw, method, *tune_kw in configs:
         for how, val_loader in (("tune(post)", None), ("tune(post, val)", [val])):
+            if (tune_kw[0] if tune_kw else {}).get("objective") == "cluster_loo" and val_loader is not None:
+                continue  # it scores the training data alone
             post = lt.fit_laplace(model, [(x, y)], progress=False, **kw)
             lt.tune(post, val_loader, method=method, seed=seed, progress=False, **(tune_kw[0] if tune_kw else {}))
             res = []

@@ -59,6 +59,8 @@ CONFIGS = [
     ("lowrank exact glm", {"structure": "lowrank", "fisher": "exact"}, "glm"),
     ("lowrank exact glm, recipe", {"structure": "lowrank", "fisher": "exact"}, "glm", {"objective": "nll"}),
     ("lowrank exact glm, loo", {"structure": "lowrank", "fisher": "exact"}, "glm", {"objective": "loo"}),
+    ("lowrank exact glm, cluster_loo", {"structure": "lowrank", "fisher": "exact"}, "glm",
+     {"objective": "cluster_loo"}),
     ("kfac mc glm", {"structure": "kfac", "fisher": "mc"}, "glm"),
     ("kfac exact glm", {"structure": "kfac", "fisher": "exact"}, "glm"),
     ("ekfac mc glm", {"structure": "ekfac", "fisher": "mc"}, "glm"),
@@ -152,8 +154,8 @@ def ours(model, x, y, val, xt, yt, y_std, seed, strategies: bool = True,
             continue  # refused by fit_laplace: the dense P × P posterior
         for how, val_loader in (("tune(post)", None), ("tune(post, val)", [val])):
             objective = (tune_kw[0] if tune_kw else {}).get("objective")
-            if (objective == "loo") != (val_loader is None) and objective is not None:
-                continue  # "loo" scores the training data, the others are validation objectives
+            if (objective in ("loo", "cluster_loo")) != (val_loader is None) and objective is not None:
+                continue  # "loo" and "cluster_loo" score the training data, the others are validation objectives
             post = lt.fit_laplace(model, [(x, y)], progress=False, **kw)
             lt.tune(post, val_loader, method=method, seed=seed, progress=False, **(tune_kw[0] if tune_kw else {}))
             p = post.predict(xt, n_samples=100, seed=seed, method=method)

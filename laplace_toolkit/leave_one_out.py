@@ -28,6 +28,12 @@ target element: the linearised predictive of a test point, at a training point t
 
 This is what ``tune(post, objective="loo")`` maximises: unlike the evidence it scores each training point by how
 well the others predict it, which an interpolating MAP cannot game by explaining its error as noise.
+
+**Leaving out clusters** (``folds``, ``objective="cluster_loo"``): the same closed form with the rows I of a whole
+fold of samples at once, ``[K⁻¹]_II`` one ``m × m`` block per fold (m its rows), each sample scored by its own
+``k × k`` block of the fold's conditional covariance, so the value is again ``Σ_i log p(y_i | D_−fold(i))`` per
+sample. The folds are clusters of samples the kernel puts close together (:mod:`.kernel_folds`): a left-out
+sample then has no near-twin left among the others, as a new input has none among the training data.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from torch import Tensor
 
 from .curvature.lowrank import LinearisationPoint, LowRankBlock
 from .gaussian import GaussianLikelihood
+from .kernel_folds import kernel_folds
 
 if TYPE_CHECKING:
     from .posterior import Posterior
@@ -83,7 +90,9 @@ class LeaveOneOut:
     ``K⁻¹`` never subtracts terms of order 1/s); ``log_whitening``: ``½ Σ_rows log Λ_row`` (whitened density →
     density of y); ``point``: the block's :class:`~laplace_toolkit.curvature.lowrank.LinearisationPoint` where the
     likelihood is not a :class:`GaussianLikelihood` (the module docstring's second case), else None, and then
-    ``residuals`` ``[n·k]``, the rows' whitened working residuals ``z − J̃ θ*``.
+    ``residuals`` ``[n·k]``, the rows' whitened working residuals ``z − J̃ θ*``; ``folds``: the groups of samples
+    left out together (index tensors, :func:`~laplace_toolkit.kernel_folds.kernel_folds`), None for one sample at a
+    time, and ``fold_null``: per fold, ``(I − V_F V_Fᵀ)`` over its rows ``[m, m]`` (None where ``null`` is zero).
     """
 
     posterior: "Posterior"
@@ -95,6 +104,8 @@ class LeaveOneOut:
     log_whitening: float
     point: LinearisationPoint | None = None
     residuals: Tensor | None = None
+    folds: list[Tensor] | None = None
+    fold_null: list[Tensor] | None = None
     _squares: Tensor | None = field(default=None, repr=False)  # V², made on the first call with k = 1
 
     def log_likelihood(self, prior_precision: float, noise_scale: float, scale: float | None = None) -> float:
@@ -102,9 +113,10 @@ class LeaveOneOut:
         return float(self.log_likelihoods([prior_precision], [noise_scale], scale)[0])
 
     def log_likelihoods(self, prior_precisions, noise_scales, scale: float | None = None) -> Tensor:
-        """``Σ_i log p(y_i | D_−i)`` at each pair ``(τ_j, σ²_j)`` ``[J]`` (N: default the posterior's), ``−inf``
-        where a covariance is not positive definite. With one output row per sample the J values share two
-        matrix products, ``[J, r] @ [r, n]``; otherwise they are computed one by one."""
+        """``Σ_i log p(y_i | D_−i)`` (with folds: ``D_−fold(i)``) at each pair ``(τ_j, σ²_j)`` ``[J]`` (N: default
+        the posterior's), ``−inf`` where a covariance is not positive definite. With one output row per sample and
+        no folds the J values share two matrix products, ``[J, r] @ [r, n]``; otherwise they are computed one by
+        one."""
         post = self.posterior
         n, k, _ = self.V.shape
         N = post.scale if scale is None else scale
@@ -115,7 +127,7 @@ class LeaveOneOut:
         g = 1.0 / (n * self.lam[None] / taus[:, None] + s[:, None])  # [J, r]: K⁻¹ = V diag(g) Vᵀ + (I − V Vᵀ) / s
         if self.point is not None:
             return torch.stack([self._predicted(g[j], float(s[j]), float(s2[j])) for j in range(len(taus))])
-        if k == 1:
+        if k == 1 and self.folds is None:
             return self._one_row_per_sample(g, s, s2)
         return torch.stack([self._blocks(g[j], float(s[j]), float(s2[j])) for j in range(len(taus))])
 
@@ -152,7 +164,10 @@ class LeaveOneOut:
 
     def _left_out(self, g: Tensor, s: float) -> tuple[Tensor, Tensor] | None:
         """Per sample, ``e_I = [K⁻¹]_II⁻¹ (K⁻¹ z)_I`` ``[n, k]`` and ``[K⁻¹]_II⁻¹`` ``[n, k, k]`` (None where a block
-        of ``K⁻¹`` is not positive definite)."""
+        of ``K⁻¹`` is not positive definite); with folds, I the rows of the sample's whole fold and each sample's
+        own ``k × k`` block of the fold's ``[K⁻¹]_II⁻¹``."""
+        if self.folds is not None:
+            return self._folds_left_out(g, s)
         alpha = torch.einsum("nkr,r->nk", self.V, g * self.Vz) + self.z_null / s
         M = torch.einsum("nkr,r,njr->nkj", self.V, g, self.V) + self.null / s  # [K⁻¹]_II
         L, info = torch.linalg.cholesky_ex(0.5 * (M + M.transpose(1, 2)))
@@ -160,6 +175,32 @@ class LeaveOneOut:
             return None
         C = torch.cholesky_inverse(L)  # [n, k, k]: Cov[z_I | z_−I] with the noise s
         return torch.einsum("nkj,nj->nk", C, alpha), C
+
+    def _folds_left_out(self, g: Tensor, s: float) -> tuple[Tensor, Tensor] | None:
+        """:meth:`_left_out` one fold at a time: ``[K⁻¹]_FF = V_F diag(g) V_Fᵀ + (I − V_F V_Fᵀ) / s`` over the
+        fold's m rows, ``O(m² r)``."""
+        assert self.folds is not None
+        n, k, r = self.V.shape
+        e = torch.empty(n, k, dtype=torch.float64, device=self.V.device)
+        C = torch.empty(n, k, k, dtype=torch.float64, device=self.V.device)
+        gz = g * self.Vz
+        for f, idx in enumerate(self.folds):
+            Vf = self.V[idx].reshape(-1, r)  # [m, r]
+            M = (Vf * g) @ Vf.T
+            alpha = Vf @ gz
+            if self.fold_null is not None:
+                M = M + self.fold_null[f] / s
+                alpha = alpha + self.z_null[idx].reshape(-1) / s
+            L, info = torch.linalg.cholesky_ex(0.5 * (M + M.T))
+            if int(info) != 0:
+                return None
+            # Cov[z_F | z_−F] = L⁻ᵀ L⁻¹ with the noise s: only e and each sample's own k × k block of it
+            Linv = torch.linalg.solve_triangular(L, torch.eye(L.shape[0], dtype=L.dtype, device=L.device), upper=False)
+            m = len(idx)
+            e[idx] = (Linv.T @ (Linv @ alpha)).reshape(m, k)
+            rows = Linv.reshape(-1, m, k)
+            C[idx] = torch.einsum("rik,rij->ikj", rows, rows)
+        return e, C
 
     def _predicted(self, g: Tensor, s: float, noise_scale: float) -> Tensor:
         """:meth:`log_likelihoods` at one pair for a likelihood with a :class:`LinearisationPoint`: each sample's
@@ -185,18 +226,20 @@ class LeaveOneOut:
         return torch.nan_to_num(ll, nan=-math.inf).cpu()
 
 
-def leave_one_out(post: "Posterior") -> LeaveOneOut:
-    """The leave-one-out likelihood of ``post``'s training data as a function of (τ, σ², N); ``ValueError`` when
+def leave_one_out(post: "Posterior", folds: int | None = None) -> LeaveOneOut:
+    """The leave-one-out likelihood of ``post``'s training data as a function of (τ, σ², N); with ``folds``, the
+    likelihood of each sample with its whole fold left out, ``folds`` clusters of samples the kernel puts close
+    together (:func:`~laplace_toolkit.kernel_folds.kernel_folds`). ``ValueError`` when
     :func:`leave_one_out_unavailable` gives a reason. One pass over the rows, O(R·P·r), kept on the posterior
-    until its block changes (new prior ratios)."""
+    (per ``folds``) until its block changes (new prior ratios)."""
     reason = leave_one_out_unavailable(post)
     if reason is not None:
         raise ValueError(f"the leave-one-out likelihood is not available: {reason}")
     block = post.blocks[0]
     assert isinstance(block, LowRankBlock) and block.residuals is not None
-    cached = getattr(post, "_leave_one_out", None)  # (block, LeaveOneOut): valid while the block is the same
-    if cached is not None and cached[0] is block:
-        return cached[1]
+    cached = getattr(post, "_leave_one_out", None)  # (block, {folds: LeaveOneOut}): valid while the block is the same
+    if cached is not None and cached[0] is block and folds in cached[1]:
+        return cached[1][folds]
     n = post.num_train
     rows = block.U.double() if block.d is None else block.U.double() * block.d
     V = (rows @ block.W) * torch.rsqrt(block.lam)  # [R, r]: the Gram matrix's eigenvectors (U D)(U D)ᵀ = V λ Vᵀ
@@ -218,7 +261,15 @@ def leave_one_out(post: "Posterior") -> LeaveOneOut:
     else:
         z_null = (z - V @ Vz).reshape(n, k)
         null = torch.eye(k, dtype=torch.float64, device=V.device) - torch.einsum("nkr,njr->nkj", Vb, Vb)
+    groups = fold_null = None
+    if folds is not None:
+        groups = kernel_folds(Vb, block.lam, folds)
+        if V.shape[1] != V.shape[0]:
+            fold_null = [torch.eye(len(i) * k, dtype=torch.float64, device=V.device)
+                         - Vb[i].reshape(len(i) * k, -1) @ Vb[i].reshape(len(i) * k, -1).T for i in groups]
     loo = LeaveOneOut(post, Vb, block.lam, Vz, z_null, null, log_whitening, point,
-                      None if point is None else block.residuals.double())
-    setattr(post, "_leave_one_out", (block, loo))  # noqa: B010 (a cache the posterior class does not declare)
+                      None if point is None else block.residuals.double(), groups, fold_null)
+    store = cached[1] if cached is not None and cached[0] is block else {}
+    store[folds] = loo
+    setattr(post, "_leave_one_out", (block, store))  # noqa: B010 (a cache the posterior class does not declare)
     return loo

@@ -4,6 +4,8 @@ and N (``scale``), one small function per strategy:
 - ``"loo"`` (``tune(post)`` where the posterior holds it): τ and σ² maximise the exact leave-one-out likelihood of
   the training data under the linearised network (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the
   exact Fisher of a Gaussian, or τ alone for a model that predicts its own noise).
+- ``"cluster_loo"``: the same likelihood with :data:`CLUSTER_FOLDS` clusters of samples left out in turn, the
+  samples the kernel puts close together (:mod:`.kernel_folds`), so that a left-out sample has no near-twin left.
 - ``"evidence"`` (``tune(post)`` elsewhere): τ and σ² maximise the Laplace evidence of the training data
   (:mod:`.evidence`).
 - ``"evidence+nll"``: τ and σ² maximise ``log p(D_train) + log p(D_val | D_train)``, the evidence plus the
@@ -78,7 +80,11 @@ CV_FOLDS = 5
 #: their fits stop at this tolerance in decades of τ and σ² (the ranking of the two needs no more)
 CV_TOL = 1e-2
 #: the deterministic strategies, by their ``objective`` name
-STRATEGIES = ("evidence", "loo", "evidence+nll", "loo+nll", "predictive", "auto")
+STRATEGIES = ("evidence", "loo", "cluster_loo", "evidence+nll", "loo+nll", "predictive", "auto")
+#: ``"cluster_loo"`` leaves out this many clusters of training samples in turn
+CLUSTER_FOLDS = 5
+#: ... and starts from a grid this many decades apart (each of its points costs O(R² r / K), not O(R·r))
+CLUSTER_GRID_DECADES = 1.0
 #: ``"loo"`` starts its Nelder–Mead searches on a grid this many decades apart in τ and σ²
 LOO_GRID_DECADES = 0.5
 #: ... and from this many of the grid's local maxima, the best first
@@ -299,21 +305,29 @@ def _grid_maxima(search: SearchBox, f, step: float, count: int) -> list[tuple[fl
 
 def _loo_maximum(search: SearchBox, loo: LeaveOneOut) -> tuple[float, float, float]:
     """``(τ, σ², −log L_loo)`` at the maximum of the leave-one-out likelihood over the search box, by Nelder–Mead
-    from each of the :data:`LOO_STARTS` best local maxima on a :data:`LOO_GRID_DECADES` grid."""
-    starts = _grid_maxima(search, lambda taus, s2s: -loo.log_likelihoods(taus, s2s), LOO_GRID_DECADES, LOO_STARTS)
+    from each of the :data:`LOO_STARTS` best local maxima on a :data:`LOO_GRID_DECADES` grid
+    (:data:`CLUSTER_GRID_DECADES` with clusters left out)."""
+    step = LOO_GRID_DECADES if loo.folds is None else CLUSTER_GRID_DECADES
+    starts = _grid_maxima(search, lambda taus, s2s: -loo.log_likelihoods(taus, s2s), step, LOO_STARTS)
     return search.minimise(lambda t, s: -loo.log_likelihood(t, s), starts)
 
 
-def _tune_leave_one_out(search: SearchBox) -> TuneResult:
+def _tune_leave_one_out(search: SearchBox, folds: int | None = None) -> TuneResult:
     """``"loo"``: the maximum of the leave-one-out likelihood of the training data
     (:class:`laplace_toolkit.leave_one_out.LeaveOneOut`), by Nelder–Mead from each of the :data:`LOO_STARTS`
-    best local maxima on a :data:`LOO_GRID_DECADES` grid over the search box (the surface can have several)."""
+    best local maxima on a :data:`LOO_GRID_DECADES` grid over the search box (the surface can have several);
+    ``"cluster_loo"`` with ``folds`` clusters of samples left out in turn, and σ² ≥ the MAP's training residual
+    σ² (a left-out cluster is far from the others, where the epistemic variance outweighs any noise, so the
+    noise is bounded by what the fit left on its own data, as for ``"predictive"``)."""
     post = search.posterior
-    loo = leave_one_out(post)
+    loo = leave_one_out(post, None if folds is None else min(folds, post.num_train))
+    if folds is not None and search.learn_noise:
+        n_lo, n_hi = search.noise_bounds or noise_range(post)
+        search = replace(search, noise_bounds=(min(n_hi, max(n_lo, post.residual_noise_scale())), n_hi))
     initial = -loo.log_likelihood(post.prior_precision, post.noise_scale)
     tau, s2, value = _loo_maximum(search, loo)
     post.prior_precision, post.noise_scale = tau, s2
-    return TuneResult(post.scale, tau, value, initial, None, s2, objective="loo",
+    return TuneResult(post.scale, tau, value, initial, None, s2, objective="loo" if folds is None else "cluster_loo",
                       layer_prior_precision=_layer_priors(post))
 
 
@@ -372,8 +386,10 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         objective: default ``"loo"`` (where available and with ``prior="scalar"``, ``noise="shared"``; else
             ``"evidence"``) without and ``"auto"`` with ``val_loader``. Deterministic strategies over (τ, σ²):
             ``"evidence"``, ``"loo"`` (``Σ_i log p(y_i | D_−i)`` of the training data,
-            :mod:`laplace_toolkit.leave_one_out`), ``"evidence+nll"`` (``log p(D_train) + log p(D_val |
-            D_train)``), ``"loo+nll"`` (the leave-one-out likelihood plus ``log p(D_val | D_train)``),
+            :mod:`laplace_toolkit.leave_one_out`), ``"cluster_loo"`` (the same with :data:`CLUSTER_FOLDS`
+            clusters of samples left out in turn, :mod:`laplace_toolkit.kernel_folds`, and σ² ≥ the training
+            residual σ²), ``"evidence+nll"`` (``log p(D_train) + log p(D_val | D_train)``), ``"loo+nll"`` (the
+            leave-one-out likelihood plus ``log p(D_val | D_train)``),
             ``"predictive"`` (``log p(D_val | D_train)``, τ ≤ ``P / ‖θ*‖²`` and σ² ≥ the training residual σ²),
             ``"auto"`` (``"evidence+nll"`` or ``"predictive"`` by :data:`CV_FOLDS`-fold cross-validation). The
             paper's recipe, an Optuna study over (N, τ) by a validation objective alone (σ² fixed): ``"nll"``
@@ -433,14 +449,15 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         if objective == "evidence":
             posterior.layer_prior_precision = None  # one τ (kept) unless the layers' are learned
             return _tune_evidence(search, prior == "layer")
-        if objective == "loo":
+        if objective in ("loo", "cluster_loo"):
             if val_loader is not None:
-                raise ValueError("objective='loo' scores the training data by leaving each sample out; it takes no "
-                                 "val_loader (the validation strategies are 'auto', 'evidence+nll' and 'predictive')")
+                raise ValueError(f"objective={objective!r} scores the training data by leaving samples out; it takes "
+                                 f"no val_loader (the validation strategies are 'auto', 'evidence+nll' and "
+                                 f"'predictive')")
             posterior.layer_prior_precision = None
             if prior == "layer":
                 _set_layer_priors(search)
-            return _tune_leave_one_out(search)
+            return _tune_leave_one_out(search, CLUSTER_FOLDS if objective == "cluster_loo" else None)
         if val_loader is None:
             raise ValueError(f"objective={objective!r} needs a val_loader")
         posterior.layer_prior_precision = None

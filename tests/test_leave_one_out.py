@@ -30,7 +30,7 @@ def _fit(model, loader, precision=PRECISION, **kw):
                           fisher="exact", progress=False, **kw)
 
 
-def brute_force(post, x, y, tau, s2, N, precision=PRECISION):
+def brute_force(post, x, y, tau, s2, N, precision=PRECISION, folds=None):
     """``Σ_i log N(y_i; J_i m_−i + f_i − J_i θ*, J_i A_−i⁻¹ J_iᵀ + σ²Λ⁻¹)``, ``A_−i = diag(τ_p) + (N/n)/σ²
     Σ_{j≠i} J_jᵀ Λ J_j`` and ``m_−i = A_−i⁻¹ (N/n)/σ² Σ_{j≠i} J_jᵀ Λ (y_j − f_j + J_j θ*)``."""
     post.prior_precision = tau
@@ -43,8 +43,9 @@ def brute_force(post, x, y, tau, s2, N, precision=PRECISION):
     linear_targets = y - f + torch.einsum("nkp,p->nk", J, theta)
     w = (N / n) / s2
     total = 0.0
+    fold_of = {int(j): list(map(int, f)) for f in folds for j in f} if folds is not None else {}
     for i in range(n):
-        others = [j for j in range(n) if j != i]
+        others = [j for j in range(n) if j not in fold_of.get(i, [i])]  # with folds, without i's whole fold
         A = torch.diag(prior) + w * torch.einsum("nkp,k,nkq->pq", J[others], precision, J[others])
         m = torch.linalg.solve(A, w * torch.einsum("nkp,k,nk->p", J[others], precision, linear_targets[others]))
         mean = J[i] @ m + f[i] - J[i] @ theta
@@ -142,3 +143,40 @@ def test_refuses_a_validation_loader():
     model, loader, _, _ = _problem()
     with pytest.raises(ValueError, match="takes no val_loader"):
         lt.tune(_fit(model, loader), loader, objective="loo", progress=False)
+
+
+@pytest.mark.parametrize("outputs, n, hidden, folds", [(2, 12, 8, 3), (1, 12, 8, 4), (1, 24, 2, 5)])
+def test_clusters_left_out_match_a_refit_without_each_fold(outputs, n, hidden, folds):
+    # the folds of leave_one_out(post, folds) against a dense refit without each whole fold; (1, 24, 2): a null
+    # space outside the rows' span
+    model, loader, x, y = _problem(n=n, outputs=outputs, hidden=hidden)
+    precision = PRECISION if outputs == 2 else torch.tensor([1.0], dtype=torch.float64)
+    post = _fit(model, loader, precision=precision)
+    loo = leave_one_out(post, folds)
+    assert loo.folds is not None and len(loo.folds) == folds
+    assert sorted(torch.cat(loo.folds).tolist()) == list(range(n))
+    assert (loo.fold_null is not None) == (n == 24)
+    for tau, s2, N in [(1.0, 0.5, float(n)), (0.1, 2.0, float(n)), (20.0, 0.05, 30.0)]:
+        torch.testing.assert_close(loo.log_likelihood(tau, s2, N),
+                                   brute_force(post, x, y, tau, s2, N, precision, folds=loo.folds),
+                                   rtol=1e-9, atol=1e-9)
+    assert leave_one_out(post, folds) is loo and leave_one_out(post) is not loo  # cached per number of folds
+
+
+def test_as_many_folds_as_samples_is_the_leave_one_out_likelihood():
+    model, loader, x, y = _problem(outputs=1)
+    post = _fit(model, loader, precision=torch.tensor([1.0], dtype=torch.float64))
+    torch.testing.assert_close(leave_one_out(post, 12).log_likelihood(0.7, 0.4),
+                               leave_one_out(post).log_likelihood(0.7, 0.4), rtol=1e-9, atol=1e-9)
+
+
+def test_tune_cluster_loo_finds_the_maximum_of_a_dense_grid():
+    model, loader, x, y = _problem(seed=3)
+    post = _fit(model, loader)
+    result = lt.tune(post, objective="cluster_loo", progress=False)
+    assert result.objective == "cluster_loo"
+    loo = leave_one_out(post, min(lt.tuning.CLUSTER_FOLDS, post.num_train))
+    torch.testing.assert_close(-result.value, loo.log_likelihood(post.prior_precision, post.noise_scale))
+    grid = [loo.log_likelihood(10 ** a, 10 ** b) for a in torch.linspace(-4, 4, 33).tolist()
+            for b in torch.linspace(-3, 1, 17).tolist()]
+    assert -result.value >= max(grid) - 1e-6

@@ -47,7 +47,7 @@ def _fit(model, loader, **kw):
                           fisher="exact", progress=False, **kw)
 
 
-def brute_force(post, x, y, tau, N):
+def brute_force(post, x, y, tau, N, folds=None):
     """``Σ_i Σ_d log N(y_id; m_μ, v_μ + exp(m_s + ½ v_s))`` with ``(m, v)`` the mean and variance of
     ``J_i θ + f_i − J_i θ*`` under ``N(A_−i⁻¹ b_−i, A_−i⁻¹)``: ``A_−i = diag(τ_p) + (N/n) Σ_{j≠i} J_jᵀ Λ_j J_j``,
     ``b_−i = (N/n) Σ_{j≠i} J_jᵀ Λ_j (t_j − f_j + J_j θ*)``, per output element ``Λ = e^{−s}`` and target ``t = y``
@@ -66,8 +66,9 @@ def brute_force(post, x, y, tau, N):
     linear_targets = t - f + torch.einsum("nkp,p->nk", J, theta)
     w = N / n
     total = 0.0
+    fold_of = {int(j): list(map(int, f)) for f in folds for j in f} if folds is not None else {}
     for i in range(n):
-        others = [j for j in range(n) if j != i]
+        others = [j for j in range(n) if j not in fold_of.get(i, [i])]  # with folds, without i's whole fold
         A = torch.diag(prior) + w * torch.einsum("nkp,nk,nkq->pq", J[others], lam[others], J[others])
         m = torch.linalg.solve(A, w * torch.einsum("nkp,nk,nk->p", J[others], lam[others], linear_targets[others]))
         mean = (J[i] @ m + f[i] - J[i] @ theta).reshape(out.shape[1:])
@@ -163,3 +164,14 @@ def test_refused_without_what_it_needs(likelihood, fisher, reason):
     post = lt.fit_laplace(model, loader, likelihood=likelihood, structure="lowrank", fisher=fisher, progress=False)
     assert reason in str(leave_one_out_unavailable(post))
     assert lt.tune(post, progress=False).objective == "evidence"
+
+
+@pytest.mark.parametrize("sequence", [False, True])
+def test_clusters_left_out_match_a_refit_without_each_fold(sequence):
+    model, loader, x, y = _problem(sequence=sequence)
+    post = _fit(model, loader)
+    loo = leave_one_out(post, 4)
+    assert loo.folds is not None and len(loo.folds) == 4
+    for tau, N in [(1.0, 12.0), (5.0, 30.0)]:
+        torch.testing.assert_close(loo.log_likelihood(tau, 1.0, N), brute_force(post, x, y, tau, N, folds=loo.folds),
+                                   rtol=1e-9, atol=1e-9)

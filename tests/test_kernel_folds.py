@@ -1,0 +1,54 @@
+"""The folds of the leave-cluster-out likelihood (:mod:`laplace_toolkit.kernel_folds`): k-means against clusters
+known by construction and against Lloyd's fixed point, and the kernel coordinates against the Gram matrix."""
+
+import pytest
+import torch
+
+from laplace_toolkit.kernel_folds import kernel_folds, kmeans
+
+
+def test_kmeans_recovers_well_separated_clusters():
+    g = torch.Generator().manual_seed(0)
+    centres = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]], dtype=torch.float64)
+    truth = torch.arange(4).repeat_interleave(25)
+    points = centres[truth] + 0.3 * torch.randn(100, 2, generator=g, dtype=torch.float64)
+    labels = kmeans(points, 4)
+    # the same partition up to the names of the clusters
+    pairs = {(int(a), int(b)) for a, b in zip(truth, labels)}
+    assert len(pairs) == 4 and len({a for a, _ in pairs}) == 4 and len({b for _, b in pairs}) == 4
+
+
+def test_kmeans_ends_at_lloyds_fixed_point():
+    g = torch.Generator().manual_seed(1)
+    points = torch.randn(200, 3, generator=g, dtype=torch.float64)
+    labels = kmeans(points, 6, seed=2)
+    assert sorted(labels.unique().tolist()) == list(range(6))
+    means = torch.stack([points[labels == j].mean(0) for j in range(6)])
+    # every point is nearest to its own cluster's mean, computed here independently
+    assert torch.equal(torch.cdist(points, means).argmin(1), labels)
+
+
+def test_kmeans_rejects_more_clusters_than_points():
+    with pytest.raises(ValueError, match="clusters must be between 1"):
+        kmeans(torch.zeros(3, 2), 4)
+
+
+def test_kernel_coordinates_cluster_samples_by_their_kernel():
+    # two groups of samples whose Jacobian rows point in two orthogonal directions: the kernel puts each group
+    # together, so two folds are the two groups
+    g = torch.Generator().manual_seed(3)
+    rows = torch.zeros(20, 2, 6, dtype=torch.float64)
+    rows[:10, :, :3] = 1.0 + 0.05 * torch.randn(10, 2, 3, generator=g, dtype=torch.float64)
+    rows[10:, :, 3:] = 1.0 + 0.05 * torch.randn(10, 2, 3, generator=g, dtype=torch.float64)
+    U = rows.reshape(40, 6)
+    lam, V = torch.linalg.eigh(U @ U.T)
+    keep = lam > 1e-10 * lam.max()
+    folds = kernel_folds(V[:, keep].reshape(20, 2, -1), lam[keep], 2)
+    assert sorted(sorted(f.tolist()) for f in folds) == [list(range(10)), list(range(10, 20))]
+
+
+def test_kernel_folds_of_one_sample_each_past_the_sample_count():
+    V = torch.eye(5, dtype=torch.float64).reshape(5, 1, 5)
+    assert [f.tolist() for f in kernel_folds(V, torch.ones(5, dtype=torch.float64), 8)] == [[i] for i in range(5)]
+    with pytest.raises(ValueError, match="at least 2"):
+        kernel_folds(V, torch.ones(5, dtype=torch.float64), 1)
