@@ -9,7 +9,8 @@ own gradient rows, so no inputs are needed: each sample's coordinates in the ker
 
 with ``φ_i · φ_j`` the kernel ``J̃_i J̃_jᵀ`` truncated to m components, are grouped by k-means (k-means++ seeding,
 Lloyd's iterations until no sample moves). A sample with several rows (outputs) is one point, its rows'
-coordinates concatenated.
+coordinates concatenated. The clusters are then balanced (:func:`balance`): k-means alone made folds of 17 to 191
+of 411 samples on a UCI network, and a fold that holds half the data scores the rest from too little.
 """
 
 from __future__ import annotations
@@ -17,12 +18,14 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["KERNEL_COMPONENTS", "kernel_folds", "kmeans"]
+__all__ = ["KERNEL_COMPONENTS", "balance", "kernel_folds", "kmeans"]
 
 #: the folds are clusters of the samples' coordinates in this many leading eigenvectors of the kernel
 KERNEL_COMPONENTS = 50
-#: Lloyd's iterations stop here if samples still move
+#: Lloyd's iterations (and the balanced ones) stop here if samples still move
 MAX_ITERATIONS = 100
+#: the balanced assignment's rounds of centre updates stop here if samples still move
+BALANCE_ROUNDS = 20
 
 
 def kmeans(points: Tensor, clusters: int, seed: int = 0) -> Tensor:
@@ -56,10 +59,33 @@ def kmeans(points: Tensor, clusters: int, seed: int = 0) -> Tensor:
     return labels
 
 
+def balance(points: Tensor, labels: Tensor, clusters: int) -> Tensor:
+    """Clusters of at most ``ceil(n / clusters)`` points each, from k-means ``labels`` ``[n]``: each round takes
+    the clusters' means as centres and assigns the points, the most decided first (the largest gap between their
+    farthest and nearest centre), each to its nearest centre with room left; rounds repeat until no point moves
+    (at most :data:`BALANCE_ROUNDS`). points ``[n, d]`` → labels ``[n]``."""
+    n = points.shape[0]
+    capacity = -(-n // clusters)
+    for _ in range(BALANCE_ROUNDS):
+        centres = torch.stack([points[labels == j].mean(0) for j in range(clusters)])
+        d = torch.cdist(points, centres)  # [n, clusters]
+        preference = d.argsort(1).tolist()
+        new = torch.empty(n, dtype=torch.long)
+        room = [capacity] * clusters
+        for i in torch.argsort(d.min(1).values - d.max(1).values).tolist():
+            j = next(c for c in preference[i] if room[c] > 0)
+            new[i], room[j] = j, room[j] - 1
+        if torch.equal(new, labels):
+            break
+        labels = new
+    return labels
+
+
 def kernel_folds(V: Tensor, lam: Tensor, folds: int, components: int = KERNEL_COMPONENTS, seed: int = 0
                  ) -> list[Tensor]:
     """``folds`` groups of samples (index tensors, together every sample once) clustered by :func:`kmeans` on
-    their coordinates ``φ`` in the kernel's ``components`` leading eigenpairs (module docstring). ``V`` ``[n, k,
+    their coordinates ``φ`` in the kernel's ``components`` leading eigenpairs and balanced by :func:`balance`
+    (module docstring). ``V`` ``[n, k,
     r]``: the Gram matrix's eigenvectors, k rows per sample; ``lam`` ``[r]`` its eigenvalues. With ``folds ≥ n``
     each sample is its own fold (the leave-one-out likelihood)."""
     n, k, r = V.shape
@@ -69,5 +95,7 @@ def kernel_folds(V: Tensor, lam: Tensor, folds: int, components: int = KERNEL_CO
         return [torch.tensor([i], device=V.device) for i in range(n)]
     top = lam.argsort(descending=True)[:min(components, r)]
     phi = (V[..., top] * lam[top].clamp_min(0).sqrt()).reshape(n, -1)
-    labels = kmeans(phi.double().cpu(), folds, seed)
+    points = phi.double().cpu()
+    labels = kmeans(points, folds, seed)
+    labels = balance(points, labels, int(labels.max()) + 1)
     return [torch.nonzero(labels == j)[:, 0].to(V.device) for j in range(int(labels.max()) + 1)]

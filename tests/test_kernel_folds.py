@@ -4,7 +4,7 @@ known by construction and against Lloyd's fixed point, and the kernel coordinate
 import pytest
 import torch
 
-from laplace_toolkit.kernel_folds import kernel_folds, kmeans
+from laplace_toolkit.kernel_folds import balance, kernel_folds, kmeans
 
 
 def test_kmeans_recovers_well_separated_clusters():
@@ -52,3 +52,29 @@ def test_kernel_folds_of_one_sample_each_past_the_sample_count():
     assert [f.tolist() for f in kernel_folds(V, torch.ones(5, dtype=torch.float64), 8)] == [[i] for i in range(5)]
     with pytest.raises(ValueError, match="at least 2"):
         kernel_folds(V, torch.ones(5, dtype=torch.float64), 1)
+
+
+def test_balance_caps_every_cluster_and_keeps_a_separated_group_together():
+    # 30 points round (0, 0) and 10 round (10, 0), two clusters of at most 20: the 10 far points stay together
+    # and 10 of the big group join them
+    g = torch.Generator().manual_seed(4)
+    points = torch.cat([torch.randn(30, 2, generator=g, dtype=torch.float64),
+                        torch.tensor([10.0, 0.0], dtype=torch.float64) + torch.randn(10, 2, generator=g,
+                                                                                   dtype=torch.float64)])
+    labels = balance(points, kmeans(points, 2), 2)
+    assert sorted(torch.bincount(labels).tolist()) == [20, 20]
+    far = labels[30:]
+    assert bool((far == far[0]).all())
+    # the ten of the big group that joined them lie, on average, nearer to them than the twenty that stayed
+    to_far = torch.cdist(points[:30], points[30:].mean(0, keepdim=True))[:, 0]
+    joined = labels[:30] == far[0]
+    assert int(joined.sum()) == 10 and float(to_far[joined].mean()) < float(to_far[~joined].mean())
+
+
+def test_kernel_folds_are_balanced():
+    g = torch.Generator().manual_seed(5)
+    U = torch.randn(103, 40, generator=g, dtype=torch.float64) * torch.linspace(3, 0.1, 40, dtype=torch.float64)
+    lam, V = torch.linalg.eigh(U @ U.T)
+    keep = lam > 1e-10 * lam.max()
+    folds = kernel_folds(V[:, keep].reshape(103, 1, -1), lam[keep], 5)
+    assert max(len(f) for f in folds) <= 21 and sorted(torch.cat(folds).tolist()) == list(range(103))
