@@ -5,6 +5,7 @@ from .curvature.layers import LayerRule, LinearRule, register_layer
 from .ensemble import LaplaceEnsemble, fit_ensemble, load_ensemble
 from .fit import fit_laplace
 from .gaussian import GaussianLikelihood, HeteroscedasticGaussianLikelihood
+from .interpolation import interpolation_ratio
 from .likelihood import Likelihood, TrainingResiduals, register_likelihood
 from .options import FisherType, GLMVariance, PredictiveMethod, Structure
 from .posterior import Hyperparameters, Posterior, load_posterior
@@ -37,6 +38,7 @@ __all__ = [
     "TuneResult",
     "fit_ensemble",
     "fit_laplace",
+    "interpolation_ratio",
     "load_ensemble",
     "load_posterior",
     "region_split",

@@ -1,11 +1,14 @@
 """Tuning the hyperparameters of a posterior: τ (``prior_precision``), the noise level σ² (``noise_scale``)
 and N (``scale``), one small function per strategy:
 
-- ``"loo"`` (``tune(post)`` where the posterior holds it): τ and σ² maximise the exact leave-one-out likelihood of
-  the training data under the linearised network (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the
-  exact Fisher of a Gaussian, or τ alone for a model that predicts its own noise).
+- ``"loo"``: τ and σ² maximise the exact leave-one-out likelihood of the training data under the linearised network
+  (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the exact Fisher of a Gaussian, or τ alone for a model
+  that predicts its own noise).
 - ``"cluster_loo"``: the same likelihood with :data:`CLUSTER_FOLDS` clusters of samples left out in turn, the
   samples the kernel puts close together (:mod:`.kernel_folds`), so that a left-out sample has no near-twin left.
+- ``"auto"`` without validation data (``tune(post)`` where the posterior holds the leave-one-out likelihood):
+  ``"cluster_loo"`` when the MAP interpolates its training data (the evidence's σ² at least
+  :data:`CLUSTER_RATIO` × the training residual σ²), else ``"loo"``.
 - ``"evidence"`` (``tune(post)`` elsewhere): τ and σ² maximise the Laplace evidence of the training data
   (:mod:`.evidence`).
 - ``"evidence+nll"``: τ and σ² maximise ``log p(D_train) + log p(D_val | D_train)``, the evidence plus the
@@ -19,9 +22,9 @@ and N (``scale``), one small function per strategy:
   the training data still say: a prior tighter than the MAP's own weights would make them improbable, and the
   noise is no smaller than what the fit left on its own data; without them a validation split buys sharpness
   on its rows at the price of the variance away from them.
-- ``"auto"`` (``tune(post, val_loader)``): ``"evidence+nll"`` or ``"predictive"``, whichever predicts
-  held-out validation rows better in a K-fold cross-validation over the validation set, then refitted on all
-  of it (docs/tuning.md has the measurements).
+- ``"auto"`` with validation data (``tune(post, val_loader)``): ``"evidence+nll"`` or ``"predictive"``, whichever
+  predicts held-out validation rows better in a K-fold cross-validation over the validation set, then refitted on
+  all of it (docs/tuning.md has the measurements).
 - ``"nll"`` (or ``"crps"``, ``"calibration"``, a callable): the paper's recipe, an Optuna study over (N, τ) by
   the validation objective alone, σ² fixed (:mod:`.study`).
 
@@ -32,7 +35,6 @@ output's σ_d² (:mod:`.output_noise`). The validation objectives and their eval
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, replace
 from typing import Iterable
 
@@ -48,6 +50,13 @@ from .evidence import (
     noise_range,
     widened_noise_range,
 )
+from .interpolation import (
+    CLUSTER_RATIO,
+    INTERPOLATION_RATIO,
+    InterpolationWarning,
+    interpolation_ratio,
+    warn_if_interpolating,
+)
 from .layer_prior import layer_statistics
 from .leave_one_out import LeaveOneOut, leave_one_out, leave_one_out_unavailable
 from .output_noise import set_output_noise
@@ -55,8 +64,8 @@ from .posterior import DEFAULT_METHOD, Posterior
 from .study import best_trial, run_study
 from .validation import OBJECTIVES, Objective, ValidationEvaluator, objective_function
 
-__all__ = ["GP_MIN_EVALUATION_SECONDS", "INTERPOLATION_RATIO", "OBJECTIVES", "InterpolationWarning", "TuneResult",
-           "ValidationEvaluator", "default_sampler", "largest_supported_prior", "tune"]
+__all__ = ["CLUSTER_RATIO", "GP_MIN_EVALUATION_SECONDS", "INTERPOLATION_RATIO", "OBJECTIVES", "InterpolationWarning",
+           "TuneResult", "ValidationEvaluator", "default_sampler", "largest_supported_prior", "tune"]
 
 #: the default sampler is Optuna's GPSampler when one objective evaluation takes at least this long, TPE when
 #: it is faster: GP's own cost, ≈ 0.1 s a trial on 2 cores, is then at most a fifth of the trial, while TPE's is
@@ -239,30 +248,6 @@ def _set_layer_priors(search: SearchBox) -> float:
     return best.log_evidence
 
 
-class InterpolationWarning(UserWarning):
-    """``tune(post)``'s evidence put σ² far above the MAP's training residual σ²: the MAP interpolates its training
-    data, and the evidence explains the error on new points as noise (docs/tuning.md, "Over-parameterised
-    networks"). ``tune(post, val_loader)`` measures that error on held-out data."""
-
-
-#: ``tune(post)`` warns when the evidence's σ² is at least this many times the training residual σ²: at the
-#: evidence's stationary point ``RSS/σ² = n − γ``, so the ratio is ``n / (n − γ)`` and 10 means that the
-#: well-determined directions γ use up 90 % of the n observations
-INTERPOLATION_RATIO = 10.0
-
-
-def _warn_if_interpolating(post: Posterior) -> None:
-    residual = post.residual_noise_scale()
-    ratio = post.noise_scale / residual if residual > 0 else math.inf
-    if ratio >= INTERPOLATION_RATIO:
-        warnings.warn(
-            f"tune(post): the evidence sets the noise level σ² = {post.noise_scale:.3g}, {ratio:.3g}× the level of the "
-            f"MAP's training residuals ({residual:.3g}; both as post.noise_scale): the MAP interpolates its training "
-            f"data and the evidence explains the error on new points as noise. Pass held-out data, "
-            f"tune(post, val_loader) (docs/tuning.md, 'Over-parameterised networks').", InterpolationWarning,
-            stacklevel=3)
-
-
 def _tune_evidence(search: SearchBox, layer: bool) -> TuneResult:
     """``"evidence"``: the maximum of the Laplace evidence (:func:`laplace_toolkit.evidence.maximise_evidence`), over
     one τ_l per layer with ``layer``."""
@@ -271,13 +256,13 @@ def _tune_evidence(search: SearchBox, layer: bool) -> TuneResult:
     if layer:
         value = _set_layer_priors(search)
         if search.learn_noise:
-            _warn_if_interpolating(post)
+            warn_if_interpolating(post)
         return TuneResult(post.scale, post.prior_precision, -value, initial, None, post.noise_scale,
                           objective="evidence", layer_prior_precision=_layer_priors(post))
     best = maximise_evidence(post, search.prior_bounds, learn_noise=search.learn_noise)
     post.prior_precision, post.noise_scale = best.prior_precision, best.noise_scale
     if search.learn_noise:
-        _warn_if_interpolating(post)
+        warn_if_interpolating(post)
     return TuneResult(post.scale, best.prior_precision, -best.log_evidence, initial, None, best.noise_scale,
                       objective="evidence")
 
@@ -362,9 +347,11 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
     """Tune the posterior's hyperparameters and set them on it; the obvious call needs no keyword.
 
     ``tune(post)``: τ and the noise level σ² maximise the leave-one-out likelihood of the training data
-    (``objective="loo"``, where the posterior holds what it needs: ``"lowrank"``, the default structure where its
+    (``objective="auto"``, where the posterior holds what it needs: ``"lowrank"``, the default structure where its
     rows fit, with the exact Fisher of a :class:`GaussianLikelihood`, or of a model that predicts its own noise
-    such as a ``HeteroscedasticGaussianLikelihood``'s, where τ alone is tuned), else the Laplace evidence
+    such as a ``HeteroscedasticGaussianLikelihood``'s, where τ alone is tuned), with single samples left out
+    (``"loo"``) or, when the evidence's σ² is ≥ :data:`CLUSTER_RATIO` × the MAP's training residual σ² (the MAP
+    interpolates its data), clusters of them (``"cluster_loo"``); else the Laplace evidence
     (``"evidence"``, also the default with ``prior="layer"`` or ``noise="output"``), which warns
     (:class:`InterpolationWarning`) when its σ² is ≥ :data:`INTERPOLATION_RATIO` × the training residual σ².
     No validation data; N stays.
@@ -383,15 +370,16 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
             ``"output"``: each output's σ_d² and τ by the evidence (``objective="evidence"``, ``prior="scalar"``;
             a posterior fitted with ``fit_laplace(..., output_noise=True)``); ``noise_scale`` is then the
             geometric mean of the σ_d² and ``posterior.noise_variance`` holds them.
-        objective: default ``"loo"`` (where available and with ``prior="scalar"``, ``noise="shared"``; else
-            ``"evidence"``) without and ``"auto"`` with ``val_loader``. Deterministic strategies over (τ, σ²):
+        objective: default ``"auto"`` (without ``val_loader`` where the leave-one-out likelihood is available and
+            with ``prior="scalar"``, ``noise="shared"``, else ``"evidence"``). Deterministic strategies over (τ, σ²):
             ``"evidence"``, ``"loo"`` (``Σ_i log p(y_i | D_−i)`` of the training data,
             :mod:`laplace_toolkit.leave_one_out`), ``"cluster_loo"`` (the same with :data:`CLUSTER_FOLDS`
             clusters of samples left out in turn, :mod:`laplace_toolkit.kernel_folds`, and σ² ≥ the training
             residual σ²), ``"evidence+nll"`` (``log p(D_train) + log p(D_val | D_train)``), ``"loo+nll"`` (the
             leave-one-out likelihood plus ``log p(D_val | D_train)``),
             ``"predictive"`` (``log p(D_val | D_train)``, τ ≤ ``P / ‖θ*‖²`` and σ² ≥ the training residual σ²),
-            ``"auto"`` (``"evidence+nll"`` or ``"predictive"`` by :data:`CV_FOLDS`-fold cross-validation). The
+            ``"auto"`` (with ``val_loader``: ``"evidence+nll"`` or ``"predictive"`` by :data:`CV_FOLDS`-fold
+            cross-validation; without: ``"cluster_loo"`` or ``"loo"`` by :data:`CLUSTER_RATIO`). The
             paper's recipe, an Optuna study over (N, τ) by a validation objective alone (σ² fixed): ``"nll"``
             (Gaussian NLL of ``total_variance``), ``"crps"``, ``"calibration"`` (miscalibration area), or a
             callable ``(Prediction, targets) -> float``; always minimised.
@@ -429,7 +417,7 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         raise ValueError(f"n_trials must be a positive integer, got {n_trials!r}")
     if objective is None:
         objective = "auto" if val_loader is not None else \
-            "loo" if (noise, prior) == ("shared", "scalar") and leave_one_out_unavailable(posterior) is None \
+            "auto" if (noise, prior) == ("shared", "scalar") and leave_one_out_unavailable(posterior) is None \
             else "evidence"
     method = DEFAULT_METHOD if method is None else method
     learn_noise = learn_noise and posterior.likelihood.learns_noise  # a heteroscedastic model has no σ² to learn
@@ -449,6 +437,12 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         if objective == "evidence":
             posterior.layer_prior_precision = None  # one τ (kept) unless the layers' are learned
             return _tune_evidence(search, prior == "layer")
+        if objective == "auto" and val_loader is None:
+            if leave_one_out_unavailable(posterior) is not None:
+                raise ValueError(f"objective='auto' without a val_loader chooses between 'loo' and 'cluster_loo', "
+                                 f"which this posterior does not hold: {leave_one_out_unavailable(posterior)}")
+            objective = "cluster_loo" if search.learn_noise and \
+                interpolation_ratio(posterior, search.prior_bounds) >= CLUSTER_RATIO else "loo"
         if objective in ("loo", "cluster_loo"):
             if val_loader is not None:
                 raise ValueError(f"objective={objective!r} scores the training data by leaving samples out; it takes "
