@@ -38,7 +38,11 @@ class InterpolationWarning(UserWarning):
 def interpolation_ratio(post: "Posterior", prior_range: tuple[float, float] = (1e-4, 1e10)) -> float:
     """``σ²_evidence / σ²_residual``: the noise level at the evidence's maximum over (τ within ``prior_range``, σ²),
     over the MAP's mean squared training residual per output element (``post.residual_noise_scale()``); inf when
-    the residual is zero. Leaves the posterior's hyperparameters as they are."""
+    the residual is zero. Leaves the posterior's hyperparameters as they are. A likelihood that learns no noise
+    level (``learns_noise = False``: a model that predicts its own noise) has no σ² to compare: ``ValueError``."""
+    if not post.likelihood.learns_noise:
+        raise ValueError(f"interpolation_ratio compares the evidence's noise level σ² with the training residual's; "
+                         f"{type(post.likelihood).__name__} learns no noise level (the model predicts its own)")
     residual = post.residual_noise_scale()
     if not residual > 0:
         return math.inf

@@ -64,3 +64,17 @@ def test_auto_without_validation_needs_the_leave_one_out_likelihood():
         lt.tune(post, objective="auto", progress=False)
     with pytest.warns(lt.InterpolationWarning):
         assert lt.tune(post, progress=False).objective == "evidence"
+
+
+def test_interpolation_ratio_refuses_a_model_that_predicts_its_own_noise():
+    """A heteroscedastic likelihood learns no σ², so there is no ratio (a ValueError naming the likelihood); its
+    ``tune(post)`` keeps single samples left out."""
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(40, 2, generator=g, dtype=torch.float64)
+    y = x[:, :1].sin() + 0.1 * torch.randn(40, 1, generator=g, dtype=torch.float64)
+    model = torch.nn.Sequential(torch.nn.Linear(2, 20), torch.nn.Tanh(), torch.nn.Linear(20, 2)).double()
+    post = lt.fit_laplace(model, [(x, y)], likelihood=lt.HeteroscedasticGaussianLikelihood(), progress=False)
+    with pytest.raises(ValueError, match="HeteroscedasticGaussianLikelihood learns no noise level"):
+        lt.interpolation_ratio(post)
+    assert lt.tune(post, progress=False).objective == "loo"
