@@ -45,9 +45,10 @@ import laplace_toolkit as lt  # noqa: E402
 from laplace_toolkit.curvature.estimate import FULL_MAX_PARAMS  # noqa: E402
 
 DATASETS = {"housing": ("MASS", "Boston", "medv"), "concrete": ("modeldata", "concrete", "compressive_strength")}
-#: ... and one more, by name only (``--datasets auto``): UCI Auto MPG, 392 cars, 7 numeric inputs (the car's name
-#: dropped), held out from the choices made on the two above (``bench_loo_choice.py``)
-MORE_DATASETS = {"auto": ("ISLR", "Auto", "mpg")}
+#: ... and two more, by name only (``--datasets auto carseats``), held out from the choices made on the two above
+#: (``bench_loo_choice.py``): UCI Auto MPG, 392 cars, 7 numeric inputs (the car's name dropped), and ISLR's
+#: Carseats, 400 simulated stores' sales, 7 numeric inputs (the 3 categorical ones dropped)
+MORE_DATASETS = {"auto": ("ISLR", "Auto", "mpg"), "carseats": ("ISLR", "Carseats", "Sales")}
 #: Lakshminarayanan et al. (2017), Table 1: test NLL, MC dropout / deep ensembles (5 networks)
 PUBLISHED = {"housing": (2.46, 2.41), "concrete": (3.04, 3.06)}
 
