@@ -63,18 +63,23 @@ def balance(points: Tensor, labels: Tensor, clusters: int) -> Tensor:
     """Clusters of at most ``ceil(n / clusters)`` points each, from k-means ``labels`` ``[n]``: each round takes
     the clusters' means as centres and assigns the points, the most decided first (the largest gap between their
     farthest and nearest centre), each to its nearest centre with room left; rounds repeat until no point moves
-    (at most :data:`BALANCE_ROUNDS`). points ``[n, d]`` → labels ``[n]``."""
+    (at most :data:`BALANCE_ROUNDS`). A cluster that a round leaves empty (possible when the capacities add up to
+    a cluster more than n) is dropped, so the labels are ``0 … m − 1`` with every cluster non-empty, ``m ≤
+    clusters``. points ``[n, d]`` → labels ``[n]``."""
     n = points.shape[0]
     capacity = -(-n // clusters)
+    _, labels = torch.unique(labels, return_inverse=True)
     for _ in range(BALANCE_ROUNDS):
-        centres = torch.stack([points[labels == j].mean(0) for j in range(clusters)])
-        d = torch.cdist(points, centres)  # [n, clusters]
+        m = int(labels.max()) + 1
+        centres = torch.stack([points[labels == j].mean(0) for j in range(m)])
+        d = torch.cdist(points, centres)  # [n, m]
         preference = d.argsort(1).tolist()
         new = torch.empty(n, dtype=torch.long)
-        room = [capacity] * clusters
+        room = [capacity] * m
         for i in torch.argsort(d.min(1).values - d.max(1).values).tolist():
             j = next(c for c in preference[i] if room[c] > 0)
             new[i], room[j] = j, room[j] - 1
+        _, new = torch.unique(new, return_inverse=True)  # drop a cluster no point took
         if torch.equal(new, labels):
             break
         labels = new

@@ -78,3 +78,21 @@ def test_kernel_folds_are_balanced():
     keep = lam > 1e-10 * lam.max()
     folds = kernel_folds(V[:, keep].reshape(103, 1, -1), lam[keep], 5)
     assert max(len(f) for f in folds) <= 21 and sorted(torch.cat(folds).tolist()) == list(range(103))
+
+
+def test_balance_drops_a_cluster_it_empties():
+    # 34 points in tight groups, 10 clusters of at most 4 (room for 40): a round leaves a cluster without points
+    # (found by a search over random cases); it is dropped, and every fold kernel_folds returns holds a sample
+    g = torch.Generator().manual_seed(254)
+    n = int(torch.randint(6, 60, (1,), generator=g))
+    clusters = int(torch.randint(2, n // 2, (1,), generator=g))
+    groups = int(torch.randint(1, 4, (1,), generator=g))
+    centres = torch.randn(groups, 3, dtype=torch.float64, generator=g) * 10
+    points = centres[torch.randint(groups, (n,), generator=g)] + 0.01 * torch.randn(n, 3, dtype=torch.float64,
+                                                                                    generator=g)
+    assert (n, clusters) == (34, 10)
+    labels = balance(points, kmeans(points, clusters, seed=254), clusters)
+    sizes = torch.bincount(labels)
+    assert int(sizes.min()) > 0 and int(sizes.max()) <= 4 and len(sizes) < clusters
+    folds = kernel_folds(points[:, None, :], torch.ones(3, dtype=torch.float64), clusters, seed=254)
+    assert min(len(f) for f in folds) > 0 and sorted(torch.cat(folds).tolist()) == list(range(n))
