@@ -15,7 +15,7 @@ features: the predicted and the true |motion| of the same output, and the networ
 A share near 1 means the error is a drift that persists for seconds: no per-frame std can rank such errors
 frame by frame, and a path band has to carry it as a correlated (or persistent) noise.
 
-Last, **repeated frames** (``--repeat-bursts``, default 3 and 10): each split's sequences under the missing-images
+Then **repeated frames** (``--repeat-bursts``, default 3 and 10): each split's sequences under the missing-images
 corruption alone (probability 0.1, bursts of that many frames; seeded by the name ``vision`` on the validation
 ends, by the sweep's ``missing_images`` on the test sequences), and on the frames whose image repeats the
 previous one the RMS error degraded over the same frames undegraded, beside the network's noise std ratio on
@@ -23,6 +23,18 @@ them: what the noise head could learn on the validation ends, against what it me
 Then every interval, delivered or repeated, grouped by the number of repeated intervals in its window of 10
 (``sensor_features``' last column): the RMS error degraded / undegraded per group, since the network reads a
 window at once.
+
+Then **blur** (``--blur``, default σ = 4, 12 and 24 px): the test sequences under the sweep's noise + blur at each
+σ (seeded as the sweep's ``noise_blur``), on the intervals it hit: the predicted |motion| degraded / undegraded, the
+mean error (the bias) degraded and undegraded, the RMS error ratio and the noise std ratio. The noise head's
+motion gain reads the predicted motion, so a network that overestimates the motion under a corruption also
+changes its noise there.
+
+Last, **the gyroscope bias** (``--gyro-bias``, default 0.005, 0.02 and 0.05 rad/s): how much of each rotation the
+network takes from the gyroscope. A least-squares map ``A`` of the mean gyroscope rate per interval to the true
+rotation (pitch, yaw, roll) on the nominal test frames, its R² per rotation, and under the sweep's bias (seeded as
+its ``gyro_bias``) the RMS of the network's rotation minus ``A·ω`` and the RMS error, each degraded / undegraded:
+an output the network copies from the gyroscope keeps that difference while its error grows.
 """
 
 from __future__ import annotations
@@ -98,6 +110,52 @@ def window_repeat_ratios(model, seqs: dict, burst: int, seed_name: str, least: i
             for c in k.unique().tolist() if (k == c).sum() >= least}
 
 
+@torch.no_grad()
+def blur_shift(model, seqs: dict, sigma: float) -> dict[str, torch.Tensor]:
+    """On the intervals the sweep's noise + blur of ``sigma`` px hit, pooled over ``seqs``: ``motion`` mean |μ|
+    degraded / undegraded, ``bias`` and ``nominal_bias`` the mean error, ``error`` the RMS error ratio and ``std``
+    the noise std ratio (ones without a noise head), each (6,)."""
+    e0, e1, m0, m1, v0, v1 = [], [], [], [], [], []
+    for name, seq in seqs.items():
+        degraded, hits = degrade_sequence(seq, SWEEP["noise_blur"].at(sigma), degradation_seed("noise_blur", name))
+        hit = hits.interval("any")
+        out0, out1, y = outputs(model, seq)[hit], outputs(model, degraded)[hit], seq.targets.double()[hit]
+        e0.append(out0[:, :6] - y)
+        e1.append(out1[:, :6] - y)
+        m0.append(out0[:, :6].abs())
+        m1.append(out1[:, :6].abs())
+        v0.append(out0[:, 6:].exp() if out0.shape[1] == 12 else torch.ones_like(y))
+        v1.append(out1[:, 6:].exp() if out1.shape[1] == 12 else torch.ones_like(y))
+    e0, e1 = torch.cat(e0), torch.cat(e1)
+    return {"motion": torch.cat(m1).mean(0) / torch.cat(m0).mean(0), "bias": e1.mean(0), "nominal_bias": e0.mean(0),
+            "error": (e1.pow(2).mean(0) / e0.pow(2).mean(0)).sqrt(),
+            "std": (torch.cat(v1).mean(0) / torch.cat(v0).mean(0)).sqrt()}
+
+
+@torch.no_grad()
+def gyro_agreement(model, seqs: dict, biases: list[float]
+                   ) -> tuple[torch.Tensor, list[tuple[float, torch.Tensor, torch.Tensor]]]:
+    """R² (3,) of the true rotations (pitch, yaw, roll) on the mean gyroscope rate per interval (a least-squares
+    map A on the undegraded ``seqs``), and per bias: the RMS of the predicted rotation minus ``A·ω`` and the RMS
+    rotation error, degraded / undegraded (3,) each."""
+    def run(s: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        mu = torch.cat([outputs(model, q)[:, 3:6] for q in s.values()])
+        return mu, torch.cat([q.imu[..., 3:].mean(1).double() for q in s.values()])
+
+    y = torch.cat([q.targets.double()[:, 3:6] for q in seqs.values()])
+    mu0, g0 = run(seqs)
+    A = torch.linalg.lstsq(g0, y).solution  # (3, 3): y ≈ g A
+    r2 = 1 - (y - g0 @ A).pow(2).mean(0) / y.var(0)
+    rows = []
+    for bias in biases:
+        degraded = {n: degrade_sequence(q, SWEEP["gyro_bias"].at(bias), degradation_seed("gyro_bias", n))[0]
+                    for n, q in seqs.items()}
+        mu1, g1 = run(degraded)
+        rms = lambda v: v.pow(2).mean(0).sqrt()  # noqa: E731
+        rows.append((bias, rms(mu1 - g1 @ A) / rms(mu0 - g0 @ A), rms(mu1 - y) / rms(mu0 - y)))
+    return r2, rows
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-root", required=True)
@@ -105,6 +163,10 @@ def main() -> None:
     p.add_argument("--model", default="mha_nll")
     p.add_argument("--half", type=int, default=25)
     p.add_argument("--repeat-bursts", type=int, nargs="*", default=[3, 10])
+    p.add_argument("--blur", type=float, nargs="*", default=[4.0, 12.0, 24.0],
+                   help="blur σ (px) on the test sequences")
+    p.add_argument("--gyro-bias", type=float, nargs="*", default=[0.005, 0.02, 0.05],
+                   help="rad/s, on the test sequences")
     args = p.parse_args()
     data = Data.load(args.data_root, "tiny", progress=False)
     model = load_model(Path(args.checkpoints) / f"{args.model}.pt")
@@ -141,6 +203,20 @@ def main() -> None:
             groups = window_repeat_ratios(model, seqs, burst, seed_name)
             print(f"  bursts of {burst}, {split}: " + "; ".join(
                 f"k={k} ({n}): " + " ".join(f"{x:.2f}" for x in r.tolist()) for k, (n, r) in groups.items()))
+    print("noise + blur on the test sequences, hit intervals: |motion| ratio | mean error degraded (undegraded) | "
+          "RMS error ratio | noise std ratio")
+    for sigma in args.blur:
+        r = blur_shift(model, data.test, sigma)
+        fmt = lambda v, d=2: " ".join(f"{x:.{d}f}" for x in v.tolist())  # noqa: E731
+        print(f"  σ = {sigma:g} px: {fmt(r['motion'], 3)} | {fmt(r['bias'], 4)} ({fmt(r['nominal_bias'], 4)}) | "
+              f"{fmt(r['error'])} | {fmt(r['std'])}")
+    if args.gyro_bias:
+        r2, rows = gyro_agreement(model, data.test, args.gyro_bias)
+        print("gyroscope bias on the test sequences (pitch yaw roll): R² of the true rotation on the gyroscope "
+              f"{' '.join(f'{x:.4f}' for x in r2.tolist())}; per bias, (rotation − A·ω) RMS ratio | RMS error ratio")
+        for bias, agreement, error in rows:
+            print(f"  {bias:g} rad/s: " + " ".join(f"{x:.2f}" for x in agreement.tolist()) + " | "
+                  + " ".join(f"{x:.2f}" for x in error.tolist()))
 
 
 if __name__ == "__main__":
