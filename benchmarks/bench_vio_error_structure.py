@@ -21,7 +21,7 @@ ends, by the sweep's ``missing_images`` on the test sequences), and on the frame
 previous one the RMS error degraded over the same frames undegraded, beside the network's noise std ratio on
 them: what the noise head could learn on the validation ends, against what it meets on the test sequences.
 Then every interval, delivered or repeated, grouped by the number of repeated intervals in its window of 10
-(``sensor_features``' last column): the RMS error degraded / undegraded per group, since the network reads a
+(``camera_features``' last column): the RMS error degraded / undegraded per group, since the network reads a
 window at once.
 
 Then **blur** (``--blur``, default σ = 4, 12 and 24 px): the test sequences under the sweep's noise + blur at each
@@ -51,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from examples.vio_mha.data.degrade import SWEEP, degradation_seed, degrade_sequence  # noqa: E402
 from examples.vio_mha.evaluate import window_batches  # noqa: E402
 from examples.vio_mha.laplace_step import POSE_LABELS  # noqa: E402
-from examples.vio_mha.models.networks import sensor_features  # noqa: E402
+from examples.vio_mha.models.networks import camera_features  # noqa: E402
 from examples.vio_mha.pipeline import Data  # noqa: E402
 from examples.vio_mha.train import load_model  # noqa: E402
 
@@ -78,7 +78,7 @@ def repeated_frame_ratios(model, seqs: dict, burst: int, seed_name: str) -> tupl
     for name, seq in seqs.items():
         degraded, _ = degrade_sequence(seq, SWEEP["missing_images"].at(burst), degradation_seed(seed_name, name))
         out0, out1 = outputs(model, seq), outputs(model, degraded)
-        repeated = torch.cat([sensor_features(i)[..., 0].flatten() for (i, _), _, _ in
+        repeated = torch.cat([camera_features(i)[..., 0].flatten() for (i, _), _, _ in
                               window_batches(degraded, 10, 16)]) == 1
         y = seq.targets.double()
         e0.append((out0[:, :6] - y)[repeated])
@@ -103,7 +103,7 @@ def window_repeat_ratios(model, seqs: dict, burst: int, seed_name: str, least: i
         y = seq.targets.double()
         e0.append(outputs(model, seq)[:, :6] - y)
         e1.append(outputs(model, degraded)[:, :6] - y)
-        counts.append(torch.cat([sensor_features(i)[..., 3].flatten() for (i, _), _, _ in
+        counts.append(torch.cat([camera_features(i)[..., 3].flatten() for (i, _), _, _ in
                                  window_batches(degraded, 10, 16)]).expm1().round().long())
     e0, e1, k = torch.cat(e0), torch.cat(e1), torch.cat(counts)
     return {int(c): (int((k == c).sum()), (e1[k == c].pow(2).mean(0) / e0[k == c].pow(2).mean(0)).sqrt())

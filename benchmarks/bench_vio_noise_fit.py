@@ -55,7 +55,7 @@ def penalties(model, data: Data) -> None:
     cfg = get_train_config("tiny")
     loader = eval_loader(data.mixed("val"), cfg.val_window, cfg.batch_size)
     _, mu, sq = noise_fit_data(model, loader)
-    sensors, groups = sensor_fit_data(loader), sequence_groups(loader)
+    sensors, groups = sensor_fit_data(loader, mu), sequence_groups(loader)
     repeated = sensors[:, 0] > 0
     print(f"validation frames {len(mu)}, sequences {groups.unique().numel()}, "
           f"repeated {float(repeated.double().mean()):.3f}")
@@ -101,7 +101,7 @@ def calibration(model, data: Data) -> None:
     cfg = get_train_config("tiny")
     loader = eval_loader(data.mixed("val"), cfg.val_window, cfg.batch_size)
     _, mu, sq = noise_fit_data(model, loader)
-    sensors, groups = sensor_fit_data(loader), sequence_groups(loader)
+    sensors, groups = sensor_fit_data(loader, mu), sequence_groups(loader)
     held = torch.empty_like(sq)
     for g in groups.unique().tolist():
         out = groups == g

@@ -1,11 +1,11 @@
 """The noise model of ``mha_nll``, refitted on held-out windows after training, the means untouched.
 
 ``mha_nll`` predicts a log-variance per output, ``s = W_s h + b_s + G · log(|μ| + ε) + H · c`` (h: the pose
-head's input; μ: the six predicted poses; c: ``models.networks.sensor_features`` of the images, what the
-camera delivered — a repeated frame, the frames a delivered one catches up, the frame-difference energy,
-the number of repeated frames in the window; G (6, 6) ``noise_gain``, ε (6,) ``noise_floor`` and H (6, 4)
-``sensor_gain`` buffers of the network). The NLL fine-tuning barely moves ``W_s`` from its start, and what
-it learns does not carry to unseen frames. So
+head's input; μ: the six predicted poses; c: ``models.networks.sensor_features`` of the images and the IMU,
+what the sensors delivered — a repeated frame, the frames a delivered one catches up, the frame-difference
+energy, the number of repeated frames in the window, how far the network's yaw lies from the gyroscope's;
+G (6, 6) ``noise_gain``, ε (6,) ``noise_floor`` and H (6, 5) ``sensor_gain`` buffers of the network). The NLL
+fine-tuning barely moves ``W_s`` from its start, and what it learns does not carry to unseen frames. So
 after training :func:`fit_noise_head` refits the noise on the validation windows (with the corruptions
 mixed in) as a power law in the predicted motion and a log-linear map of the sensor features,
 
@@ -16,7 +16,8 @@ deliver. Per output it minimises the penalised
 Gaussian NLL ``mean ½(s + r² e^{−s}) + ½ρ_d ‖w_d^motion‖² + ½ρ'_d ‖w_d^sensors‖²`` over the standardised
 features (convex; L-BFGS), with ε = c · mean|μ|, and the pair (ρ_d, ρ'_d) and the motion inputs (all six
 motions, or output d's own axis alone) chosen by leave-one-sequence-out validation (a sequence's degraded
-copies ``name|preset`` are left out together). Two penalties, because one would be set by the group that
+copies ``name|preset`` are left out together); the gyroscope agreement's gains get a third penalty ρ''_d (or are
+left out), chosen after the pair with the pair kept. Two penalties, because one would be set by the group that
 overfits: on the demo's world tz's motion gains do not generalise across sequences while its repeated-frame
 gain does; the own-axis choice because tz's cross-axis gains fitted on the validation sequences turned its
 error–std rank correlation negative on the test sequences (docs/vio.md). The head's input h was measured as a
@@ -26,18 +27,20 @@ feature too (``benchmarks/bench_vio_noise_head.py``, docs/vio.md): it generalise
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import torch
 
 from .data.windows import MIX_SEP, WindowLoader
 from .models import OdometryNet
-from .models.networks import sensor_features
+from .models.networks import SENSOR_GROUPS, sensor_features
 
 PENALTIES = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
 #: ε = c · mean|μ| per output; c chosen among these by held-out NLL
 FLOOR_FRACTIONS = (1e-3, 1e-2, 1e-1)
 #: what the refit reads (``history["noise_head"]["inputs"]``; a checkpoint fitted on less is refitted)
-NOISE_INPUTS = "motion (own axis or all) + sensors with the window's repeats, penalised apart"
+NOISE_INPUTS = ("motion (own axis or all) + camera sensors with the window's repeats + gyroscope yaw agreement, "
+                "penalised apart")
 
 
 @torch.no_grad()
@@ -59,9 +62,18 @@ def noise_fit_data(model: OdometryNet, loader, device: str = "cpu") -> tuple[tor
     return torch.cat(features).double(), torch.cat(means).double(), torch.cat(squares).double()
 
 
-def sensor_fit_data(loader) -> torch.Tensor:
-    """Per frame of ``loader``, in its order: :func:`models.networks.sensor_features` (n, 4), float64."""
-    return torch.cat([sensor_features(images).flatten(0, -2) for (images, _), _ in loader]).double()
+def sensor_fit_data(loader, mu: torch.Tensor) -> torch.Tensor:
+    """Per frame of ``loader``, in its order: :func:`models.networks.sensor_features` (n, 5), float64, with the
+    network's poses ``mu`` (n, 6) of the same frames (:func:`noise_fit_data`)."""
+    parts, done = [], 0
+    for (images, imu), _ in loader:
+        b, t = imu.shape[:2]
+        poses = mu[done:done + b * t].view(b, t, -1).to(imu.dtype)
+        parts.append(sensor_features(images, imu, poses).flatten(0, -2))
+        done += b * t
+    if done != len(mu):
+        raise ValueError(f"the loader yields {done} frames, mu holds {len(mu)}")
+    return torch.cat(parts).double()
 
 
 Penalty = float | torch.Tensor
@@ -192,24 +204,32 @@ def _standardise(f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
 
 
 def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tensor, penalties=PENALTIES,
-                     fractions=FLOOR_FRACTIONS, sensors: torch.Tensor | None = None
+                     fractions=FLOOR_FRACTIONS, sensors: torch.Tensor | None = None,
+                     sensor_groups: Sequence[int] | None = None
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
     """The power law ``s = c₀ + G [log(|μ| + ε), sensors]`` fitted to squared residuals (module docstring):
     ε = c·mean|μ| with the fraction c whose best penalties give the least :func:`held_out_nll` summed over
     the outputs; per output d a penalty ρ_d on the motion gains and, with ``sensors``, its own ρ'_d on the
     sensor gains, and whether d reads all six motions or its own axis alone (:func:`penalty_matrix`): the
     candidate with the least held-out NLL (a sensor signal is kept where the motion's gains overfit, and
-    cross-axis gains that do not carry to a held-out sequence are left out); with one group (nothing to
-    validate on), the largest c and penalties.
+    cross-axis gains that do not carry to a held-out sequence are left out). ``sensor_groups`` (the sizes of
+    consecutive groups of sensor columns; None: one group): the first group's penalty is chosen with the
+    motion's and the further groups left out, then each further group's penalty, or leaving it out, by the
+    same held-out NLL with the rest kept. With one
+    sequence group (nothing to validate on), the largest c and penalties.
     mu, squares (n, 6), groups (n,), sensors (n, k) or None → ε (6,), G (6, 6 + k), c₀ (6,),
-    ``{"floor_fraction", "penalties", "sensor_penalties", "motion_inputs"}`` (sensor penalties None without
-    sensors; motion inputs ``"own"`` or ``"all"`` per output)."""
+    ``{"floor_fraction", "penalties", "sensor_penalties", "motion_inputs"}`` (sensor penalties per output, of
+    the first group, None without sensors; with several groups also ``"sensor_group_penalties"``, per output
+    one per group, None for a group left out; motion inputs ``"own"`` or ``"all"`` per output)."""
 
     def features(floor: torch.Tensor) -> torch.Tensor:
         f = motion_features(mu, floor)
         return f if sensors is None else torch.cat([f, sensors.to(f)], 1)
 
     D, k = squares.shape[1], 0 if sensors is None else sensors.shape[1]
+    sizes = tuple(sensor_groups) if sensor_groups is not None else ((k,) if k else ())
+    if sum(sizes) != k or any(n < 1 for n in sizes):
+        raise ValueError(f"sensor_groups {sizes} must split the {k} sensor columns into non-empty groups")
     strongest = float(max(penalties))
     if len(groups.unique()) < 2:
         c, per_output = float(max(fractions)), [torch.full((6 + k,), strongest, dtype=mu.dtype)] * D
@@ -222,26 +242,46 @@ def fit_motion_noise(mu: torch.Tensor, squares: torch.Tensor, groups: torch.Tens
             if best is None or total < best[0]:
                 best = (total, fraction, x)
         _, c, x = best
-        candidates = [penalty_matrix(a, b, k, D, own, mu.dtype) for a in penalties
-                      for b in (penalties if k else (a,)) for own in (False, True)]
+        first = sizes[0] if sizes else 0  # the first sensor group: chosen with the motion, the others left out
+        candidates = [penalty_matrix(a, [b] * first + [math.inf] * (k - first), k, D, own, mu.dtype)
+                      for a in penalties for b in (penalties if k else (a,)) for own in (False, True)]
         best_index = held_out_nll(x, squares, groups, candidates).argmin(0).tolist()
-        per_output = [candidates[i][:, d] for d, i in enumerate(best_index)]
+        best_rho = torch.stack([candidates[i][:, d] for d, i in enumerate(best_index)], 1)  # (6 + k, D)
+        for g in range(1, len(sizes)):  # then each further group: its own penalty, or left out, the rest kept
+            columns = slice(6 + sum(sizes[:g]), 6 + sum(sizes[:g + 1]))
+            trials = []
+            for r in (*penalties, math.inf):
+                trial = best_rho.clone()
+                trial[columns] = r
+                trials.append(trial)
+            best_rho = torch.stack([trials[i][:, d] for d, i in
+                                    enumerate(held_out_nll(x, squares, groups, trials).argmin(0).tolist())], 1)
+        per_output = [best_rho[:, d] for d in range(D)]
     floor = c * mu.abs().mean(0)
     x, mean, std = _standardise(features(floor))
     w, b = fit_per_output(x, squares, per_output)
     gain = (w / std[:, None]).T  # x w + b with x = (f − mean) / std is G f + c₀
     motion = [v[:6] for v in per_output]
-    return floor, gain, b - (mean / std) @ w, {
-        "floor_fraction": float(c), "penalties": [float(v[d]) for d, v in enumerate(motion)],
-        "sensor_penalties": [float(v[6]) for v in per_output] if k else None,
-        "motion_inputs": ["own" if bool(torch.isinf(v).sum() == 5) else "all" for v in motion]}
+    chosen = {"floor_fraction": float(c), "penalties": [float(v[d]) for d, v in enumerate(motion)],
+              "sensor_penalties": [float(v[6]) for v in per_output] if k else None,
+              "motion_inputs": ["own" if bool(torch.isinf(v).sum() == 5) else "all" for v in motion]}
+    if len(sizes) > 1:
+        starts = [6 + sum(sizes[:g]) for g in range(len(sizes))]
+        chosen["sensor_group_penalties"] = [[float(v[j]) if math.isfinite(float(v[j])) else None for j in starts]
+                                            for v in per_output]
+    return floor, gain, b - (mean / std) @ w, chosen
 
 
-def penalty_matrix(motion: float, sensors: float, k: int, outputs: int, own: bool, dtype) -> torch.Tensor:
-    """(6 + k, outputs) penalties: ``motion`` on the six log-motion gains and ``sensors`` on the k sensor
-    gains of every output; with ``own``, output d reads only its own motion (the other five gains left out,
-    an infinite penalty): an odometer's error on an axis growing with what it measures on that axis."""
-    rho = torch.tensor([motion] * 6 + [sensors] * k, dtype=dtype)[:, None].repeat(1, outputs)
+def penalty_matrix(motion: float, sensors: float | Sequence[float], k: int, outputs: int, own: bool,
+                   dtype) -> torch.Tensor:
+    """(6 + k, outputs) penalties: ``motion`` on the six log-motion gains and ``sensors`` (one number, or one
+    per sensor column) on the k sensor gains of every output; with ``own``, output d reads only its own motion
+    (the other five gains left out, an infinite penalty): an odometer's error on an axis growing with what it
+    measures on that axis."""
+    per_sensor = [float(sensors)] * k if isinstance(sensors, (int, float)) else [float(r) for r in sensors]
+    if len(per_sensor) != k:
+        raise ValueError(f"{len(per_sensor)} sensor penalties for {k} sensor columns")
+    rho = torch.tensor([motion] * 6 + per_sensor, dtype=dtype)[:, None].repeat(1, outputs)
     if own:
         cross = ~torch.eye(6, outputs, dtype=torch.bool)
         rho[:6][cross] = math.inf
@@ -253,12 +293,13 @@ def fit_noise_head(model: OdometryNet, loader: WindowLoader, penalties=PENALTIES
     """Refit ``model``'s noise on ``loader``'s frames as a power law in its predicted motion and a log-linear
     map of the sensor features (:func:`fit_motion_noise`): sets ``noise_floor`` ε, ``noise_gain`` G,
     ``sensor_gain`` H and the head's log-variance rows (weights 0, biases from c₀). Returns
-    ``{"floor_fraction": c, "penalties": ρ (6,), "sensor_penalties": ρ' (6,), "inputs": NOISE_INPUTS}``."""
+    ``{"floor_fraction": c, "penalties": ρ (6,), "sensor_penalties": ρ' (6,), "sensor_group_penalties": the
+    camera's and the gyroscope's ρ' per output (6, 2), "motion_inputs", "inputs": NOISE_INPUTS}``."""
     if not model.predicts_variance:
         raise ValueError(f"{model.name} predicts no variance to fit")
     _, mu, squares = noise_fit_data(model, loader, device)
     floor, gain, constant, chosen = fit_motion_noise(mu, squares, sequence_groups(loader), penalties, fractions,
-                                                     sensor_fit_data(loader))
+                                                     sensor_fit_data(loader, mu), SENSOR_GROUPS)
     # s = b_h·scale + offset + G f, so b_h = (c₀ − offset) / scale
     scale, offset = model.output_scale[6:].double(), model.output_offset[6:].double()
     with torch.no_grad():

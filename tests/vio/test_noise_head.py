@@ -10,7 +10,13 @@ import torch
 from examples.vio_mha.data.degrade import Degradation, degrade_sequence
 from examples.vio_mha.data.windows import MIX_SEP
 from examples.vio_mha.models import TINY, build_model
-from examples.vio_mha.models.networks import SENSOR_FLOOR, sensor_features
+from examples.vio_mha.models.networks import (
+    AGREEMENT_FLOOR,
+    SENSOR_FLOOR,
+    camera_features,
+    gyroscope_yaw,
+    sensor_features,
+)
 from examples.vio_mha.noise_head import (
     choose_penalties,
     fit_motion_noise,
@@ -149,7 +155,7 @@ def test_the_sensor_features_of_a_repeated_frame_against_numpy():
     images = torch.rand(2, 11, 3, 8, 12, generator=gen) - 0.5
     images[0, 4] = images[0, 3]
     images[0, 5] = images[0, 3]
-    features = sensor_features(images).double().numpy()
+    features = camera_features(images).double().numpy()
     f = features[0]
     x = images[0].double().numpy()
     d = ((x[1:] - x[:-1]) ** 2).mean((1, 2, 3))
@@ -161,13 +167,29 @@ def test_the_sensor_features_of_a_repeated_frame_against_numpy():
     assert features[1, :, 3].tolist() == [0.0] * 10 and features[1, :, 0].sum() == 0
 
 
+def test_the_gyroscope_agreement_feature_against_numpy():
+    """The fifth sensor feature is ``log(|μ_yaw − ψ_gyro| + δ)`` with ψ_gyro = −mean_k ω_z,k · 0.1 s (ω the
+    input over GYRO_SCALE = 10), computed by numpy; the first four are :func:`camera_features`."""
+    gen = torch.Generator().manual_seed(4)
+    images = torch.rand(2, 6, 3, 8, 12, generator=gen) - 0.5
+    imu = torch.randn(2, 5, 10, 6, generator=gen)
+    poses = 0.01 * torch.randn(2, 5, 6, generator=gen)
+    f = sensor_features(images, imu, poses).double().numpy()
+    assert f.shape == (2, 5, 5)
+    np.testing.assert_allclose(f[..., :4], camera_features(images).double().numpy())
+    psi = -imu[..., 5].double().numpy().mean(-1) / 10.0 * 0.1
+    np.testing.assert_allclose(gyroscope_yaw(imu).double().numpy(), psi, rtol=1e-5)
+    np.testing.assert_allclose(f[..., 4], np.log(np.abs(poses[..., 4].double().numpy() - psi) + AGREEMENT_FLOOR),
+                               rtol=1e-5)
+
+
 def test_the_repeated_frame_feature_is_the_missing_image_hit_mask():
     """Through ``degrade``: over a whole sequence, interval t is marked repeated exactly where frame t+1 was a
     missing image (no two frames of the random sequence are equal)."""
     seq = sequence("07", f=80, seed=3)
     degraded, hits = degrade_sequence(seq, Degradation(missing_images=0.3), 0)
     assert hits.missing_images.sum() >= 5
-    f = sensor_features((degraded.images.float() / 255 - 0.5)[None])[0]
+    f = camera_features((degraded.images.float() / 255 - 0.5)[None])[0]
     torch.testing.assert_close(f[:, 0].bool(), hits.missing_images[1:])
 
 
@@ -218,7 +240,7 @@ def test_a_noise_that_grows_with_the_windows_repeats_on_every_interval_is_recove
         start = int(torch.randint(1, t + 1 - k, (1,), generator=gen)) if k else 0
         for j in range(start, start + k):
             images[w, j + 1] = images[w, j]  # frame j+1 repeats frame j: interval j repeated
-    sensors = sensor_features(images).flatten(0, 1).double()
+    sensors = camera_features(images).flatten(0, 1).double()
     assert sensors[:, 0].view(windows, t).sum(1).tolist() == counts.double().tolist()
     n = windows * t
     mu = 10.0 ** (torch.rand(n, 6, generator=gen, dtype=torch.float64) * 2 - 2)
@@ -273,3 +295,34 @@ def test_own_axis_motion_is_chosen_where_cross_axis_gains_do_not_carry_and_all_w
     rho = penalty_matrix(0.1, 1.0, 3, 6, True, torch.float64)
     assert rho.shape == (9, 6) and torch.isinf(rho).sum() == 30
     assert torch.isfinite(rho[:6].diagonal()).all() and (rho[6:] == 1.0).all()
+
+
+def test_a_second_sensor_group_gets_its_own_penalty_and_leaves_the_first_groups_choice_unchanged():
+    """Synthetic truth: output 2's variance is 4× on repeated frames (a camera feature), output 4's log-variance
+    is 1.0 × a fifth feature g (the gyroscope agreement's place), the rest is noise. With ``sensor_groups=(4,
+    1)`` the first group's penalties are those of the fit without g, and the fit recovers both gains: log 4
+    on output 2's repeated-frame column and 1.0 on output 4's g, near 0 on the other outputs' g."""
+    gen = torch.Generator().manual_seed(5)
+    n = 4000
+    mu = 10.0 ** (torch.rand(n, 6, generator=gen, dtype=torch.float64) * 2 - 2)
+    repeated = (torch.rand(n, generator=gen) < 0.15).double()
+    camera = torch.stack([repeated, torch.zeros(n, dtype=torch.float64), torch.randn(n, generator=gen).double(),
+                          torch.zeros(n, dtype=torch.float64)], 1)
+    g = torch.randn(n, generator=gen, dtype=torch.float64)
+    log_var = torch.zeros(n, 6, dtype=torch.float64)
+    log_var[:, 2] = math.log(4) * repeated
+    log_var[:, 4] = 1.0 * g
+    r = 0.01 * (log_var / 2).exp() * torch.randn(n, 6, generator=gen, dtype=torch.float64)
+    groups = torch.arange(n) % 4
+    _, _, _, alone = fit_motion_noise(mu, r ** 2, groups, fractions=(0.1,), sensors=camera)
+    _, gain, _, chosen = fit_motion_noise(mu, r ** 2, groups, fractions=(0.1,),
+                                          sensors=torch.cat([camera, g[:, None]], 1), sensor_groups=(4, 1))
+    assert chosen["sensor_penalties"] == alone["sensor_penalties"]
+    assert chosen["penalties"] == alone["penalties"]
+    assert [p[0] for p in chosen["sensor_group_penalties"]] == alone["sensor_penalties"]
+    assert gain.shape == (6, 11)
+    assert float(gain[2, 6]) == pytest.approx(math.log(4), abs=0.25)
+    assert float(gain[4, 10]) == pytest.approx(1.0, abs=0.15)
+    assert gain[[0, 1, 2, 3, 5], 10].abs().max() < 0.15
+    with pytest.raises(ValueError, match="sensor_groups"):
+        fit_motion_noise(mu, r ** 2, groups, fractions=(0.1,), sensors=camera, sensor_groups=(3, 2))

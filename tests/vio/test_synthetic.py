@@ -134,6 +134,25 @@ def test_reader_loads_the_synthetic_tree(tiny_tree):
         assert 0.25 < step.mean() < 1.4
 
 
+def test_the_gyroscope_yaw_is_the_true_yaw_of_the_synthetic_world(tmp_path):
+    """Geometry oracle for the noise model's gyroscope agreement: on the synthetic tree (noisy IMU, the camera
+    looking forward) the gyroscope's yaw of every interval (:func:`gyroscope_yaw`: the camera's rotation about
+    its y axis, down, is the body's −z rate times 0.1 s) matches the ground-truth relative yaw to within the
+    IMU's noise and bias — RMS difference under 5 % of the RMS yaw — where the opposite sign misses by 200 %."""
+    from examples.vio_mha.data.windows import sequence_tensors
+    from examples.vio_mha.models.networks import gyroscope_yaw
+
+    cfg = SyntheticConfig(frames={"03": 150}, image_size=(8, 24), seed=0)
+    generate(tmp_path, cfg, progress=False, workers=1)
+    for name in cfg.frames:
+        seq = sequence_tensors(load_sequence(tmp_path, name, imu="mat"), cfg.image_size)
+        yaw, psi = seq.targets[:, 4].double(), gyroscope_yaw(seq.imu).double()
+        rms = yaw.pow(2).mean().sqrt()
+        assert rms > 1e-3  # the drive turns
+        assert (psi - yaw).pow(2).mean().sqrt() < 0.05 * rms
+        assert (psi + yaw).pow(2).mean().sqrt() > 1.5 * rms
+
+
 def test_generation_is_deterministic_and_cached(tiny_tree, tmp_path):
     root, cfg = tiny_tree
     other = tmp_path / "again"

@@ -165,7 +165,8 @@ def test_a_sensor_gain_saved_with_fewer_features_loads_with_zero_gains_on_the_ne
     with torch.no_grad():
         raw = model.head(model.core(model.fused_features(images, imu))[0]) * model.output_scale + model.output_offset
         motion = torch.log(raw[..., :6].abs() + model.noise_floor)
-        old_s = raw[..., 6:] + motion @ model.noise_gain.T + sensor_features(images)[..., :-1] @ old_gain.T
+        sensors = sensor_features(images, imu, raw[..., :6])
+        old_s = raw[..., 6:] + motion @ model.noise_gain.T + sensors[..., :-1] @ old_gain.T
         torch.testing.assert_close(model(images, imu)[..., 6:], old_s)
     with pytest.raises(RuntimeError, match="does not fit"):
         load_weights(model, {**state, "sensor_gain": torch.zeros(6, 9)})

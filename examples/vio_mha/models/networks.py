@@ -18,8 +18,8 @@ mha_nll    as mha                                        as mha, and a log-varia
 model of ``lt.HeteroscedasticGaussianLikelihood``), trained with the Gaussian NLL. ``s`` carries the fixed
 offsets ``−log λ`` of the paper's weighting λ = (1, 1, 1, β, β, β), so the head predicts the noise relative
 to the β ratios, plus ``noise_gain · log(|μ| + noise_floor)``: a noise that scales with the predicted
-motion, plus ``sensor_gain · sensor_features(images)``: what the camera delivered (buffers, zero gains until
-``noise_head.fit_noise_head`` sets them after training).
+motion, plus ``sensor_gain · sensor_features(images, imu, μ)``: what the camera delivered and how far the network's
+yaw lies from the gyroscope's (buffers, zero gains until ``noise_head.fit_noise_head`` sets them after training).
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import math
 import torch
 from torch import Tensor, nn
 
+from ..data.windows import GYRO_SCALE
 from .encoders import FlowNetEncoder, IMUEncoder
 from .presets import Preset, get_preset
 
@@ -42,11 +43,38 @@ PAPER_MODELS = MODEL_NAMES[:4]
 
 #: δ of the frame-difference feature ``log(mean (I_{t+1} − I_t)² + δ)`` (images in [−0.5, 0.5])
 SENSOR_FLOOR = 1e-4
+#: δ of the gyroscope-agreement feature ``log(|μ_yaw − ψ_gyro| + δ)``, rad: about what a sequence's own gyroscope
+#: bias (0.001 rad/s on the synthetic car) and white noise add to the gyroscope's yaw over one interval
+AGREEMENT_FLOOR = 3e-4
+#: the camera's frame interval (KITTI's 10 Hz), s: the time the gyroscope's rate is integrated over per interval
+FRAME_INTERVAL = 0.1
+#: the IMU channel of the body's z (up) rate in the network's IMU input (B, T, S, 6): accelerometer xyz, gyroscope xyz
+YAW_RATE_CHANNEL = 5
+#: the output index of the yaw (rotation about the camera's y axis, down) in the six poses
+YAW_OUTPUT = 4
 #: the names of :func:`sensor_features`' columns
-SENSOR_FEATURES = ("repeated frame", "frames caught up", "log frame-difference energy", "log(1 + repeats in window)")
+SENSOR_FEATURES = ("repeated frame", "frames caught up", "log frame-difference energy", "log(1 + repeats in window)",
+                   "log yaw disagreement with the gyroscope")
+#: the sizes of the groups of :func:`sensor_features`' columns that the noise refit penalises apart: the camera's
+#: four, the gyroscope agreement
+SENSOR_GROUPS = (4, 1)
 
 
-def sensor_features(images: Tensor, floor: float = SENSOR_FLOOR) -> Tensor:
+def gyroscope_yaw(imu: Tensor, interval: float = FRAME_INTERVAL) -> Tensor:
+    """The yaw the gyroscope measured over each interval: IMU (B, T, S, 6) in network units → (B, T) rad,
+    ``ψ_gyro = −mean_k ω_z,k · Δt`` (the camera's y axis, down, is the body's −z; ω in rad/s is the input over
+    ``GYRO_SCALE``). Exact for a constant rate; its error is the gyroscope's bias and noise times Δt."""
+    return -imu[..., YAW_RATE_CHANNEL].mean(-1) / GYRO_SCALE * interval
+
+
+def yaw_disagreement(poses: Tensor, imu: Tensor) -> Tensor:
+    """``|μ_yaw − ψ_gyro|``: how far the network's yaw (poses (B, T, 6)) lies from the gyroscope's
+    (:func:`gyroscope_yaw`) over each interval, (B, T) rad — the innovation a filter would test. A constant
+    gyroscope bias moves both alike where the network follows the gyroscope."""
+    return (poses[..., YAW_OUTPUT] - gyroscope_yaw(imu).to(poses)).abs()
+
+
+def camera_features(images: Tensor, floor: float = SENSOR_FLOOR) -> Tensor:
     """What the camera delivered, per interval t of a window: images (B, T+1, 3, H, W) → (B, T, 4) with
     d_t = mean (I_{t+1} − I_t)² over the pixels,
 
@@ -65,6 +93,18 @@ def sensor_features(images: Tensor, floor: float = SENSOR_FLOOR) -> Tensor:
         run = (run + 1) * repeated[:, t]
     in_window = torch.log1p(repeated.sum(1, keepdim=True)).expand_as(repeated)
     return torch.stack([repeated, torch.stack(runs, 1), torch.log(d + floor), in_window], -1)
+
+
+def sensor_features(images: Tensor, imu: Tensor, poses: Tensor, floor: float = SENSOR_FLOOR,
+                    agreement_floor: float = AGREEMENT_FLOOR) -> Tensor:
+    """The noise model's sensor features (:data:`SENSOR_FEATURES`), per interval of a window: images
+    (B, T+1, 3, H, W), IMU (B, T, S, 6) and the network's poses (B, T, 6) → (B, T, 5), the four
+    :func:`camera_features` and ``log(|μ_yaw − ψ_gyro| + agreement_floor)``, how far the network's yaw lies from
+    the gyroscope's (:func:`yaw_disagreement`): large where the network's motion leaves what the IMU says,
+    as in a turn sharper than any it was trained on."""
+    camera = camera_features(images, floor)
+    agreement = torch.log(yaw_disagreement(poses, imu).to(camera) + agreement_floor)
+    return torch.cat([camera, agreement[..., None]], -1)
 
 
 class SoftFusion(nn.Module):
@@ -176,7 +216,8 @@ class OdometryNet(nn.Module):
         out = self.head(self.dropout(out)) * self.output_scale + self.output_offset
         if self.predicts_variance:
             motion = torch.log(out[..., :6].abs() + self.noise_floor)
-            s = out[..., 6:] + motion @ self.noise_gain.T + sensor_features(images) @ self.sensor_gain.T
+            sensors = sensor_features(images, imu, out[..., :6])
+            s = out[..., 6:] + motion @ self.noise_gain.T + sensors @ self.sensor_gain.T
             out = torch.cat([out[..., :6], s], dim=-1)
         return out
 
