@@ -14,7 +14,6 @@ degraded / nominal per module and output, and each module's share of the nominal
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -24,10 +23,10 @@ from torch.func import functional_call
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common import vio_demo  # noqa: E402
+
 from examples.vio_mha.data.degrade import SWEEP, degrade_with  # noqa: E402
 from examples.vio_mha.evaluate import window_batches  # noqa: E402
-from examples.vio_mha.pipeline import Data  # noqa: E402
-from examples.vio_mha.sweep import load_runs  # noqa: E402
 
 LABELS = ("tx", "ty", "tz", "pitch", "yaw", "roll")
 #: (corruption of ``degrade.SWEEP``, severity): the harshest vision severities of the sweep
@@ -45,16 +44,8 @@ def pose_variance(model, seqs: dict, parameter_sets: list[dict[str, torch.Tensor
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data-root", default="vio_out/synthetic")
-    ap.add_argument("--checkpoints", default="vio_out/checkpoints")
-    ap.add_argument("--uncertainty", default=None, help="default: CHECKPOINTS/../uncertainty")
-    ap.add_argument("--samples", type=int, default=10)
-    args = ap.parse_args()
-    torch.set_num_threads(2)
-    checkpoints = Path(args.checkpoints)
-    data = Data.load(args.data_root, "tiny", progress=False)
-    (_, model, post), = load_runs(checkpoints, Path(args.uncertainty or checkpoints.parent / "uncertainty"), ["paper"])
+    args, data, runs = vio_demo(__doc__.split("\n\n")[0], ["paper"])
+    (_, model, post), = runs
     model.eval()
     samples = post.sample_stacked(args.samples, seed=0)
     groups: dict[str, list[str]] = {"all": list(samples)}

@@ -17,7 +17,6 @@ Printed, on a demo's output:
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -25,10 +24,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common import vio_demo  # noqa: E402
+
 from examples.vio_mha.evaluate import window_batches  # noqa: E402
 from examples.vio_mha.models.networks import YAW_OUTPUT, gyroscope_yaw  # noqa: E402
-from examples.vio_mha.pipeline import Data  # noqa: E402
-from examples.vio_mha.sweep import load_runs  # noqa: E402
 from examples.vio_mha.train import load_model  # noqa: E402
 from examples.vio_mha.uncertainty import sample_sequence  # noqa: E402
 
@@ -52,15 +51,7 @@ def outputs(model, seq) -> torch.Tensor:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data-root", default="vio_out/synthetic")
-    ap.add_argument("--checkpoints", default="vio_out/checkpoints")
-    ap.add_argument("--uncertainty", default=None, help="default: CHECKPOINTS/../uncertainty")
-    ap.add_argument("--samples", type=int, default=10)
-    args = ap.parse_args()
-    torch.set_num_threads(2)
-    checkpoints = Path(args.checkpoints)
-    data = Data.load(args.data_root, "tiny", progress=False)
+    args, data, runs = vio_demo(__doc__.split("\n\n")[0], ["main", "paper"])
     print("largest relative yaw per interval of each sign (rad)")
     for split in ("train", "val", "test"):
         for name, seq in getattr(data, split).items():
@@ -70,8 +61,7 @@ def main() -> int:
     top, bottom = float(train_yaw.max()), float(train_yaw.min())
     print(f"training range {bottom:+.4f} … {top:+.4f}")
 
-    model = load_model(checkpoints / "mha_nll.pt").eval()
-    runs = load_runs(checkpoints, Path(args.uncertainty or checkpoints.parent / "uncertainty"), ["main", "paper"])
+    model = load_model(Path(args.checkpoints) / "mha_nll.pt").eval()
     for name, seq in data.test.items():
         y = seq.targets.double()
         out = outputs(model, seq)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 import statistics
 import time
+from pathlib import Path
 from typing import Callable
 
 
@@ -59,3 +61,25 @@ def print_two_column_table(results: dict, headers: tuple[str, str], label_width:
             cols.append(f"{statistics.mean(v):8.3f} ± {spread:5.3f}")
         print(f"{label:<{label_width}} {cols[0]:>{widths[0]}} {cols[1]:>{widths[1]}}")
 
+
+
+def vio_demo(description: str, configs: list[str]) -> tuple[argparse.Namespace, object, list]:
+    """Parse the arguments of a benchmark that reads a finished VIO demo (``--data-root``, ``--checkpoints``,
+    ``--uncertainty``, default ``CHECKPOINTS/../uncertainty``, and ``--samples``), on 2 threads; returns
+    ``(args, data, runs)``: the demo's world (``pipeline.Data``, tiny preset) and ``sweep.load_runs`` of
+    ``configs`` — (configuration, model, posterior) each."""
+    import torch
+
+    from examples.vio_mha.pipeline import Data
+    from examples.vio_mha.sweep import load_runs
+
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--data-root", default="vio_out/synthetic")
+    ap.add_argument("--checkpoints", default="vio_out/checkpoints")
+    ap.add_argument("--uncertainty", default=None, help="default: CHECKPOINTS/../uncertainty")
+    ap.add_argument("--samples", type=int, default=10)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    checkpoints = Path(args.checkpoints)
+    data = Data.load(args.data_root, "tiny", progress=False)
+    return args, data, load_runs(checkpoints, Path(args.uncertainty or checkpoints.parent / "uncertainty"), configs)
