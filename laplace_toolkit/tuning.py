@@ -118,6 +118,13 @@ class TuneResult:
     objective: str = ""  # the strategy that set the result ("auto" names the one it chose)
     layer_prior_precision: dict[str, float] | None = None  # {layer: τ_l} with prior="layer" (τ: their geometric mean)
 
+    def __post_init__(self) -> None:
+        # the optimisers hand back NumPy or 0-d tensor scalars; the result holds plain floats, like the posterior
+        for name in ("scale", "prior_precision", "value", "initial_value", "noise_scale"):
+            setattr(self, name, float(getattr(self, name)))
+        if self.layer_prior_precision is not None:
+            self.layer_prior_precision = {k: float(v) for k, v in self.layer_prior_precision.items()}
+
 
 def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
     try:

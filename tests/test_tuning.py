@@ -286,3 +286,16 @@ def test_default_sampler_follows_the_cost_of_an_evaluation(monkeypatch):
     given = lt.tune(post, val, n_trials=3, objective="nll", progress=False,
                     sampler=optuna.samplers.RandomSampler(seed=0))
     assert given.sampler == "RandomSampler"
+
+
+@pytest.mark.parametrize("objective", ["loo", "cluster_loo", "evidence", "evidence+nll", "nll"])
+def test_the_result_holds_plain_floats_equal_to_the_posterior_s(objective):
+    """Whatever optimiser set them (SciPy's, Optuna's, a closed form), the result's numbers are Python floats
+    and the posterior's hyperparameters."""
+    post, val = problem()
+    r = lt.tune(post, None if objective in ("loo", "cluster_loo", "evidence") else val, objective=objective,
+                n_trials=4, progress=False)
+    numbers = (r.scale, r.prior_precision, r.noise_scale, r.value, r.initial_value)
+    assert [type(v) for v in numbers] == [float] * 5, [type(v) for v in numbers]
+    assert (r.scale, r.prior_precision, r.noise_scale) == (post.scale, post.prior_precision, post.noise_scale)
+    assert repr(r).count("np.") == 0
