@@ -3,7 +3,8 @@ and N (``scale``), one small function per strategy:
 
 - ``"loo"``: τ and σ² maximise the exact leave-one-out likelihood of the training data under the linearised network
   (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the exact Fisher of a Gaussian, or τ alone for a model
-  that predicts its own noise).
+  that predicts its own noise); with σ² tuned, τ is then raised halfway (in log τ) to :func:`largest_supported_prior`
+  (:data:`LOO_PRIOR_STEP`, :func:`toward_supported_prior`).
 - ``"cluster_loo"``: the same likelihood with :data:`CLUSTER_FOLDS` clusters of samples left out in turn, the
   samples the kernel puts close together (:mod:`.kernel_folds`), so that a left-out sample has no near-twin left.
 - ``"auto"`` without validation data (``tune(post)`` where the posterior holds the leave-one-out likelihood):
@@ -65,7 +66,8 @@ from .study import best_trial, run_study
 from .validation import OBJECTIVES, Objective, ValidationEvaluator, objective_function
 
 __all__ = ["CLUSTER_RATIO", "GP_MIN_EVALUATION_SECONDS", "INTERPOLATION_RATIO", "OBJECTIVES", "InterpolationWarning",
-           "TuneResult", "ValidationEvaluator", "default_sampler", "largest_supported_prior", "tune"]
+           "LOO_PRIOR_STEP", "TuneResult", "ValidationEvaluator", "default_sampler", "largest_supported_prior",
+           "toward_supported_prior", "tune"]
 
 #: the default sampler is Optuna's GPSampler when one objective evaluation takes at least this long, TPE when
 #: it is faster: GP's own cost, ≈ 0.1 s a trial on 2 cores, is then at most a fifth of the trial, while TPE's is
@@ -94,6 +96,11 @@ STRATEGIES = ("evidence", "loo", "cluster_loo", "evidence+nll", "loo+nll", "pred
 CLUSTER_FOLDS = 5
 #: ... and starts from a grid this many decades apart (each of its points costs O(R² r / K), not O(R·r))
 CLUSTER_GRID_DECADES = 1.0
+#: ``"loo"`` and ``"cluster_loo"`` with σ² tuned move the likelihood's τ this fraction of the way, in log τ, up to
+#: :func:`largest_supported_prior` (never down; 0 keeps the maximum): a likelihood of left-out training points asks
+#: for a wider prior than new points need (docs/tuning.md, "Raising the prior halfway to the one the weights
+#: support")
+LOO_PRIOR_STEP = 0.5
 #: ``"loo"`` starts its Nelder–Mead searches on a grid this many decades apart in τ and σ²
 LOO_GRID_DECADES = 0.5
 #: ... and from this many of the grid's local maxima, the best first
@@ -158,6 +165,16 @@ def largest_supported_prior(post: Posterior) -> float:
     sizes, norms = layer_statistics(post)
     weighted = sum(hp.layer_prior(layer) / hp.prior_precision * norms[layer] for layer in sizes)
     return sum(sizes.values()) / weighted if weighted > 0 else math.inf
+
+
+def toward_supported_prior(post: Posterior, tau: float, upper: float = math.inf, step: float | None = None) -> float:
+    """``τ^(1−step) · τ_max^step`` (``sqrt(τ · τ_max)`` at the default :data:`LOO_PRIOR_STEP` = 0.5) with ``τ_max`` =
+    :func:`largest_supported_prior`, at most ``upper``, where ``τ_max > τ``; else ``τ`` itself (never lowered)."""
+    step = LOO_PRIOR_STEP if step is None else float(step)
+    t_max = largest_supported_prior(post)
+    if step <= 0 or not math.isfinite(t_max) or t_max <= tau:
+        return tau
+    return min(tau * (t_max / tau) ** step, max(upper, tau))
 
 
 def _fit_predictive(search: SearchBox, ev: ValidationEvaluator, rows: Tensor | None,
@@ -310,7 +327,9 @@ def _tune_leave_one_out(search: SearchBox, folds: int | None = None) -> TuneResu
     best local maxima on a :data:`LOO_GRID_DECADES` grid over the search box (the surface can have several);
     ``"cluster_loo"`` with ``folds`` clusters of samples left out in turn, and σ² ≥ the MAP's training residual
     σ² (a left-out cluster is far from the others, where the epistemic variance outweighs any noise, so the
-    noise is bounded by what the fit left on its own data, as for ``"predictive"``)."""
+    noise is bounded by what the fit left on its own data, as for ``"predictive"``). With σ² tuned, the maximum's τ
+    is then raised :data:`LOO_PRIOR_STEP` of the way (in log τ) to :func:`largest_supported_prior`
+    (:func:`toward_supported_prior`), σ² kept; a model that predicts its own noise keeps the maximum."""
     post = search.posterior
     loo = leave_one_out(post, None if folds is None else min(folds, post.num_train))
     if folds is not None and search.learn_noise:
@@ -318,6 +337,10 @@ def _tune_leave_one_out(search: SearchBox, folds: int | None = None) -> TuneResu
         search = replace(search, noise_bounds=(min(n_hi, max(n_lo, post.residual_noise_scale())), n_hi))
     initial = -loo.log_likelihood(post.prior_precision, post.noise_scale)
     tau, s2, value = _loo_maximum(search, loo)
+    if search.learn_noise:
+        raised = toward_supported_prior(post, tau, search.prior_bounds[1])
+        if raised != tau:
+            tau, value = raised, -loo.log_likelihood(raised, s2)
     post.prior_precision, post.noise_scale = tau, s2
     return TuneResult(post.scale, tau, value, initial, None, s2, objective="loo" if folds is None else "cluster_loo",
                       layer_prior_precision=_layer_priors(post))

@@ -88,7 +88,8 @@ def test_matches_a_refit_with_a_prior_per_layer():
                                rtol=1e-9, atol=1e-9)
 
 
-def test_tune_loo_finds_the_maximum_of_a_dense_grid():
+def test_tune_loo_finds_the_maximum_of_a_dense_grid(monkeypatch):
+    monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.0)  # the maximum itself (the step: its own test below)
     model, loader, x, y = _problem(seed=3)
     post = _fit(model, loader)
     loo = leave_one_out(post)
@@ -170,7 +171,8 @@ def test_as_many_folds_as_samples_is_the_leave_one_out_likelihood():
                                leave_one_out(post).log_likelihood(0.7, 0.4), rtol=1e-9, atol=1e-9)
 
 
-def test_tune_cluster_loo_finds_the_maximum_of_a_dense_grid():
+def test_tune_cluster_loo_finds_the_maximum_of_a_dense_grid(monkeypatch):
+    monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.0)
     model, loader, x, y = _problem(seed=3)
     post = _fit(model, loader)
     result = lt.tune(post, objective="cluster_loo", progress=False)
@@ -180,3 +182,30 @@ def test_tune_cluster_loo_finds_the_maximum_of_a_dense_grid():
     grid = [loo.log_likelihood(10 ** a, 10 ** b) for a in torch.linspace(-4, 4, 33).tolist()
             for b in torch.linspace(-3, 1, 17).tolist()]
     assert -result.value >= max(grid) - 1e-6
+
+
+@pytest.mark.parametrize("objective,seed,n,moves", [("loo", 0, 12, True), ("cluster_loo", 0, 12, True),
+                                                   ("cluster_loo", 3, 24, False)])
+def test_the_maximum_s_prior_is_raised_halfway_to_the_largest_supported_one(monkeypatch, objective, seed, n, moves):
+    """With σ² tuned, ``tune(post)`` moves the likelihood's τ̂ up to ``τ̂ (τ_max / τ̂)^step`` with ``τ_max = P / ‖θ*‖²``
+    (brute force from the MAP's weights), σ² kept and the value the likelihood's at the final point; a τ̂ above
+    τ_max stays."""
+    model, loader, x, y = _problem(seed=seed, n=n)
+    monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.0)
+    at_maximum = lt.tune(_fit(model, loader), objective=objective, progress=False)
+    theta = torch.cat([p.detach().reshape(-1) for p in model.parameters()])
+    t_max = theta.numel() / float(theta.pow(2).sum())
+    tau = at_maximum.prior_precision
+    assert (t_max > tau) == moves
+    for step in (0.5, 0.25):
+        monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", step)
+        post = _fit(model, loader)
+        result = lt.tune(post, objective=objective, progress=False)
+        expected = tau * (t_max / tau) ** step if moves else tau
+        assert result.prior_precision == pytest.approx(expected, rel=1e-9)
+        assert (result.noise_scale, result.objective) == (at_maximum.noise_scale, objective)
+        folds = None if objective == "loo" else min(lt.tuning.CLUSTER_FOLDS, post.num_train)
+        torch.testing.assert_close(-result.value, leave_one_out(post, folds).log_likelihood(result.prior_precision,
+                                                                                           result.noise_scale))
+    assert lt.tuning.toward_supported_prior(post, t_max / 4, step=0.5) == pytest.approx(t_max / 2, rel=1e-9)
+    assert lt.tuning.toward_supported_prior(post, 2 * t_max) == 2 * t_max
