@@ -16,7 +16,10 @@ for the frame pair; both — with the means frozen, and all are judged on the te
   per output;
 - per vision corruption, on the intervals it hit: the predicted noise std degraded / nominal (mean over the
   six outputs, and tz), beside the error ratio on tz; and first, the root-mean-square error degraded /
-  nominal per output there — what an honest std could rise by.
+  nominal per output there — what an honest std could rise by;
+- before the fits, on the nominal test frames and on the mixed validation windows the noise is fitted on: each
+  output's Spearman(|error|, |predicted motion|) and Spearman(|error|, |true motion|), which say whether a motion
+  gain learnt on validation can carry to the test sequences (only where the two splits agree in sign).
 
 **Tuning landscape** (``--posterior``): the demo's posterior (``uncertainty/main/posterior.pt``) re-tuned from the
 fit's default (N, τ) by validation NLL with ``--tune-trials`` Optuna trials, the same objective and samples
@@ -126,8 +129,13 @@ def noise_features(args) -> None:
         ceiling.append(f"{cond} {rms.mean():.3f} ({' '.join(f'{x:.2f}' for x in rms)})")
     print("rms error degraded / nominal on the hit intervals, mean over the outputs (per output) — what an honest "
           f"std can rise by: {'; '.join(ceiling)}")
-    rho_mu = [spearmanr(r_nom[:, d].abs(), x_nom["mu"][:, d].abs())[0] for d in range(6)]
-    print(f"nominal test frames: Spearman(|error|, |predicted motion|) {' '.join(f'{v:+.2f}' for v in rho_mu)}")
+    # the same on the validation windows the noise is fitted on, and against the true motion |y| = |μ − r| on both:
+    # a gain fitted on validation carries to the test frames only where the two agree in sign
+    for frames, x, r in (("nominal test", x_nom, r_nom), ("mixed validation", fit_x, fit_r)):
+        on_mu = [spearmanr(r[:, d].abs(), x["mu"][:, d].abs())[0] for d in range(6)]
+        on_true = [spearmanr(r[:, d].abs(), (x["mu"][:, d] - r[:, d]).abs())[0] for d in range(6)]
+        print(f"{frames} frames: Spearman(|error|, |predicted motion|) {' '.join(f'{v:+.2f}' for v in on_mu)}; "
+              f"(|error|, |true motion|) {' '.join(f'{v:+.2f}' for v in on_true)}")
     print("noise head refitted from each feature set (mha_nll, means frozen; test sequences)")
     for name in FEATURE_SETS:
         if name == "motion":  # the motion power law alone (fit_noise_head adds the sensor features since)
