@@ -127,6 +127,7 @@ class SearchBox:
         return 10.0 ** z[0], 10.0 ** z[1] if self.learn_noise else self.posterior.noise_scale
 
     def clip(self, tau: float, s2: float) -> list[float]:
+        """``[log10 τ, log10 σ²]`` clipped to the box's bounds."""
         return [min(max(math.log10(v), lo), hi) for v, (lo, hi) in zip((tau, s2), self.bounds)]
 
     def minimise(self, f: Callable[[float, float], float], starts: list[tuple[float, float]],

@@ -82,6 +82,7 @@ class OutputCurvature:
         return [_combine([p[i] for p in self.pieces], weights) for i in range(len(self.pieces[0]))]
 
     def state_dict(self) -> dict:
+        """Every output's curvature pieces and the noise precisions, for saving."""
         return {"pieces": [[b.state_dict() for b in p] for p in self.pieces], "precision": self.precision}
 
 

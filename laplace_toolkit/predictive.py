@@ -163,6 +163,7 @@ class StreamingMoments:
         return torch.einsum("tbk,tbl->bkl", d, d)
 
     def add(self, outputs: Tensor) -> None:
+        """Add a chunk ``[k, B, ...]``: its mean and squared deviations merged into the running ones."""
         k = outputs.shape[0]
         mean_b = outputs.mean(0)
         m2_b = self._squares(outputs - mean_b)
@@ -203,6 +204,8 @@ class PredictionAccumulator:
         self.noise_sum: Tensor | None = None
 
     def add(self, outputs: Tensor) -> None:
+        """Add a chunk of sampled outputs ``[k, B, ...]``: the likelihood's means into the moments, its noise into
+        the running sum."""
         s = sampled_moments(self.likelihood, outputs, self.noise_variance)
         self.means.add(s.mean)
         if self.cross is not None:

@@ -89,7 +89,10 @@ class Evaluator(Protocol):
 
     posterior: Any
 
-    def evaluate(self, scale: float, prior_precision: float, fn: Callable, report: Any = None) -> float: ...
+    def evaluate(self, scale: float, prior_precision: float, fn: Callable, report: Any = None) -> float:
+        """The objective ``fn`` at (N, τ) over the validation set (``report(value_so_far, step)`` after each batch, for
+        pruning)."""
+        ...
 
 
 def run_study(evaluator: Evaluator, fn: Callable, n_trials: int,

@@ -1,5 +1,6 @@
 """The package's layout: no import circle anywhere in laplace_toolkit (TYPE_CHECKING and function-level imports
-included), and no module of the curvature package over 350 lines."""
+included), no module of the curvature package over 350 lines, and a docstring on every public function, class and
+method (its own, or one inherited from the class it overrides)."""
 
 import ast
 from pathlib import Path
@@ -56,3 +57,37 @@ def test_the_package_has_no_import_circle():
 def test_no_curvature_module_is_over_350_lines():
     sizes = {str(p): len(p.read_text().splitlines()) for m, p in _modules().items() if m.startswith(SCOPE)}
     assert sizes and all(n <= 350 for n in sizes.values()), {p: n for p, n in sizes.items() if n > 350}
+
+
+def _undocumented() -> list[str]:
+    """Public functions, classes and methods of the package without a docstring of their own or one inherited
+    through the class hierarchy (``inspect.getdoc``)."""
+    import importlib
+    import inspect
+
+    missing = []
+    for name in sorted(_modules()):
+        module = importlib.import_module(name)
+        for attr, obj in vars(module).items():
+            if attr.startswith("_") or getattr(obj, "__module__", None) != name:
+                continue
+            if (inspect.isfunction(obj) or inspect.isclass(obj)) and not inspect.getdoc(obj):
+                missing.append(f"{name}.{attr}")
+            if inspect.isclass(obj):
+                missing += [f"{name}.{attr}.{m}" for m, f in vars(obj).items()
+                            if not m.startswith("_") and inspect.isfunction(f) and not inspect.getdoc(getattr(obj, m))]
+    return missing
+
+
+def test_every_public_function_and_method_has_a_docstring():
+    assert _undocumented() == []
+
+
+def test_the_docstring_check_finds_an_undocumented_method(monkeypatch):
+    import laplace_toolkit.curvature.blocks as blocks
+
+    def bare(self):
+        return None
+
+    monkeypatch.setattr(blocks.DiagonalBlock, "bare", bare, raising=False)
+    assert _undocumented() == ["laplace_toolkit.curvature.blocks.DiagonalBlock.bare"]

@@ -58,15 +58,20 @@ class DiagonalAccumulator:
         self.bypassed: set[str] = set()
 
     def add_tap(self, tap: Tap, ws: Sequence[float]) -> None:
+        """Add ``Σ_k w_k Σ_n ĝ²`` of one tap's parameters (its rule's closed form) to their sums."""
         kernels.add_squared_gradients(tap, ws, self.sums)
 
     def add_taps(self, taps: TapSet, output: Tensor, vectors: Tensor, ws: Sequence[float]) -> None:
+        """One batch's taps: the backward pass of ``vectors`` ``[K, B, ...]`` through ``output``, then each used
+        tap's squared gradients."""
         taps.backward(output, vectors)
         for tap in taps.taps:
             if tap.inputs:  # an op not used in this forward has no curvature
                 self.add_tap(tap, ws)
 
     def add_rest(self, taps: TapSet, inputs: Inputs, vectors: Tensor, ws: Sequence[float]) -> None:
+        """The squared per-sample gradients of the parameters no tap covers (and of bypassed taps), by
+        ``torch.func``."""
         bypassed = [n for n in taps.bypassed_names() if n not in self.leftover]
         self.bypassed.update(bypassed)
         names = self.leftover + bypassed
@@ -76,9 +81,11 @@ class DiagonalAccumulator:
                 self.sums[n] += s
 
     def all_reduce(self) -> None:
+        """Sum the squared-gradient sums over the ranks of ``torch.distributed``."""
         _all_reduce(list(self.sums.values()))
 
     def blocks(self, count: int, exclude: Collection[str] = ()) -> list[Block]:
+        """One :class:`~.blocks.DiagonalBlock`, ``f = sums / count``, of every parameter not in ``exclude``."""
         rest = {n: self.sums[n].div_(count) for n in self.names if n not in exclude}
         for n, f in rest.items():
             _finite(f, f"the Fisher of parameter '{n}' contains NaN or inf (are the inputs finite?)")
@@ -95,12 +102,16 @@ class KroneckerAccumulator(DiagonalAccumulator):
         self.factors: dict[int, kernels.KroneckerSums] = {}
 
     def add_tap(self, tap: Tap, ws: Sequence[float]) -> None:
+        """Add a linear-map tap's Kronecker factors ``Σ aᵀa`` and ``Σ_k w_k gᵀg``; any other tap's squared
+        gradients."""
         if tap.kfac:
             self.factors[id(tap)] = kernels.add_kronecker_factors(tap, ws, self.factors.get(id(tap)))
         else:
             super().add_tap(tap, ws)
 
     def all_reduce(self) -> None:
+        """Sum the diagonal sums and every layer's factors (with their row counts) over the ranks; every rank must
+        have run every factored layer."""
         super().all_reduce()
         rank = torch.distributed.get_rank()
         for tap in self.kfac_taps:
@@ -114,6 +125,7 @@ class KroneckerAccumulator(DiagonalAccumulator):
             sums.rows = float(rows)
 
     def blocks(self, count: int, exclude: Collection[str] = ()) -> list[Block]:
+        """A :class:`~.blocks.KroneckerBlock` ``A ⊗ G`` per factored layer, one diagonal block for the rest."""
         shapes = {n: p.shape for n, p in self.model.named_parameters()}
         kron: list[Block] = []
         in_kfac: set[str] = set()
@@ -149,18 +161,22 @@ class DenseAccumulator:
         self.F = torch.zeros(total, total, dtype=params[names[0]].dtype, device=params[names[0]].device)
 
     def add_taps(self, taps: TapSet, output: Tensor, vectors: Tensor, ws: Sequence[float]) -> None:
+        """Nothing: the dense Fisher takes every gradient in :meth:`add_rest`."""
         pass  # every gradient comes from torch.func, after the forward graph is freed
 
     def add_rest(self, taps: TapSet, inputs: Inputs, vectors: Tensor, ws: Sequence[float]) -> None:
+        """``F += Σ_k w_k Σ_n ĝ_nk ĝ_nkᵀ`` ``[P, P]`` from ``torch.func`` per-sample gradients ``[K, B, P]``."""
         wt = torch.tensor(ws, dtype=vectors.dtype, device=vectors.device)
         g = fallback.per_sample_gradients(self.model, self.names, inputs, vectors)  # [K, B, P]
         g = (g * wt.sqrt().view(-1, 1, 1)).reshape(-1, g.shape[-1])
         self.F.addmm_(g.T, g)
 
     def all_reduce(self) -> None:
+        """Sum ``F`` over the ranks of ``torch.distributed``."""
         torch.distributed.all_reduce(self.F)
 
     def blocks(self, count: int) -> list[Block]:
+        """One :class:`~.blocks.FullBlock` of ``F / count``."""
         return [FullBlock(self.names, self.shapes, _finite(self.F / count, "the dense Fisher contains NaN or inf"))]
 
 

@@ -33,6 +33,7 @@ class DiagonalBlock:
         return list(self.fisher)
 
     def fisher_diagonal(self) -> dict[str, Tensor]:
+        """``{name: f}``, each shaped like its parameter."""
         return dict(self.fisher)
 
     def precision_of(self, name: str, scale: float, prior: float) -> Tensor:
@@ -41,6 +42,7 @@ class DiagonalBlock:
         return scale * self.fisher[name] + prior * ratio
 
     def variance(self, scale: float, prior: float) -> dict[str, Tensor]:
+        """``{name: 1 / (N·f + τ·ρ)}``, each shaped like its parameter."""
         return {n: 1.0 / self.precision_of(n, scale, prior) for n in self.fisher}
 
     def noise(self, n: int, generator: torch.Generator) -> dict[str, Tensor]:
@@ -70,6 +72,7 @@ class DiagonalBlock:
         return replace(self, prior_ratio={n: float(ratios[n]) for n in self.fisher})
 
     def state_dict(self) -> dict:
+        """The Fisher diagonal, for :func:`~laplace_toolkit.persistence.save_posterior`."""
         return {"kind": "diag", "fisher": dict(self.fisher)}
 
     @classmethod
@@ -152,6 +155,8 @@ class KroneckerBlock:
         return self._split((self.Q_G ** 2) @ inv @ (self.Q_A ** 2).T)
 
     def noise(self, n: int, generator: torch.Generator) -> dict[str, Tensor]:
+        """Standard-normal draws ``[n, out, in(+1)]`` for the weight and the bias together (the bias the last
+        column, as in ``A``), under the weight's name."""
         shape = (n, self.G.shape[0], self.A.shape[0])
         return {self.weight: torch.randn(shape, generator=generator, dtype=self.A.dtype).to(self.A.device)}
 
@@ -170,6 +175,7 @@ class KroneckerBlock:
         return (R ** 2 / self._eig_precision(scale, prior)).flatten(1).sum(1).to(jac[self.weight])
 
     def log_det_precision(self, scale: float, prior: float) -> Tensor:
+        """``log det(N·(A ⊗ G) + τR) = Σ_ij log(N·λ_G,i λ_A,j + τ·ρ_ij)`` from the factors' eigenvalues."""
         return torch.log(self._eig_precision(scale, prior)).sum()
 
     def log_det_layer_prior(self, scale: Tensor, priors: dict[str, Tensor]) -> Tensor:
@@ -188,6 +194,7 @@ class KroneckerBlock:
         return block
 
     def state_dict(self) -> dict:
+        """The factors and their eigendecompositions, so that loading decomposes nothing."""
         return {"kind": "kfac", "label": self.label, "weight": self.weight, "bias": self.bias,
                 "weight_shape": list(self.weight_shape), "A": self.A, "G": self.G,
                 "lam_A": self.lam_A, "Q_A": self.Q_A, "lam_G": self.lam_G, "Q_G": self.Q_G}
@@ -242,6 +249,7 @@ class FullBlock:
         return torch.cat([d[n].reshape(d[n].shape[0], -1) for n in self._names], dim=1)
 
     def fisher_diagonal(self) -> dict[str, Tensor]:
+        """``{name: diag F}`` split back into the parameters' shapes."""
         return self._split(torch.diagonal(self.F).clone())
 
     def variance(self, scale: float, prior: float) -> dict[str, Tensor]:
@@ -249,6 +257,7 @@ class FullBlock:
         return self._split((self.Q ** 2) @ (1.0 / (scale * self.lam + prior)))
 
     def noise(self, n: int, generator: torch.Generator) -> dict[str, Tensor]:
+        """Standard-normal draws ``[n, P]`` over the block's flattened parameters."""
         return {"__full__": torch.randn((n, self.F.shape[0]), generator=generator, dtype=self.F.dtype
                                         ).to(self.F.device)}
 
@@ -262,6 +271,7 @@ class FullBlock:
         return (JQ ** 2 / (scale * self.lam + prior)).sum(1).to(next(iter(jac.values())))
 
     def log_det_precision(self, scale: float, prior: float) -> Tensor:
+        """``log det(N·F + τR) = Σ_i log(N·λ_i + τ)`` (plus the prior ratios' offset) from ``F``'s eigenvalues."""
         return torch.log(scale * self.lam + prior).sum() + self.log_det_offset
 
     def _ratio_vector(self, ratios: dict[str, float]) -> Tensor:
@@ -291,6 +301,7 @@ class FullBlock:
         return block
 
     def state_dict(self) -> dict:
+        """``F`` and its eigendecomposition, so that loading decomposes nothing."""
         lam, Q = self.base_eig
         return {"kind": "full", "names": list(self._names), "shapes": [list(s) for s in self.shapes],
                 "F": self.F, "lam": lam, "Q": Q}

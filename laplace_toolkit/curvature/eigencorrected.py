@@ -61,6 +61,7 @@ class EigenCorrectedBlock(KroneckerBlock):
         return self._split((self.Q_G ** 2) @ self.eigenvalues @ (self.Q_A ** 2).T)
 
     def state_dict(self) -> dict:
+        """The Kronecker block's state and the corrected eigenvalues ``[out, in]``."""
         return {**super().state_dict(), "kind": "ekfac", "eigenvalues": self.eigenvalues}
 
     @classmethod
@@ -86,6 +87,8 @@ class EigenvalueAccumulator:
         self.sums = {b.weight: b.Q_G.new_zeros(b.Q_G.shape[0], b.Q_A.shape[0]) for b in kron.values()}
 
     def add_taps(self, taps: TapSet, output: Tensor, vectors: Tensor, ws: Sequence[float]) -> None:
+        """One batch: ``Σ_k w_k Σ_n (Q_Gᵀ ĝ_nk Q_A)²`` of every Kronecker layer, from the taps' rotated inputs and
+        output gradients."""
         taps.backward(output, vectors)
         for tap, block in self.layers:
             if tap.inputs and not tap.bypassed:
@@ -93,9 +96,11 @@ class EigenvalueAccumulator:
                 linear_squared(a, g, ws, self.sums[block.weight], None)  # Σ_k w_k Σ_n (Σ_s g̃_s ã_sᵀ)²
 
     def add_rest(self, *args: object) -> None:
+        """Nothing: the parameters outside the Kronecker blocks keep the first pass's diagonal."""
         pass  # the diagonal parameters keep the first pass's curvature
 
     def all_reduce(self) -> None:
+        """Sum the corrected eigenvalue sums over the ranks of ``torch.distributed``."""
         for t in self.sums.values():
             torch.distributed.all_reduce(t)
 

@@ -69,6 +69,8 @@ class LinearisationPoint:
     sample_shape: tuple[int, ...]
 
     def state_dict(self) -> dict:
+        """The MAP's outputs, weights and targets per row, for
+        :func:`~laplace_toolkit.persistence.save_posterior`."""
         return {"outputs": self.outputs, "weights": self.weights, "targets": self.targets,
                 "sample_shape": list(self.sample_shape)}
 
@@ -131,6 +133,7 @@ class LowRankBlock:
         return a, ((rows ** 2).sum(-1) - (a ** 2).sum(-1)).clamp_min(0.0)
 
     def fisher_diagonal(self) -> dict[str, Tensor]:
+        """``{name: diag(UᵀU)}``, the column sums of ``U²`` split into the parameters' shapes."""
         return self._split((self.U.double() ** 2).sum(0))
 
     def variance(self, scale: float, prior: float) -> dict[str, Tensor]:
@@ -140,6 +143,7 @@ class LowRankBlock:
         return self._split(v if self.d is None else v * self.d ** 2)
 
     def noise(self, n: int, generator: torch.Generator) -> dict[str, Tensor]:
+        """Standard-normal draws ``[n, P]`` over the block's flattened parameters."""
         return {"__lowrank__": torch.randn((n, self.num_params), generator=generator, dtype=self.U.dtype
                                            ).to(self.U.device)}
 
@@ -189,6 +193,7 @@ class LowRankBlock:
         return block
 
     def state_dict(self) -> dict:
+        """``U``, its thin eigendecomposition, the residuals and the linearisation point."""
         base = self.base_eig if self.base_eig is not None else thin_eigenpairs(self.U)
         return {"kind": "lowrank", "names": list(self._names), "shapes": [list(s) for s in self.shapes],
                 "U": self.U, "lam": base[0], "W": base[1], "residuals": self.residuals,
@@ -220,9 +225,12 @@ class RowAccumulator:
         self.count = 0
 
     def add_taps(self, taps: TapSet, output: Tensor, vectors: Tensor, ws: Sequence[float]) -> None:
+        """Nothing: the rows come from ``torch.func`` in :meth:`add_rest`."""
         pass  # every gradient comes from torch.func, after the forward graph is freed
 
     def add_rest(self, taps: TapSet, inputs: Inputs, vectors: Tensor, ws: Sequence[float]) -> None:
+        """Append the rows ``sqrt(w_k) ĝ_nk`` ``[B·K, P]`` of one batch (refused past :data:`LOWRANK_MAX_ROWS` rows
+        or :data:`LOWRANK_MAX_ELEMENTS` elements)."""
         new = vectors.shape[0] * vectors.shape[1]  # backward vectors × samples, checked before they are computed
         if self.count + new > LOWRANK_MAX_ROWS or (self.count + new) * self.total > LOWRANK_MAX_ELEMENTS:
             raise RowLimitError(
@@ -258,10 +266,13 @@ class RowAccumulator:
         self.sample_shape = tuple(output.shape[1:])
 
     def all_reduce(self) -> None:
+        """Refused: the rows differ per rank and are not gathered."""
         raise NotImplementedError("structure='lowrank' under torch.distributed: its rows differ per rank and are "
                                   "not gathered; use structure='full' or 'kfac' there")
 
     def blocks(self, count: int) -> list[LowRankBlock]:
+        """One :class:`LowRankBlock` of ``U = rows / sqrt(count)``, with the residuals and linearisation point when
+        every batch gave them."""
         U = torch.cat(self.rows) / count ** 0.5
         if not torch.isfinite(U).all():
             raise FloatingPointError("the Fisher's gradient rows contain NaN or inf")

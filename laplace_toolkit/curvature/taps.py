@@ -49,6 +49,7 @@ class Tap:
         self.keep_graph = False  # record inputs and output gradients with their autograd graph (TapSet.keep_graph)
 
     def clear(self) -> None:
+        """Forget every recorded forward call and gradient (before the next batch)."""
         self.inputs, self.positions, self.outputs, self.versions, self.grads = [], [], [], [], []
         self._rows = None
         self.transforms = []
@@ -119,6 +120,7 @@ class TapSet:
         self.keep_graph = keep_graph
 
     def clear(self) -> None:
+        """Clear every tap."""
         for t in self.taps:
             t.clear()
 
@@ -139,6 +141,7 @@ class TapSet:
         return [n for t in self.taps if t.bypassed for n in t.names.values()]
 
     def new_vector(self) -> None:
+        """Start a new backward vector: each tap gets an empty dict for its output gradients."""
         for t in self.taps:
             t.grads.append({})
 
@@ -189,6 +192,7 @@ class TapSet:
         return out
 
     def add(self, tap: Tap) -> Tap:
+        """Register ``tap`` (and the parameters it covers); returns it."""
         tap.keep_graph = self.keep_graph
         self.taps.append(tap)
         self.covered.update(tap.names.values())

@@ -81,19 +81,27 @@ class LinearRule(LayerRule):
     kronecker = True
 
     def record(self, module: nn.Module, args: tuple, output: Tensor) -> tuple[Tensor, ToPositions]:
+        """The input ``x`` ``[B, *, in]`` as rows ``[B, S, in]`` (S the product of the middle dimensions; a 1-D
+        input ``[B]`` as ``[B, 1, 1]``), and the same flattening for ``∂/∂output``."""
         x = args[0]
         return (_rows(x) if x.dim() > 1 else x[:, None, None]), _rows
 
     def per_sample_gradients(self, module: nn.Module, a: Tensor, g: Tensor) -> dict[str, Tensor]:
+        """``ĝ_W = Σ_s g_s a_sᵀ`` ``[K, B, out, in]`` and ``ĝ_b = Σ_s g_s`` ``[K, B, out]`` from ``a`` ``[B, S, in]``
+        and ``g`` ``[K, B, S, out]``."""
         return {"weight": weight_gradients(a, g), "bias": g.sum(2)}
 
     def add_squared_gradients(self, module: nn.Module, a: Tensor, gs: Tensor, ws: Sequence[float],
                               sums: dict[str, Tensor]) -> None:
+        """``sums["weight"] += Σ_k w_k Σ_n ĝ_W²`` and ``sums["bias"] += Σ_k w_k Σ_n ĝ_b²`` (in place), from
+        ``a`` ``[B, S, in]`` and ``gs`` ``[K, B, S, out]``; for S = 1 without forming ``ĝ_W``."""
         W = sums["weight"].view(gs.shape[-1], a.shape[-1]) if "weight" in sums else \
             a.new_zeros(gs.shape[-1], a.shape[-1])
         linear_squared(a, gs, ws, W, sums.get("bias"))
 
     def jacobian_piece(self, module: nn.Module, a: Tensor, g: Tensor, roles: Sequence[str]) -> JacobianPiece:
+        """``{role: σ²} ↦ Σ_ij σ²_ij ĝ_W,ij² + Σ_i σ²_i ĝ_b,i²`` ``[K, B]`` over the roles in ``roles`` (for S = 1 one
+        contraction of ``g²``, ``σ²_W`` and ``a²``)."""
         out_dim, in_dim = g.shape[-1], a.shape[-1]
         with_w, with_b = "weight" in roles, "bias" in roles
         single = a.shape[1] == 1  # ĝ_W an outer product: Σ_ij σ²_ij g²_i a²_j, one contraction
@@ -113,6 +121,8 @@ class LinearRule(LayerRule):
 
     def jacobian_covariance_piece(self, module: nn.Module, a: Tensor, g: Tensor,
                                   roles: Sequence[str]) -> JacobianCovariancePiece:
+        """``{role: σ²} ↦ Σ_p σ²_p ĝ_kp ĝ_lp`` ``[B, K, K]`` over the roles in ``roles`` (the weight's share by
+        :func:`gradient_gram`, in memory-bounded chunks)."""
         gb = g.sum(2)  # [K, B, out]: the bias's ĝ
 
         def piece(variances: dict[str, Tensor]) -> Tensor:
