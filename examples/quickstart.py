@@ -27,6 +27,7 @@ from laplace_toolkit.plots import plot_band, plot_evidence_landscape
 
 
 def make_data(n: int = 300, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x`` ``[n, 1]`` uniform on [0, 3] ∪ [5, 8] (half each) and ``y = sin(x) + 0.1·ε`` ``[n, 1]``."""
     g = torch.Generator().manual_seed(seed)
     x = torch.cat([torch.rand(n // 2, 1, generator=g) * 3, torch.rand(n - n // 2, 1, generator=g) * 3 + 5])
     y = torch.sin(x) + 0.1 * torch.randn(x.shape, generator=g)
@@ -40,6 +41,8 @@ def split_validation(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, ..
 
 
 def train(x: torch.Tensor, y: torch.Tensor, epochs: int = 1500, seed: int = 0) -> nn.Module:
+    """The ``1 → 50 → 50 → 1`` tanh MLP trained full-batch by Adam on the Gaussian loss (the MAP the posterior
+    is fitted around)."""
     torch.manual_seed(seed)
     model = nn.Sequential(OrderedDict(
         fc1=nn.Linear(1, 50), act1=nn.Tanh(), fc2=nn.Linear(50, 50), act2=nn.Tanh(), head=nn.Linear(50, 1)))
@@ -53,10 +56,12 @@ def train(x: torch.Tensor, y: torch.Tensor, epochs: int = 1500, seed: int = 0) -
 
 
 def loader(x: torch.Tensor, y: torch.Tensor, batch: int = 64) -> list:
+    """``(x, y)`` in batches of ``batch``: any iterable of ``(inputs, targets)`` is a loader to the library."""
     return [(x[i:i + batch], y[i:i + batch]) for i in range(0, len(x), batch)]
 
 
 def test_nll(post: lt.Posterior, x: torch.Tensor, y: torch.Tensor, method: str | None = None) -> float:
+    """Mean Gaussian NLL of ``y`` under the predictive ``N(mean, total_variance)`` at ``x``."""
     pred = post.predict(x, method=method)
     return float(lt.metrics.gaussian_nll(pred.mean, pred.total_variance, y))
 
@@ -71,6 +76,7 @@ def grid_best_nll(post: lt.Posterior, x: torch.Tensor, y: torch.Tensor, points: 
 
 
 def main(argv: list[str] | None = None) -> dict:
+    """Train, fit, tune, draw both figures; returns the test NLLs and each panel's mean predictive std per region."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("quickstart.png"), help="band figure (PNG)")
     ap.add_argument("--landscape", type=Path, default=Path("quickstart_tuning.png"),

@@ -107,7 +107,7 @@ def cmd_uncertainty(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from .sweep import load_runs, parse_sets, run_sweep, sweep_markdown
+    from .sweep import load_runs, parse_sets, run_sweep, sweep_markdown, with_sweep_samples
 
     sets = parse_sets(args.set)
     if sets and not args.corruption:
@@ -116,6 +116,8 @@ def cmd_sweep(args) -> int:
     checkpoints = Path(args.checkpoints)
     posteriors = Path(args.uncertainty) if args.uncertainty else checkpoints.parent / "uncertainty"
     runs = load_runs(checkpoints, posteriors, args.configs, args.device)
+    if args.samples is None:
+        runs = with_sweep_samples(runs)
     report = run_sweep(data, runs, Path(args.out), args.corruption, sets, samples=args.samples,
                        progress=not args.quiet)
     print(sweep_markdown(report))
@@ -258,7 +260,8 @@ def add_pipeline_commands(sub) -> None:
     p.add_argument("--corruption", help="one corruption of data/degrade.py's SWEEP (default: all)")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE",
                    help="with --corruption: evaluate it with this Degradation field set (repeatable)")
-    p.add_argument("--samples", type=int, help="posterior samples per prediction (default: the configuration's)")
+    p.add_argument("--samples", type=int, help="posterior samples per prediction, every configuration (default: "
+                   "sweep.FULL_SWEEP_SAMPLES, the paper's experiment at T = 30, else the configuration's)")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("demo", help="everything on the synthetic world with the tiny preset; writes report.md")

@@ -146,7 +146,8 @@ def write_report(out: Path, ev: Evaluation, unc: dict[str, dict], timings: dict,
     if sweep is not None:
         lines += ["## Severity sweep", "",
                   f"The saved posteriors (no refit) under each corruption at several severities, "
-                  f"{sweep['samples'] or 'the configuration’s'} posterior samples per prediction; one point per "
+                  f"{', '.join(f'{k} ({n})' for n, k in sweep['samples'].items())} posterior samples per "
+                  "prediction; one point per "
                   "corruption × severity × output (`sweep/sweep.json`). On the diagonal the std widens exactly as "
                   "much as the error grows.", "", "![sweep](sweep/sweep.png)", ""]
         lines += [f"![Fig. 5 {k}](sweep/{v['file']})" for k, v in sweep["fig5"].items()]

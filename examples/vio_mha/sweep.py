@@ -30,6 +30,11 @@ DEMO_SWEEP = {"occlusion": (376.0,), "missing_images": (10,), "gyro_bias": (0.05
 #: posterior samples per prediction in the demo's reduced sweep (``demo --quick``: the quick one)
 DEMO_SWEEP_SAMPLES = 10
 QUICK_SWEEP_SAMPLES = 4
+#: posterior samples per prediction in the full sweep (the ``sweep`` command without ``--samples``) by
+#: configuration, the others at their saved configuration's: the paper's experiment at the paper's T = 30, whose
+#: epistemic ratios are the sweep's smallest effects (docs/vio.md: Spearman over the vision cells 0.48 with 10
+#: samples, 0.53 with 30)
+FULL_SWEEP_SAMPLES = {"paper": 30}
 #: a cell is judged (z-score range, tracking) from this many hit intervals up
 MIN_INTERVALS = 100
 VISION = ("occlusion", "noise_blur", "missing_images")
@@ -55,6 +60,13 @@ def load_runs(checkpoints: Path, posteriors: Path, names: list[str], device: str
         model = load_model(checkpoints / f"{config.checkpoint}.pt", device)
         runs.append((config, model, lt.load_posterior(folder / "posterior.pt", model)))
     return runs
+
+
+def with_sweep_samples(runs: list[tuple[UncertaintyConfig, torch.nn.Module, object]],
+                       samples: dict[str, int] = FULL_SWEEP_SAMPLES
+                       ) -> list[tuple[UncertaintyConfig, torch.nn.Module, object]]:
+    """``runs`` with each configuration's ``samples`` replaced by ``samples[name]`` where it names one."""
+    return [(replace(c, samples=samples.get(c.name, c.samples)), m, p) for c, m, p in runs]
 
 
 def parse_sets(items: list[str] | None) -> dict[str, float]:
@@ -122,7 +134,8 @@ def run_sweep(data, runs: list[tuple[UncertaintyConfig, torch.nn.Module, object]
               nominal_items: dict[str, list] | None = None) -> dict:
     """Evaluate every (configuration, model, posterior) of ``runs`` on every cell of :func:`sweep_cells`;
     writes ``sweep.json``, ``sweep.png`` and, per configuration, ``fig5_<name>.png`` (z and pitch std per
-    error bin, nominal against occlusion at the severity where occlusion costs most). Returns the report.
+    error bin, nominal against occlusion at the severity where occlusion costs most). Returns the report
+    (``samples``: each configuration's posterior samples per prediction, ``samples`` or its own ``config.samples``).
     ``nominal_items``: per configuration name, its nominal test items sampled from the same posterior and seed
     (``laplace_step.run_uncertainty(items=...)``), used where they hold as many samples as the sweep draws;
     the others are sampled here."""
@@ -164,8 +177,8 @@ def run_sweep(data, runs: list[tuple[UncertaintyConfig, torch.nn.Module, object]
             _save(fig, out / f"fig5_{config.name}.png")
     bar.close()
     _save(plot_sweep(cells), out / "sweep.png")
-    report = {"samples": samples, "min_intervals": MIN_INTERVALS, "checks": sweep_checks(cells), "fig5": fig5,
-              "cells": cells}
+    report = {"samples": {config.name: samples or config.samples for config, _, _ in runs},
+              "min_intervals": MIN_INTERVALS, "checks": sweep_checks(cells), "fig5": fig5, "cells": cells}
     (out / "sweep.json").write_text(json.dumps(report, indent=1))
     return report
 

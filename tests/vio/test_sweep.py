@@ -15,7 +15,14 @@ from examples.vio_mha.evaluate import window_batches
 from examples.vio_mha.laplace_step import MAIN, PAPER, condition_items, sample_conditions
 from examples.vio_mha.models import TINY, build_model
 from examples.vio_mha.pipeline import Data
-from examples.vio_mha.sweep import parse_sets, run_sweep, sweep_cells, sweep_checks
+from examples.vio_mha.sweep import (
+    FULL_SWEEP_SAMPLES,
+    parse_sets,
+    run_sweep,
+    sweep_cells,
+    sweep_checks,
+    with_sweep_samples,
+)
 from examples.vio_mha.train import eval_loader
 
 from .test_train import sequence
@@ -96,6 +103,22 @@ def test_the_sweep_re_uses_nominal_items_that_hold_as_many_samples_as_it_draws(w
     again = run_sweep(data, [(config, model, post)], tmp_path / "again", severities=severities, progress=False,
                       nominal_items={config.name: other})
     assert again["cells"] == fresh["cells"]
+
+
+def test_the_full_sweep_draws_the_paper_s_experiment_at_the_paper_s_thirty_samples(world, tmp_path):
+    data, model, post, config = world
+    assert FULL_SWEEP_SAMPLES == {"paper": 30}
+    runs = with_sweep_samples([(config, model, post), (replace(PAPER, samples=10), model, post)])
+    assert [c.samples for c, _, _ in runs] == [config.samples, 30]
+    assert runs[0][0] == config and runs[1][0] == replace(PAPER, samples=30)
+    # the sweep draws each configuration's own count and says so
+    two = with_sweep_samples([(config, model, post)], {config.name: 2})
+    report = run_sweep(data, two, tmp_path, severities={"missing_images": (3,)}, progress=False)
+    assert report["samples"] == {config.name: 2}
+    three = run_sweep(data, [(config, model, post)], tmp_path / "three", severities={"missing_images": (3,)},
+                      progress=False)
+    assert three["samples"] == {config.name: 3}
+    assert all(a["std_ratio"] != b["std_ratio"] for a, b in zip(report["cells"], three["cells"]))
 
 
 def test_each_corruption_s_hit_mask_is_what_the_uncertainty_step_summarises(world):
