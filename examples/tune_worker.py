@@ -22,6 +22,7 @@ import laplace_toolkit as lt  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> None:
+    """One worker: adds ``--trials`` trials of the quickstart's study to the shared ``--storage``."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--storage", required=True, help="Optuna storage URL, e.g. sqlite:///tune.db")
     ap.add_argument("--study", default="quickstart", help="study name inside the storage")

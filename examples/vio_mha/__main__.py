@@ -11,6 +11,7 @@ from .cli import add_pipeline_commands
 
 
 def cmd_params(args) -> int:
+    """``params``: print the paper's parameter table (total and fusion parameters per model) for a preset."""
     from .models import parameter_table
 
     rows = parameter_table(args.preset)
@@ -21,6 +22,7 @@ def cmd_params(args) -> int:
 
 
 def cmd_kitti_eval(args) -> int:
+    """``kitti-eval``: t_rel, r_rel and ATE of an estimated KITTI pose file against a ground-truth one."""
     from .kitti_metrics import evaluate_sequence, format_result, json_safe, read_poses
 
     gt, est = read_poses(args.gt), read_poses(args.est)
@@ -36,6 +38,7 @@ def cmd_kitti_eval(args) -> int:
 
 
 def main(argv=None) -> int:
+    """The command line: ``params``, ``kitti-eval`` and the pipeline's commands; returns the exit status."""
     parser = argparse.ArgumentParser(prog="python -m examples.vio_mha", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("params", help="print the paper's parameter table for a preset")

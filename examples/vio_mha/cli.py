@@ -49,6 +49,7 @@ def _data(args):
 
 
 def cmd_generate(args) -> int:
+    """``generate``: write the synthetic KITTI-format world."""
     frames = dict(QUICK_FRAMES if args.quick else DEFAULT_FRAMES)
     size = tuple(args.image_size) if args.image_size else get_preset(args.preset).image_size
     root = generate(args.out, SyntheticConfig(frames=frames, image_size=size, seed=args.seed), progress=not args.quiet)
@@ -57,6 +58,7 @@ def cmd_generate(args) -> int:
 
 
 def cmd_train(args) -> int:
+    """``train``: train the models (DistributedDataParallel under ``torchrun``)."""
     from .distributed import init_from_env
     from .pipeline import run_train
 
@@ -72,6 +74,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
+    """``evaluate``: the KITTI metrics of the checkpoints per degradation, as the paper's table."""
     from .evaluate import table_markdown
     from .pipeline import load_models, run_evaluate
 
@@ -95,6 +98,7 @@ def _uncertainty_config(args, name: str):
 
 
 def cmd_uncertainty(args) -> int:
+    """``uncertainty``: fit, tune and evaluate one Laplace configuration of a checkpoint."""
     from .pipeline import run_uncertainty, uncertainty_markdown
     from .train import load_model
 
@@ -107,6 +111,7 @@ def cmd_uncertainty(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    """``sweep``: the saved posteriors under every corruption at every severity (``sweep.json``, figures)."""
     from .sweep import load_runs, parse_sets, run_sweep, sweep_markdown, with_sweep_samples
 
     sets = parse_sets(args.set)
@@ -125,6 +130,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    """``demo``: world, training, evaluation, both Laplace configurations, the reduced sweep and ``report.md``."""
     from dataclasses import replace
 
     import laplace_toolkit as lt
@@ -211,6 +217,8 @@ def _uncertainty_args(p) -> None:
 
 
 def add_pipeline_commands(sub) -> None:
+    """Add ``generate``, ``train``, ``evaluate``, ``uncertainty``, ``sweep`` and ``demo`` to the subparsers
+    ``sub``."""
     p = sub.add_parser("generate", help="write the synthetic KITTI-format world")
     _common(p, data=False)
     p.set_defaults(out="vio_data/synthetic")

@@ -26,6 +26,7 @@ def init_from_env(device: str = "cpu") -> tuple[int, int]:
 
 
 def rank_world() -> tuple[int, int]:
+    """``(rank, world size)`` of the initialised process group, ``(0, 1)`` without one."""
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
@@ -40,6 +41,8 @@ class GlobalBatchNorm2d(nn.BatchNorm2d):
     """
 
     def forward(self, x: Tensor) -> Tensor:
+        """Batch normalisation of ``x`` ``[B, C, H, W]`` with the statistics of the global batch over the ranks when
+        training distributed, else ``BatchNorm2d``'s."""
         if not (self.training and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
         import warnings
@@ -94,6 +97,7 @@ def share(batch_size: int, rank: int, world: int) -> slice:
 
 
 def barrier() -> None:
+    """Wait for every rank (nothing without a process group)."""
     if dist.is_available() and dist.is_initialized():
         dist.barrier()
 

@@ -79,6 +79,7 @@ class SegmentErrors:
 
     @property
     def count(self) -> int:
+        """The number of segments."""
         return len(self.length)
 
     @property
@@ -158,6 +159,8 @@ class SequenceResult:
     segments: SegmentErrors
 
     def as_dict(self) -> dict:
+        """The result as JSON-ready values: t_rel, r_rel, ATE, the segment count and the errors per segment
+        length."""
         return {"sequence": self.name, "t_rel": self.t_rel, "r_rel": self.r_rel, "ate_rmse": self.ate,
                 "segments": self.segments.count,
                 "by_length": {str(k): {"segments": n, "t_rel": t, "r_rel": r}

@@ -43,6 +43,8 @@ class Data:
     _mixed: dict = field(default_factory=dict, repr=False)
 
     def mixed(self, split: str) -> dict[str, SequenceTensors]:
+        """Split ``split`` (``train``, ``val``, ``test``) with every degradation mixed in, as the networks were
+        trained (cached)."""
         if split not in self._mixed:
             self._mixed[split] = mix_degradations(getattr(self, split), tuple(DEGRADATIONS), self.seed)
         return self._mixed[split]
@@ -50,6 +52,7 @@ class Data:
     @staticmethod
     def load(root, preset: str, imu: str = "oxts", train_sequences=TRAIN_SEQUENCES, test_sequences=TEST_SEQUENCES,
              progress: bool = True) -> "Data":
+        """The train / validation / test sequences of a KITTI-format tree at ``root`` at the preset's image size."""
         size = get_preset(preset).image_size
         seq_dir = Path(root) / "sequences"
         available = {p.name for p in seq_dir.iterdir()} if seq_dir.is_dir() else set()
@@ -63,6 +66,7 @@ class Data:
 
 
 def save_figure(fig, path: Path) -> Path:
+    """Save ``fig`` to ``path`` (PNG, parents made) and close it; returns ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     import matplotlib.pyplot as plt
@@ -96,6 +100,7 @@ def run_train(data: Data, out: Path, preset: str = "tiny", models=MODEL_NAMES, d
 
 
 def load_models(checkpoints: Path, models=MODEL_NAMES, device: str = "cpu") -> dict:
+    """The checkpoints ``checkpoints/<model>.pt`` of ``models`` that exist, by name."""
     found = {k: checkpoints / f"{k}.pt" for k in models if (checkpoints / f"{k}.pt").is_file()}
     if not found:
         raise ValueError(f"{checkpoints}: no checkpoint (<model>.pt); run the train step first")

@@ -56,6 +56,7 @@ class NoiseCorrelation:
         return cls(zero, zero.clone())
 
     def to_json(self) -> dict[str, list[float]]:
+        """``{'rho': [6], 'bias': [6]}`` as lists."""
         return {"rho": self.rho.tolist(), "bias": self.bias.tolist()}
 
 
@@ -188,10 +189,12 @@ class SequenceUncertainty:
 
     @property
     def std(self) -> Tensor:
+        """Predictive std ``(F−1, 6)``: ``sqrt(variance)``."""
         return self.variance.sqrt()
 
     @property
     def error(self) -> Tensor:
+        """Absolute error of the predictive mean ``(F−1, 6)``: ``|mean − targets|``."""
         return (self.mean - self.targets).abs()
 
     def position_mean_std(self) -> tuple[np.ndarray, np.ndarray]:

@@ -217,10 +217,12 @@ class Degradation:
 
     @property
     def touches_vision(self) -> bool:
+        """Whether any image corruption (occlusion, noise + blur, missing images) is on."""
         return self.occlusion > 0 or self.noise_blur > 0 or self.missing_images > 0
 
     @property
     def touches_imu(self) -> bool:
+        """Whether any IMU corruption (noise, missing samples) is on."""
         return self.imu_noise > 0 or self.missing_imu > 0
 
     def apply(self, images: Tensor, imu: Tensor, gen: torch.Generator) -> tuple[Tensor, Tensor, Hits]:
@@ -293,6 +295,7 @@ class SweepCorruption:
     severities: tuple[float, ...]
 
     def at(self, value: float) -> Degradation:
+        """The base degradation with this corruption's severity field set to ``value``."""
         return replace(self.base, **{self.field: value})
 
 

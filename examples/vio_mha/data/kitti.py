@@ -231,6 +231,7 @@ class Sequence:
 
     @property
     def frames(self) -> int:
+        """The number of images."""
         return len(self.image_paths)
 
     def __post_init__(self):

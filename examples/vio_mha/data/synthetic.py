@@ -55,6 +55,7 @@ class SyntheticConfig:
     oxts_dropouts: int = 2         # 50 ms OXTS gaps per sequence
 
     def as_json(self) -> dict:
+        """The configuration as JSON-ready values, with the format version."""
         d = asdict(self)
         d["image_size"] = list(self.image_size)
         d["version"] = FORMAT_VERSION

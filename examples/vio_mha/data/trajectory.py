@@ -61,6 +61,7 @@ class Trajectory:
         return np.concatenate([force, omega], axis=1)
 
     def velocity(self, t: np.ndarray) -> np.ndarray:
+        """Velocity ``[len(t), 3]`` (m/s) at times ``t`` (s): the position's first derivative."""
         return self.position(t, 1)
 
 

@@ -40,6 +40,7 @@ class SequenceTensors:
 
     @property
     def frames(self) -> int:
+        """The number of images F."""
         return self.images.shape[0]
 
     def window(self, start: int, length: int) -> tuple[tuple[Tensor, Tensor], Tensor]:
@@ -101,9 +102,12 @@ class WindowLoader:
         self.shuffle, self.seed, self.epoch = shuffle, seed, 0
 
     def set_epoch(self, epoch: int) -> None:
+        """Set the epoch that, with the seed, orders the shuffled batches (one order per epoch)."""
         self.epoch = epoch
 
     def batches(self) -> list[list[tuple[str, int, int]]]:
+        """The windows ``(sequence, start, length)`` grouped into batches of one length, shuffled by (seed, epoch)
+        when asked."""
         by_len: dict[int, list] = {}
         for w in self.windows:
             by_len.setdefault(w[2], []).append(w)

@@ -37,6 +37,7 @@ class FlowNetEncoder(nn.Module):
     def forward(self, pair: Tensor) -> Tensor:
         # channels-last memory: oneDNN's convolutions run about 20 % faster on it on the CPU (the values and
         # shapes are the same; ``docs/vio.md``, "Timing")
+        """Features ``[B, C·h·w]`` of image pairs ``[B, 6, H, W]``."""
         x = pair.contiguous(memory_format=torch.channels_last)
         for name in CONV_NAMES:
             x = getattr(self, name)(x)
@@ -55,6 +56,7 @@ class IMUEncoder(nn.Module):
         self.lstm = nn.LSTM(6, preset.imu_hidden, preset.imu_layers, batch_first=True, bidirectional=True)
 
     def forward(self, imu: Tensor) -> Tensor:
+        """Features ``[B, S·2·hidden]`` of one interval's IMU samples ``[B, S, 6]``."""
         out, _ = self.lstm(imu)
         return out.flatten(1)
 

@@ -115,6 +115,7 @@ class SoftFusion(nn.Module):
         self.mask = nn.Linear(width, width)
 
     def forward(self, x: Tensor) -> Tensor:
+        """``x ⊙ sigmoid(mask(x))`` for fused features ``x`` ``[B, T, d]``."""
         return x * torch.sigmoid(self.mask(x))
 
 
@@ -133,6 +134,8 @@ class AttentionFusion(nn.Module):
         self.causal = causal
 
     def forward(self, x: Tensor) -> Tensor:
+        """Self-attention over the window's intervals, then a linear map: ``[B, T, d]`` → ``[B, T, d]`` (causal when
+        asked)."""
         mask = None
         if self.causal:
             t = x.shape[1]
@@ -207,6 +210,8 @@ class OdometryNet(nn.Module):
         return self.fusion(x)
 
     def forward(self, images: Tensor, imu: Tensor) -> Tensor:
+        """Relative poses ``[B, T, 6]`` (and, predicting its variance, the six log-variances after them, ``[B, T,
+        12]``) of ``images`` ``[B, T+1, 3, H, W]`` and ``imu`` ``[B, T, S, 6]``."""
         if images.dim() != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (B, T+1, 3, H, W), got {tuple(images.shape)}")
         if imu.dim() != 4 or imu.shape[:2] != (images.shape[0], images.shape[1] - 1) or imu.shape[-1] != 6:
@@ -236,6 +241,7 @@ def build_model(kind: str, preset: Preset | str = "tiny", **kwargs) -> OdometryN
 
 
 def count_parameters(module: nn.Module) -> int:
+    """The number of parameters of ``module``."""
     return sum(p.numel() for p in module.parameters())
 
 
