@@ -13,7 +13,7 @@ the evidence (with validation data: the ratios between the layers by the evidenc
 laplace-torch: diag / kron / full GGN, prior precision and noise jointly by marginal likelihood (its README
 recipe), GLM and MC predictives.
 
-    python benchmarks/bench_ood.py --seeds 5
+    python benchmarks/bench_ood.py --seeds 5 [--first-seed 0] [--no-peer]
 """
 
 from __future__ import annotations
@@ -125,12 +125,13 @@ def laplace_torch(model, x, y, tests) -> dict[str, tuple[float, float]]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds first-seed … first-seed + seeds − 1")
     parser.add_argument("--no-peer", action="store_true", help="skip laplace-torch")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     torch.set_default_dtype(torch.float32)
     results: dict[str, list[tuple[float, float]]] = {}
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         x, y, t_in, t_out = data(seed)
         train_idx, val_idx = lt.region_split(torch.rand(len(x), generator=torch.Generator().manual_seed(seed)), 0.2)
         xt, yt = x[train_idx], y[train_idx]

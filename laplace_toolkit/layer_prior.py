@@ -69,6 +69,16 @@ def layer_statistics(post: Posterior) -> tuple[dict[str, int], dict[str, float]]
     return sizes, norms
 
 
+def largest_supported_prior(post: Posterior) -> float:
+    """``P / Σ_l ρ_l ‖θ*_l‖²``: the τ at which the prior's expected ``Σ_l τ_l ‖θ_l‖²`` equals the MAP's, the largest
+    at which the evidence can be stationary (there ``τ = γ / Σ_l ρ_l ‖θ*_l‖²`` with γ ≤ P well-determined
+    directions; ρ_l = 1 without per-layer priors)."""
+    hp = post.hyperparameters
+    sizes, norms = layer_statistics(post)
+    weighted = sum(hp.layer_prior(layer) / hp.prior_precision * norms[layer] for layer in sizes)
+    return sum(sizes.values()) / weighted if weighted > 0 else math.inf
+
+
 def log_det_layer_prior(blocks: list[Block], curvature_scale: Tensor, priors: dict[str, Tensor]) -> Tensor:
     """``log det(N·c·F + diag(τ_p))`` over the blocks, ``priors`` τ per parameter name (0-d tensors)."""
     parts = []

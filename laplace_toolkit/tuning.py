@@ -3,8 +3,9 @@ and N (``scale``), one small function per strategy:
 
 - ``"loo"``: τ and σ² maximise the exact leave-one-out likelihood of the training data under the linearised network
   (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the exact Fisher of a Gaussian, or τ alone for a model
-  that predicts its own noise); with σ² tuned, τ is then raised halfway (in log τ) to :func:`largest_supported_prior`
-  (:data:`LOO_PRIOR_STEP`, :func:`toward_supported_prior`).
+  that predicts its own noise); with σ² tuned, each layer's τ_l is then raised halfway (in log τ) to the larger of
+  the network's :func:`largest_supported_prior` and the layer's own ``P_l / ‖θ*_l‖²`` (:data:`LOO_PRIOR_STEP`,
+  :func:`toward_supported_layer_priors`).
 - ``"cluster_loo"``: the same likelihood with :data:`CLUSTER_FOLDS` clusters of samples left out in turn, the
   samples the kernel puts close together (:mod:`.kernel_folds`), so that a left-out sample has no near-twin left.
 - ``"auto"`` without validation data (``tune(post)`` where the posterior holds the leave-one-out likelihood):
@@ -41,7 +42,6 @@ from typing import Iterable
 
 import optuna
 import torch
-from torch import Tensor
 
 from .evidence import (
     SearchBox,
@@ -58,16 +58,17 @@ from .interpolation import (
     interpolation_ratio,
     warn_if_interpolating,
 )
-from .layer_prior import layer_statistics
+from .layer_prior import largest_supported_prior, layer_statistics
 from .leave_one_out import LeaveOneOut, leave_one_out, leave_one_out_unavailable
 from .output_noise import set_output_noise
 from .posterior import DEFAULT_METHOD, Posterior
 from .study import best_trial, run_study
 from .validation import OBJECTIVES, Objective, ValidationEvaluator, objective_function
+from .validation_fits import FITS, cross_validate, evidence_start, rows_log_likelihood
 
 __all__ = ["CLUSTER_RATIO", "GP_MIN_EVALUATION_SECONDS", "INTERPOLATION_RATIO", "OBJECTIVES", "InterpolationWarning",
            "LOO_PRIOR_STEP", "TuneResult", "ValidationEvaluator", "default_sampler", "largest_supported_prior",
-           "toward_supported_prior", "tune"]
+           "toward_supported_layer_priors", "toward_supported_prior", "tune"]
 
 #: the default sampler is Optuna's GPSampler when one objective evaluation takes at least this long, TPE when
 #: it is faster: GP's own cost, ≈ 0.1 s a trial on 2 cores, is then at most a fifth of the trial, while TPE's is
@@ -86,20 +87,16 @@ def default_sampler(seed: int, evaluation_seconds: float) -> optuna.samplers.Bas
 #: log-uniform search ranges: 14 orders of magnitude, covering the 8 seen in practice with margin
 DEFAULT_SCALE_RANGE = (1e-4, 1e10)
 DEFAULT_PRIOR_RANGE = (1e-4, 1e10)
-#: ``objective="auto"`` compares its two candidates over this many folds of the validation rows
-CV_FOLDS = 5
-#: their fits stop at this tolerance in decades of τ and σ² (the ranking of the two needs no more)
-CV_TOL = 1e-2
 #: the deterministic strategies, by their ``objective`` name
 STRATEGIES = ("evidence", "loo", "cluster_loo", "evidence+nll", "loo+nll", "predictive", "auto")
 #: ``"cluster_loo"`` leaves out this many clusters of training samples in turn
 CLUSTER_FOLDS = 5
 #: ... and starts from a grid this many decades apart (each of its points costs O(R² r / K), not O(R·r))
 CLUSTER_GRID_DECADES = 1.0
-#: ``"loo"`` and ``"cluster_loo"`` with σ² tuned move the likelihood's τ this fraction of the way, in log τ, up to
-#: :func:`largest_supported_prior` (never down; 0 keeps the maximum): a likelihood of left-out training points asks
-#: for a wider prior than new points need (docs/tuning.md, "Raising the prior halfway to the one the weights
-#: support")
+#: ``"loo"`` and ``"cluster_loo"`` with σ² tuned move each layer's τ this fraction of the way, in log τ, up to the
+#: larger of :func:`largest_supported_prior` and the layer's own (:func:`toward_supported_layer_priors`; never down;
+#: 0 keeps the maximum): a likelihood of left-out training points asks for a wider prior than new points need
+#: (docs/tuning.md, "Raising the prior halfway to the one the weights support")
 LOO_PRIOR_STEP = 0.5
 #: ``"loo"`` starts its Nelder–Mead searches on a grid this many decades apart in τ and σ²
 LOO_GRID_DECADES = 0.5
@@ -145,108 +142,45 @@ def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
     return lo, hi
 
 
-def _evidence_start(search: SearchBox) -> tuple[float, float]:
-    best = maximise_evidence(search.posterior, search.prior_bounds, learn_noise=search.learn_noise)
-    return best.prior_precision, best.noise_scale
-
-
-def _fit_evidence_nll(search: SearchBox, ev: ValidationEvaluator, rows: Tensor | None,
-                      start: tuple[float, float], tol: float = 1e-4) -> tuple[float, float, float]:
-    """``−log Z(τ, σ²) − Σ_rows log p(y_val | D_train; τ, σ²)`` minimised from the evidence's maximum."""
-    post = search.posterior
-    return search.minimise(lambda t, s: -post.log_evidence(None, t, s) - _rows_ll(ev, t, s, rows), [start], tol)
-
-
-def largest_supported_prior(post: Posterior) -> float:
-    """``P / Σ_l ρ_l ‖θ*_l‖²``: the τ at which the prior's expected ``Σ_l τ_l ‖θ_l‖²`` equals the MAP's, the largest
-    at which the evidence can be stationary (there ``τ = γ / Σ_l ρ_l ‖θ*_l‖²`` with γ ≤ P well-determined
-    directions; ρ_l = 1 without per-layer priors)."""
-    hp = post.hyperparameters
-    sizes, norms = layer_statistics(post)
-    weighted = sum(hp.layer_prior(layer) / hp.prior_precision * norms[layer] for layer in sizes)
-    return sum(sizes.values()) / weighted if weighted > 0 else math.inf
-
-
-def toward_supported_prior(post: Posterior, tau: float, upper: float = math.inf, step: float | None = None) -> float:
-    """``τ^(1−step) · τ_max^step`` (``sqrt(τ · τ_max)`` at the default :data:`LOO_PRIOR_STEP` = 0.5) with ``τ_max`` =
-    :func:`largest_supported_prior`, at most ``upper``, where ``τ_max > τ``; else ``τ`` itself (never lowered)."""
-    step = LOO_PRIOR_STEP if step is None else float(step)
-    t_max = largest_supported_prior(post)
+def _raised(tau: float, t_max: float, upper: float, step: float) -> float:
     if step <= 0 or not math.isfinite(t_max) or t_max <= tau:
         return tau
     return min(tau * (t_max / tau) ** step, max(upper, tau))
 
 
-def _fit_predictive(search: SearchBox, ev: ValidationEvaluator, rows: Tensor | None,
-                    start: tuple[float, float], tol: float = 1e-4) -> tuple[float, float, float]:
-    """``−Σ_rows log p(y_val | D_train; τ, σ²)`` minimised over τ ≤ :func:`largest_supported_prior` and σ² ≥ the
-    MAP's training residual σ², from the better of the evidence's maximum and its τ with the validation
-    residuals' σ² (each moved into those bounds)."""
-    post = search.posterior
-    lo, hi = search.prior_bounds
-    cap = max(lo, min(hi, largest_supported_prior(post)))
-    n_lo, n_hi = search.noise_bounds or noise_range(post)
-    floor = min(n_hi, max(n_lo, post.residual_noise_scale()))
-    search = replace(search, prior_bounds=(lo, cap), noise_bounds=(floor, n_hi))
-    f = lambda t, s: -_rows_ll(ev, t, s, rows)  # noqa: E731
-    tau = min(start[0], cap)
-    noises = [start[1], ev.residual_noise_scale()] if search.learn_noise else [post.noise_scale]
-    starts = [(tau, max(s2, floor) if search.learn_noise else s2) for s2 in noises]
-    return search.minimise(f, [min(starts, key=lambda p: f(*p))], tol)
+def toward_supported_prior(post: Posterior, tau: float, upper: float = math.inf, step: float | None = None) -> float:
+    """``τ^(1−step) · τ_max^step`` (``sqrt(τ · τ_max)`` at the default :data:`LOO_PRIOR_STEP` = 0.5) with ``τ_max`` =
+    :func:`largest_supported_prior`, at most ``upper``, where ``τ_max > τ``; else ``τ`` itself (never lowered)."""
+    return _raised(tau, largest_supported_prior(post), upper, LOO_PRIOR_STEP if step is None else float(step))
 
 
-def _rows_ll(ev: ValidationEvaluator, tau: float, s2: float, rows: Tensor | None) -> float:
-    ll = ev.row_log_likelihoods(ev.posterior.scale, tau, s2)
-    return float(ll.sum() if rows is None else ll[rows].sum())
-
-
-def _fit_loo_nll(search: SearchBox, ev: ValidationEvaluator, rows: Tensor | None,
-                 start: tuple[float, float], tol: float = 1e-4) -> tuple[float, float, float]:
-    """``−Σ_i log p(y_i | D_train,−i) − Σ_rows log p(y_val | D_train)`` (the leave-one-out likelihood of the
-    training data, :mod:`.leave_one_out`, plus the validation rows') minimised from the leave-one-out maximum."""
-    loo = leave_one_out(search.posterior)
-    return search.minimise(lambda t, s: -loo.log_likelihood(t, s) - _rows_ll(ev, t, s, rows), [start], tol)
-
-
-FITS = {"evidence+nll": _fit_evidence_nll, "loo+nll": _fit_loo_nll, "predictive": _fit_predictive}
-
-
-#: ``"auto"``'s candidates, the first kept on a tie. ``"loo+nll"`` in place of ``"evidence+nll"`` was measured:
-#: 0.045 better on the 1 × 50 UCI housing network, 0.025 worse on the 2 × 100 one (docs/tuning.md)
-AUTO_CANDIDATES = ("evidence+nll", "predictive")
-
-
-def _cross_validate(search: SearchBox, ev: ValidationEvaluator, starts: dict[str, tuple[float, float]],
-                    seed: int) -> str:
-    """The candidate of :data:`AUTO_CANDIDATES` whose fits on K − 1 folds of the validation rows give the held-out
-    fold the highest log likelihood, summed over the K folds (the first on a tie or with under 2·K rows)."""
-    first, second = AUTO_CANDIDATES
-    rows = len(ev.row_log_likelihoods(search.posterior.scale, *starts[first]))
-    if rows < 2 * CV_FOLDS:
-        return first
-    fold = torch.randperm(rows, generator=torch.Generator().manual_seed(seed)) % CV_FOLDS
-    held_out = {first: 0.0, second: 0.0}
-    for k in range(CV_FOLDS):
-        for name in held_out:
-            tau, s2, _ = FITS[name](search, ev, fold != k, starts[name], CV_TOL)
-            held_out[name] += _rows_ll(ev, tau, s2, fold == k)
-    return second if held_out[second] > held_out[first] else first
+def toward_supported_layer_priors(post: Posterior, tau: float, upper: float = math.inf,
+                                  step: float | None = None) -> dict[str, float]:
+    """``{layer: τ_l}``, ``τ_l = τ^(1−step) · max(τ_max, τ_max,l)^step`` where that exceeds ``τ`` (else ``τ``), at most
+    ``upper``: ``τ_max`` the network's :func:`largest_supported_prior` and ``τ_max,l = P_l / ‖θ*_l‖²`` layer l's own,
+    so every layer moves as far as one τ would (:func:`toward_supported_prior`) and further where its own weights
+    support a tighter prior. For a posterior with one τ for every parameter."""
+    step = LOO_PRIOR_STEP if step is None else float(step)
+    sizes, norms = layer_statistics(post)
+    t_net = largest_supported_prior(post)
+    own = {layer: sizes[layer] / norms[layer] if norms[layer] > 0 else t_net for layer in sizes}
+    return {layer: _raised(tau, max(t_net, own[layer]), upper, step) for layer in sizes}
 
 
 def _tune_with_validation(search: SearchBox, ev: ValidationEvaluator, objective: str, seed: int) -> TuneResult:
     """The strategies that use the validation data (``"evidence+nll"``, ``"loo+nll"``, ``"predictive"``,
     ``"auto"``)."""
     post = search.posterior
-    start = _evidence_start(search)
+    start = evidence_start(search)
     starts = {"evidence+nll": start, "predictive": start}
     if objective == "loo+nll":
         starts["loo+nll"] = _loo_maximum(search, leave_one_out(post))[:2]
     if search.learn_noise:
         search = SearchBox(post, search.prior_bounds, True, widened_noise_range(post, ev.residual_noise_scale()))
     if objective == "auto":
-        objective = _cross_validate(search, ev, starts, seed)
+        objective = cross_validate(search, ev, starts, seed)
     fit = FITS[objective]
-    initial = -_rows_ll(ev, post.prior_precision, post.noise_scale, None)
+    initial = -rows_log_likelihood(ev, post.prior_precision, post.noise_scale, None)
     if objective == "evidence+nll":
         initial -= post.log_evidence()
     elif objective == "loo+nll":
@@ -321,6 +255,26 @@ def _loo_maximum(search: SearchBox, loo: LeaveOneOut) -> tuple[float, float, flo
     return search.minimise(lambda t, s: -loo.log_likelihood(t, s), starts)
 
 
+def _raise_prior(search: SearchBox, loo: LeaveOneOut, folds: int | None, value: float) -> float:
+    """After the leave-one-out maximum (τ̂, σ̂²) set on the posterior: with one τ, each layer's τ_l set by
+    :func:`toward_supported_layer_priors` (one τ still where they all agree); with the evidence's per-layer ratios
+    (``prior="layer"``), their level raised by :func:`toward_supported_prior`. Returns −log L_loo there."""
+    post = search.posterior
+    tau, s2, upper = post.prior_precision, post.noise_scale, search.prior_bounds[1]
+    if post.hyperparameters.prior_ratios is not None:
+        post.prior_precision = toward_supported_prior(post, tau, upper)
+        return value if post.prior_precision == tau else -loo.log_likelihood(post.prior_precision, s2)
+    priors = toward_supported_layer_priors(post, tau, upper)
+    levels = set(priors.values())
+    if levels == {tau}:
+        return value
+    if len(levels) == 1:
+        post.prior_precision = levels.pop()
+        return -loo.log_likelihood(post.prior_precision, s2)
+    post.layer_prior_precision = priors  # τ: their geometric mean
+    return -leave_one_out(post, folds).log_likelihood(post.prior_precision, s2)
+
+
 def _tune_leave_one_out(search: SearchBox, folds: int | None = None) -> TuneResult:
     """``"loo"``: the maximum of the leave-one-out likelihood of the training data
     (:class:`laplace_toolkit.leave_one_out.LeaveOneOut`), by Nelder–Mead from each of the :data:`LOO_STARTS`
@@ -328,20 +282,22 @@ def _tune_leave_one_out(search: SearchBox, folds: int | None = None) -> TuneResu
     ``"cluster_loo"`` with ``folds`` clusters of samples left out in turn, and σ² ≥ the MAP's training residual
     σ² (a left-out cluster is far from the others, where the epistemic variance outweighs any noise, so the
     noise is bounded by what the fit left on its own data, as for ``"predictive"``). With σ² tuned, the maximum's τ
-    is then raised :data:`LOO_PRIOR_STEP` of the way (in log τ) to :func:`largest_supported_prior`
-    (:func:`toward_supported_prior`), σ² kept; a model that predicts its own noise keeps the maximum."""
+    is then raised per layer, :data:`LOO_PRIOR_STEP` of the way (in log τ) to the larger of the network's and the
+    layer's supported prior (:func:`toward_supported_layer_priors`; with ``prior="layer"`` the evidence's ratios are
+    kept and their level raised, :func:`toward_supported_prior`), σ² kept; a model that predicts its own noise keeps
+    the maximum."""
     post = search.posterior
-    loo = leave_one_out(post, None if folds is None else min(folds, post.num_train))
+    loo_folds = None if folds is None else min(folds, post.num_train)
+    loo = leave_one_out(post, loo_folds)
     if folds is not None and search.learn_noise:
         n_lo, n_hi = search.noise_bounds or noise_range(post)
         search = replace(search, noise_bounds=(min(n_hi, max(n_lo, post.residual_noise_scale())), n_hi))
     initial = -loo.log_likelihood(post.prior_precision, post.noise_scale)
     tau, s2, value = _loo_maximum(search, loo)
-    if search.learn_noise:
-        raised = toward_supported_prior(post, tau, search.prior_bounds[1])
-        if raised != tau:
-            tau, value = raised, -loo.log_likelihood(raised, s2)
     post.prior_precision, post.noise_scale = tau, s2
+    if search.learn_noise:
+        value = _raise_prior(search, loo, loo_folds, value)
+        tau = post.prior_precision
     return TuneResult(post.scale, tau, value, initial, None, s2, objective="loo" if folds is None else "cluster_loo",
                       layer_prior_precision=_layer_priors(post))
 
@@ -408,8 +364,9 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
             residual σ²), ``"evidence+nll"`` (``log p(D_train) + log p(D_val | D_train)``), ``"loo+nll"`` (the
             leave-one-out likelihood plus ``log p(D_val | D_train)``),
             ``"predictive"`` (``log p(D_val | D_train)``, τ ≤ ``P / ‖θ*‖²`` and σ² ≥ the training residual σ²),
-            ``"auto"`` (with ``val_loader``: ``"evidence+nll"`` or ``"predictive"`` by :data:`CV_FOLDS`-fold
-            cross-validation; without: ``"cluster_loo"`` or ``"loo"`` by :data:`CLUSTER_RATIO`). The
+            ``"auto"`` (with ``val_loader``: ``"evidence+nll"`` or ``"predictive"`` by a
+            :data:`.validation_fits.CV_FOLDS`-fold cross-validation; without: ``"cluster_loo"`` or ``"loo"`` by
+            :data:`CLUSTER_RATIO`). The
             paper's recipe, an Optuna study over (N, τ) by a validation objective alone (σ² fixed): ``"nll"``
             (Gaussian NLL of ``total_variance``), ``"crps"``, ``"calibration"`` (miscalibration area), or a
             callable ``(Prediction, targets) -> float``; always minimised.

@@ -272,8 +272,8 @@ def test_auto_picks_the_strategy_that_cross_validates_better(structure):
     """``objective="auto"`` refits both candidates on 4 of 5 folds of the validation rows (the folds of the
     documented seeded permutation) and keeps the one whose held-out folds' log likelihood, computed densely, is
     higher; its result equals that strategy's own call."""
-    from laplace_toolkit.tuning import AUTO_CANDIDATES as candidates
-    from laplace_toolkit.tuning import CV_FOLDS
+    from laplace_toolkit.validation_fits import AUTO_CANDIDATES as candidates
+    from laplace_toolkit.validation_fits import CV_FOLDS
 
     model, x, y, xv, yv = _interpolating_linear_problem(seed=2)
     theta = model.weight.detach()[0]

@@ -184,28 +184,75 @@ def test_tune_cluster_loo_finds_the_maximum_of_a_dense_grid(monkeypatch):
     assert -result.value >= max(grid) - 1e-6
 
 
+def _layer_weights(model) -> tuple[dict[str, int], dict[str, float]]:
+    """``({module: P_l}, {module: ‖θ_l‖²})`` straight from the model's named parameters."""
+    sizes: dict[str, int] = {}
+    norms: dict[str, float] = {}
+    for name, p in model.named_parameters():
+        layer = name.rpartition(".")[0]
+        sizes[layer] = sizes.get(layer, 0) + p.numel()
+        norms[layer] = norms.get(layer, 0.0) + float(p.detach().pow(2).sum())
+    return sizes, norms
+
+
 @pytest.mark.parametrize("objective,seed,n,moves", [("loo", 0, 12, True), ("cluster_loo", 0, 12, True),
-                                                   ("cluster_loo", 3, 24, False)])
-def test_the_maximum_s_prior_is_raised_halfway_to_the_largest_supported_one(monkeypatch, objective, seed, n, moves):
-    """With σ² tuned, ``tune(post)`` moves the likelihood's τ̂ up to ``τ̂ (τ_max / τ̂)^step`` with ``τ_max = P / ‖θ*‖²``
-    (brute force from the MAP's weights), σ² kept and the value the likelihood's at the final point; a τ̂ above
-    τ_max stays."""
+                                                   ("cluster_loo", 3, 24, True), ("cluster_loo", 6, 24, False)])
+def test_the_maximum_s_prior_is_raised_per_layer_toward_the_supported_one(monkeypatch, objective, seed, n, moves):
+    """With σ² tuned, ``tune(post)`` sets each layer's ``τ_l = τ̂ (max(τ_max, τ_max,l) / τ̂)^step`` where that exceeds
+    the likelihood's τ̂, with ``τ_max = P / ‖θ*‖²`` and ``τ_max,l = P_l / ‖θ*_l‖²`` (brute force from the MAP's
+    weights); σ² kept, and the value the dense refit's leave-one-out likelihood at the final per-layer prior. On
+    seed 3 one layer moves and the others keep τ̂ (never lowered); a τ̂ above every layer's (seed 6) stays, one τ."""
     model, loader, x, y = _problem(seed=seed, n=n)
     monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.0)
     at_maximum = lt.tune(_fit(model, loader), objective=objective, progress=False)
-    theta = torch.cat([p.detach().reshape(-1) for p in model.parameters()])
-    t_max = theta.numel() / float(theta.pow(2).sum())
+    assert at_maximum.layer_prior_precision is None
+    sizes, norms = _layer_weights(model)
+    t_max = sum(sizes.values()) / sum(norms.values())
     tau = at_maximum.prior_precision
-    assert (t_max > tau) == moves
+    assert (max(t_max, *(sizes[k] / norms[k] for k in sizes)) > tau) == moves
     for step in (0.5, 0.25):
         monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", step)
         post = _fit(model, loader)
         result = lt.tune(post, objective=objective, progress=False)
-        expected = tau * (t_max / tau) ** step if moves else tau
-        assert result.prior_precision == pytest.approx(expected, rel=1e-9)
+        expected = {k: max(tau, tau * (max(t_max, sizes[k] / norms[k]) / tau) ** step) for k in sizes}
         assert (result.noise_scale, result.objective) == (at_maximum.noise_scale, objective)
+        if not moves:
+            assert result.layer_prior_precision is None and result.prior_precision == tau
+            continue
+        assert len(set(expected.values())) > 1  # the layers come apart: the oracle below checks each
+        assert result.layer_prior_precision == pytest.approx(expected, rel=1e-9)
+        assert post.layer_prior_precision == pytest.approx(expected, rel=1e-9)
+        levels = torch.tensor(list(expected.values()), dtype=torch.float64)
+        assert result.prior_precision == pytest.approx(float(levels.log().mean().exp()), rel=1e-9)
         folds = None if objective == "loo" else min(lt.tuning.CLUSTER_FOLDS, post.num_train)
-        torch.testing.assert_close(-result.value, leave_one_out(post, folds).log_likelihood(result.prior_precision,
-                                                                                           result.noise_scale))
+        groups = leave_one_out(post, folds).folds
+        dense = brute_force(post, x, y, post.prior_precision, result.noise_scale, float(n), folds=groups)
+        torch.testing.assert_close(-result.value, dense, rtol=1e-8, atol=1e-8)
+    post = _fit(model, loader)
     assert lt.tuning.toward_supported_prior(post, t_max / 4, step=0.5) == pytest.approx(t_max / 2, rel=1e-9)
     assert lt.tuning.toward_supported_prior(post, 2 * t_max) == 2 * t_max
+    # a layer whose own weights support a prior below the network's still moves as far as the network's
+    low = min(sizes, key=lambda k: sizes[k] / norms[k])
+    assert sizes[low] / norms[low] < t_max
+    raised = lt.tuning.toward_supported_layer_priors(post, t_max / 4, step=0.5)
+    assert raised[low] == pytest.approx(t_max / 2, rel=1e-9)
+    assert all(v >= t_max / 2 * (1 - 1e-12) for v in raised.values())
+
+
+def test_a_prior_per_layer_learned_by_the_evidence_keeps_its_ratios_under_the_step(monkeypatch):
+    """``tune(post, prior="layer")`` then the leave-one-out likelihood: the evidence's ratios between the layers
+    are kept and only their level is raised, by ``toward_supported_prior`` with the ratios' weighted τ_max."""
+    model, loader, x, y = _problem(seed=0)
+    monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.0)
+    at_maximum = lt.tune(_fit(model, loader), objective="loo", prior="layer", progress=False)
+    monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.5)
+    post = _fit(model, loader)
+    result = lt.tune(post, objective="loo", prior="layer", progress=False)
+    ratios = {k: v / at_maximum.prior_precision for k, v in at_maximum.layer_prior_precision.items()}
+    sizes, norms = _layer_weights(model)
+    t_max = sum(sizes.values()) / sum(ratios[k] * norms[k] for k in sizes)
+    level = at_maximum.prior_precision
+    expected = level * (t_max / level) ** 0.5 if t_max > level else level
+    assert result.prior_precision == pytest.approx(expected, rel=1e-9)
+    assert {k: v / result.prior_precision for k, v in result.layer_prior_precision.items()} == \
+        pytest.approx(ratios, rel=1e-9)
