@@ -4,7 +4,7 @@ The fits compared with laplace-torch take ``GaussianLikelihood()`` (unit noise),
 computes with its default σ = 1; the row "default fit" is ``fit_laplace(model, loader)`` itself, whose
 default likelihood takes one extra forward pass over the data for the noise ratios between outputs.
 
-    python benchmarks/bench_speed.py [--repeats 5] [--rounds 2] [--threads 2] [--only PREFIX] [--no-peer]
+    python benchmarks/bench_speed.py [--repeats 5] [--rounds 2] [--threads 2] [--only PREFIX] [--no-peer] [--collated]
 
 Every case runs in its own fresh Python process (``--worker CASE``), which builds the workload from its
 seed: identical data and weights in every process (checked by a checksum). Inside a process the case and
@@ -17,12 +17,18 @@ over the test inputs (``30 fwd``), one forward plus one batched backward over th
 predictive of the same posterior (``GLM diag``, the floor of ``predict(..., covariance=True)``); the plain GLM / MC
 predict of the same posterior (``GLM predict``, ``MC predict``) is the floor of the UCB's input gradient by
 ``predict(..., differentiable=True)``.
+
+The workloads' loaders are ``DataLoader`` s over a ``TensorDataset``, which this library reads by slicing
+(``batches.loader_items``) while the floors and laplace-torch iterate the loader, collating sample by sample.
+``--collated`` gives every loader a collate function of its own, so every system (and floor) collates: the
+comparison of the arithmetic alone.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -230,15 +236,20 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--only", default="", help="rows whose our-case name starts with this")
     ap.add_argument("--no-peer", action="store_true", help="skip laplace-torch")
+    ap.add_argument("--collated", action="store_true",
+                    help="every loader collates sample by sample (no system reads the TensorDataset by slicing)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.collated:
+        os.environ[W.COLLATED] = "1"  # the workers inherit it
     if args.worker:
         print(json.dumps(worker(args.worker, args.repeats)))
         return
     gpu = "a GPU is present, but this table is of the CPU" if torch.cuda.is_available() else "no GPU on this machine"
     print(f"{args.threads} threads, {args.repeats} repeats × {args.rounds} fresh processes per case; "
-          f"torch {torch.__version__}, device cpu ({gpu})")
+          f"torch {torch.__version__}, device cpu ({gpu})"
+          + ("; loaders collated sample by sample (--collated)" if args.collated else ""))
     print(f"{'case':<50} {'ours':>9} {'/ floor':>16} {'laplace-torch':>14} {'ours/peer':>9}  target")
     checks: dict[str, set[float]] = {}
     timed: dict[str, float] = {}

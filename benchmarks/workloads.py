@@ -6,9 +6,24 @@ Each workload is built from a seed alone, so two processes build identical data 
 
 from __future__ import annotations
 
+import os
+
 import torch
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, TensorDataset
+from torch.utils.data import DataLoader, TensorDataset, default_collate
+
+#: with this variable set (``bench_speed.py --collated``) every workload's loader collates its items one sample at a
+#: time, as any loader whose data are not a ``TensorDataset`` does, so no system reads the tensors by slicing
+COLLATED = "LAPLACE_BENCH_COLLATED"
+
+
+def collate_each(batch: list) -> object:
+    """``default_collate`` under another name: a loader with it is not read by slicing (``batches.loader_items``)."""
+    return default_collate(batch)
+
+
+def _loader(dataset: TensorDataset, batch_size: int) -> DataLoader:
+    return DataLoader(dataset, batch_size=batch_size, collate_fn=collate_each if os.environ.get(COLLATED) else None)
 
 
 def mlp_workload(seed: int = 0) -> tuple[nn.Module, DataLoader, Tensor]:
@@ -20,7 +35,7 @@ def mlp_workload(seed: int = 0) -> tuple[nn.Module, DataLoader, Tensor]:
     Xt = torch.randn(2048, 16, generator=g)
     torch.manual_seed(seed)
     model = nn.Sequential(nn.Linear(16, 256), nn.Tanh(), nn.Linear(256, 256), nn.Tanh(), nn.Linear(256, 6))
-    return model, DataLoader(TensorDataset(X, Y), batch_size=256), Xt
+    return model, _loader(TensorDataset(X, Y), batch_size=256), Xt
 
 
 def validation_batches(model: nn.Module, Xt: Tensor, seed: int = 0) -> list[tuple[Tensor, Tensor]]:
@@ -53,7 +68,7 @@ def seq_workload(seed: int = 0) -> tuple[nn.Module, DataLoader]:
     X = torch.randn(512, 10, 6, generator=g)
     Y = torch.cumsum(X, 1)[..., :6] * 0.1
     torch.manual_seed(seed)
-    return SeqRegressor(), DataLoader(TensorDataset(X, Y), batch_size=32)
+    return SeqRegressor(), _loader(TensorDataset(X, Y), batch_size=32)
 
 
 def cnn_workload(seed: int = 0) -> tuple[nn.Module, DataLoader]:
@@ -68,7 +83,7 @@ def cnn_workload(seed: int = 0) -> tuple[nn.Module, DataLoader]:
     model = nn.Sequential(nn.Conv2d(3, 16, 5, stride=2, padding=2), nn.ReLU(),
                           nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
                           nn.Conv2d(32, 32, 3, stride=2, padding=1), nn.ReLU(), nn.Flatten(), nn.Linear(512, 2))
-    return model, DataLoader(TensorDataset(X, Y), batch_size=64)
+    return model, _loader(TensorDataset(X, Y), batch_size=64)
 
 
 def vio_workload(seed: int = 0) -> tuple[nn.Module, list]:

@@ -3,6 +3,9 @@
 A loader yields ``(inputs, targets)``. ``inputs`` is a tensor (``model(x)``), a tuple or list
 (``model(*inputs)``) or a dict (``model(**inputs)``). One *sample* is one index of dimension 0 of every
 tensor in ``inputs``.
+
+:func:`loader_items` iterates a loader; a ``DataLoader`` over an in-memory ``TensorDataset`` (or a ``Subset`` of
+one) in order is read by slicing its tensors, with the items the loader itself would yield.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import torch
 from torch import Tensor, nn
+from torch.utils.data import BatchSampler, DataLoader, SequentialSampler, Subset, TensorDataset, default_collate
 
 Inputs = Any  # Tensor | tuple | list | dict
 
@@ -126,3 +130,50 @@ def eval_mode(model: nn.Module) -> Iterator[None]:
     finally:
         for m, flag in flags:
             m.training = flag
+
+
+class _TensorDatasetBatches:
+    """The items of a ``DataLoader`` over a ``TensorDataset`` whose ``BatchSampler`` draws in order, as
+    ``[t[rows] for t in tensors]`` (the list ``default_collate`` makes of the dataset's tuples, each tensor a
+    copy ``[b, *shape]``) without collating ``b`` single-row items one by one."""
+
+    def __init__(self, loader: DataLoader, tensors: tuple[Tensor, ...], rows: Tensor | None):
+        assert loader.batch_sampler is not None
+        self.loader, self.batch_sampler, self.tensors, self.rows = loader, loader.batch_sampler, tensors, rows
+
+    def __len__(self) -> int:
+        return len(self.loader)
+
+    def __iter__(self) -> Iterator[list[Tensor]]:
+        for index in self.batch_sampler:
+            first, count = index[0], len(index)
+            if self.rows is None and index[-1] - first + 1 == count:
+                yield [t[first:first + count].clone(memory_format=torch.contiguous_format) for t in self.tensors]
+            else:
+                at = torch.as_tensor(index) if self.rows is None else self.rows[torch.as_tensor(index)]
+                yield [t[at] for t in self.tensors]
+
+
+def _tensor_source(dataset: object) -> tuple[tuple[Tensor, ...], Tensor | None] | None:
+    """``(tensors, rows)`` of a ``TensorDataset`` or a chain of ``Subset`` s of one (``rows`` the dataset's
+    rows of each subset index, None for the dataset itself); None for any other dataset."""
+    rows: Tensor | None = None
+    while isinstance(dataset, Subset):
+        here = torch.as_tensor(list(dataset.indices), dtype=torch.long)
+        rows = here if rows is None else here[rows]
+        dataset = dataset.dataset
+    if type(dataset) is not TensorDataset:  # a subclass may override __getitem__
+        return None
+    return dataset.tensors, rows
+
+
+def loader_items(loader: Iterable) -> Iterable:
+    """What iterating ``loader`` yields, with a ``len`` where the loader has one. A ``DataLoader`` over a
+    ``TensorDataset`` (or ``Subset`` s of one) with the default collation, a ``SequentialSampler`` in a
+    ``BatchSampler`` and no pinned memory is read by slicing its tensors: the same items (equal tensors, fresh
+    copies) without the loader's per-sample fetch and collation. Every other loader is returned as it is."""
+    if not (isinstance(loader, DataLoader) and loader.collate_fn is default_collate and not loader.pin_memory
+            and type(loader.batch_sampler) is BatchSampler and type(loader.sampler) is SequentialSampler):
+        return loader
+    source = _tensor_source(loader.dataset)
+    return loader if source is None else _TensorDatasetBatches(loader, *source)

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from . import layer_prior, persistence, sampling
-from .batches import Inputs, concat_outputs, eval_mode, split_batch, to_device
+from .batches import Inputs, concat_outputs, eval_mode, loader_items, split_batch, to_device
 from .curvature.blocks import Block
 from .hyperparameters import Hyperparameters
 from .likelihood import Likelihood, TrainingResiduals
@@ -311,7 +311,7 @@ class Posterior:
         stacked = method == PredictiveMethod.MC and chunk_size is None
         params = self.sample_stacked(n_samples, seed) if stacked else None
         preds, targets = [], []
-        for i, item in enumerate(tqdm(loader, desc="predict", disable=not progress, leave=False)):
+        for i, item in enumerate(tqdm(loader_items(loader), desc="predict", disable=not progress, leave=False)):
             x, y = split_batch(item, i)
             if params is not None:
                 preds.append(self.predict_with(x, params, covariance=covariance))

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from . import metrics, sampled_glm
-from .batches import check_finite, concat_outputs, eval_mode, input_tensors, split_batch, to_device
+from .batches import check_finite, concat_outputs, eval_mode, input_tensors, loader_items, split_batch, to_device
 from .linearized import glm_variance, linearise_chunks
 from .options import GLMVariance, PredictiveMethod
 from .posterior import DEFAULT_METHOD, Posterior
@@ -59,7 +59,7 @@ class ValidationEvaluator:
         device = posterior.map_params[posterior.names[0]].device
         self.posterior = posterior
         self.batches = []
-        for i, item in enumerate(val_loader):
+        for i, item in enumerate(loader_items(val_loader)):
             x, y = split_batch(item, i)
             check_finite(input_tensors(x), "validation inputs", i)  # before tuning changes anything
             check_finite([y], "validation targets", i)

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from ..batches import batch_size, call, check_finite, input_tensors, split_batch, to_device
+from ..batches import batch_size, call, check_finite, input_tensors, loader_items, split_batch, to_device
 from ..likelihood import Likelihood
 from .accumulators import ACCUMULATORS, FULL_MAX_PARAMS, DenseAccumulator, DiagonalAccumulator
 from .blocks import Block
@@ -109,7 +109,8 @@ def _run_pass(model: nn.Module, loader: Iterable, likelihood: Likelihood, names:
     device = dict(model.named_parameters())[names[0]].device
     generator = torch.Generator().manual_seed(seed + 1_000_003 * rank)
     done = _Pass()
-    for index, item in enumerate(tqdm(loader, desc=desc, disable=not progress, unit="batch", leave=False)):
+    batches = tqdm(loader_items(loader), desc=desc, disable=not progress, unit="batch", leave=False)
+    for index, item in enumerate(batches):
         inputs, targets = split_batch(item, index)
         inputs, targets = to_device(inputs, device), targets.to(device)
         output = taps.forward(model, inputs)
@@ -192,7 +193,7 @@ def residual_variance(model: nn.Module, loader: Iterable, progress: bool = True)
     rows = 0
     device = next(model.parameters()).device
     with torch.no_grad():
-        for index, item in enumerate(tqdm(loader, desc="residuals", disable=not progress, unit="batch",
+        for index, item in enumerate(tqdm(loader_items(loader), desc="residuals", disable=not progress, unit="batch",
                                           leave=False)):
             inputs, targets = split_batch(item, index)
             inputs = to_device(inputs, device)
