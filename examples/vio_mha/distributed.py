@@ -73,9 +73,14 @@ def convert_batchnorm(model: nn.Module, device: str = "cpu") -> nn.Module:
         return nn.SyncBatchNorm.convert_sync_batchnorm(model)
     for name, child in model.named_children():
         if type(child) is nn.BatchNorm2d:
+            like = next(iter(child.parameters()), child.running_mean)  # its device and dtype (float64 stays)
             new = GlobalBatchNorm2d(child.num_features, child.eps, child.momentum, child.affine,
-                                    child.track_running_stats)
+                                    child.track_running_stats, device=None if like is None else like.device,
+                                    dtype=None if like is None else like.dtype)
             new.load_state_dict(child.state_dict())
+            for mine, theirs in zip(new.parameters(), child.parameters()):
+                mine.requires_grad_(theirs.requires_grad)
+            new.train(child.training)
             setattr(model, name, new)
         else:
             convert_batchnorm(child, device)

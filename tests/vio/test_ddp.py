@@ -1,4 +1,4 @@
-"""Two DDP processes (gloo, CPU) take the same training steps as one process on the global batches."""
+"""Two DDP processes (gloo, CPU) take the same training steps as one process on the global batches (float64)."""
 
 import os
 import subprocess
@@ -26,6 +26,26 @@ def test_two_process_ddp_steps_match_one_process(tmp_path):
         train_step(m, opt, pose_likelihood(), images, imu, y)
     moved = 0
     for k, v in m.state_dict().items():
-        torch.testing.assert_close(ddp[k], v, rtol=1e-4, atol=1e-5, msg=k)
+        assert ddp[k].dtype == v.dtype, k
+        torch.testing.assert_close(ddp[k], v, rtol=1e-9, atol=1e-12, msg=k)
         moved += int(not torch.equal(v, start[k]))
     assert moved > 50  # the steps changed the parameters and the BatchNorm statistics
+
+
+def test_global_batchnorm_keeps_dtype_mode_and_frozen_flags():
+    """convert_batchnorm replaces each BatchNorm2d by one of the same dtype, training flag and requires_grad."""
+    from torch import nn
+
+    from examples.vio_mha.distributed import GlobalBatchNorm2d, convert_batchnorm
+
+    net = nn.Sequential(nn.Conv2d(1, 2, 1), nn.BatchNorm2d(2), nn.Sequential(nn.BatchNorm2d(2, affine=False))).double()
+    net[1].running_mean.fill_(0.25)
+    net[1].weight.requires_grad_(False)
+    net[1].eval()
+    convert_batchnorm(net)
+    assert type(net[1]) is GlobalBatchNorm2d and type(net[2][0]) is GlobalBatchNorm2d
+    assert net[1].weight.dtype == torch.float64 and net[1].running_mean.dtype == torch.float64
+    assert net[2][0].running_var.dtype == torch.float64
+    assert not net[1].training and net[2][0].training
+    assert not net[1].weight.requires_grad and net[1].bias.requires_grad
+    assert torch.equal(net[1].running_mean, torch.full((2,), 0.25, dtype=torch.float64))
