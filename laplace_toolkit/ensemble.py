@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import torch
 from torch import Tensor, nn
@@ -187,7 +187,7 @@ def fit_ensemble(models: Iterable[nn.Module], train_loader: Iterable, val_loader
     """
     models = list(models)
     for name, loader in (("train_loader", train_loader), ("val_loader", val_loader)):
-        if loader is not None and iter(loader) is loader:
+        if isinstance(loader, Iterator):
             raise ValueError(f"{name} is a one-shot iterator; an ensemble reads it once per member: pass a list "
                              "or a DataLoader")
     _check_models(models, train_loader)

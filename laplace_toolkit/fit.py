@@ -138,7 +138,7 @@ def _rereadable(loader: Iterable) -> bool:
 
 def _residual_likelihood(model: nn.Module, loader: Iterable, progress: bool) -> GaussianLikelihood:
     """The default likelihood: one noise per output, the ratios from the MAP residuals (unit for one output)."""
-    if iter(loader) is loader:  # a one-shot iterator cannot be read twice
+    if isinstance(loader, Iterator):  # a one-shot iterator cannot be read twice
         warnings.warn("the training loader is a one-shot iterator: the default likelihood takes unit noise "
                       "ratios between outputs; pass a GaussianLikelihood to choose them", stacklevel=3)
         return GaussianLikelihood()
