@@ -5,7 +5,7 @@ A loader yields ``(inputs, targets)``. ``inputs`` is a tensor (``model(x)``), a 
 tensor in ``inputs``.
 
 :func:`loader_items` iterates a loader; a ``DataLoader`` over an in-memory ``TensorDataset`` (or a ``Subset`` of
-one) in order is read by slicing its tensors, with the items the loader itself would yield.
+one) is read by slicing its tensors, with the items the loader itself would yield.
 """
 
 from __future__ import annotations
@@ -15,7 +15,15 @@ from typing import Any, Callable, Iterable, Iterator
 
 import torch
 from torch import Tensor, nn
-from torch.utils.data import BatchSampler, DataLoader, SequentialSampler, Subset, TensorDataset, default_collate
+from torch.utils.data import (
+    BatchSampler,
+    DataLoader,
+    RandomSampler,
+    SequentialSampler,
+    Subset,
+    TensorDataset,
+    default_collate,
+)
 
 Inputs = Any  # Tensor | tuple | list | dict
 
@@ -133,9 +141,11 @@ def eval_mode(model: nn.Module) -> Iterator[None]:
 
 
 class _TensorDatasetBatches:
-    """The items of a ``DataLoader`` over a ``TensorDataset`` whose ``BatchSampler`` draws in order, as
-    ``[t[rows] for t in tensors]`` (the list ``default_collate`` makes of the dataset's tuples, each tensor a
-    copy ``[b, *shape]``) without collating ``b`` single-row items one by one."""
+    """The items of a ``DataLoader`` over a ``TensorDataset`` as ``[t[rows] for t in tensors]`` (the list
+    ``default_collate`` makes of the dataset's tuples, each tensor a copy ``[b, *shape]``), the rows from the
+    loader's own ``BatchSampler``, without collating ``b`` single-row items one by one. Each iteration draws the
+    loader's per-iteration seed as iterating the loader does, so the sampler's shuffle and the random streams
+    after it are the loader's."""
 
     def __init__(self, loader: DataLoader, tensors: tuple[Tensor, ...], rows: Tensor | None):
         assert loader.batch_sampler is not None
@@ -145,7 +155,12 @@ class _TensorDatasetBatches:
         return len(self.loader)
 
     def __iter__(self) -> Iterator[list[Tensor]]:
-        for index in self.batch_sampler:
+        indices = iter(self.batch_sampler)  # lazy, as in the loader: a shuffle draws at the first batch
+        torch.empty((), dtype=torch.int64).random_(generator=self.loader.generator)  # the loader's base seed
+        return self._items(indices)
+
+    def _items(self, indices: Iterator[list[int]]) -> Iterator[list[Tensor]]:
+        for index in indices:
             first, count = index[0], len(index)
             if self.rows is None and index[-1] - first + 1 == count:
                 yield [t[first:first + count].clone(memory_format=torch.contiguous_format) for t in self.tensors]
@@ -169,11 +184,15 @@ def _tensor_source(dataset: object) -> tuple[tuple[Tensor, ...], Tensor | None] 
 
 def loader_items(loader: Iterable) -> Iterable:
     """What iterating ``loader`` yields, with a ``len`` where the loader has one. A ``DataLoader`` over a
-    ``TensorDataset`` (or ``Subset`` s of one) with the default collation, a ``SequentialSampler`` in a
-    ``BatchSampler`` and no pinned memory is read by slicing its tensors: the same items (equal tensors, fresh
-    copies) without the loader's per-sample fetch and collation. Every other loader is returned as it is."""
+    ``TensorDataset`` (or ``Subset`` s of one) with the default collation, a ``SequentialSampler`` or
+    ``RandomSampler`` in a ``BatchSampler``, no pinned memory and no persistent workers is read by slicing its
+    tensors: the same items (equal tensors, fresh copies, the loader's shuffle) and the same draws from the random
+    generators, without the loader's per-sample fetch and collation or its worker processes. Every other loader is
+    returned as it is."""
     if not (isinstance(loader, DataLoader) and loader.collate_fn is default_collate and not loader.pin_memory
-            and type(loader.batch_sampler) is BatchSampler and type(loader.sampler) is SequentialSampler):
+            and not (loader.num_workers > 0 and loader.persistent_workers)
+            and type(loader.batch_sampler) is BatchSampler
+            and type(loader.sampler) in (SequentialSampler, RandomSampler)):
         return loader
     source = _tensor_source(loader.dataset)
     return loader if source is None else _TensorDatasetBatches(loader, *source)

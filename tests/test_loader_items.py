@@ -27,17 +27,37 @@ LOADERS = {
     "one batch": lambda ds: DataLoader(ds, batch_size=100),
     "subset": lambda ds: DataLoader(Subset(ds, [4, 0, 17, 3, 3, 9, 22]), batch_size=3),
     "nested subset": lambda ds: DataLoader(Subset(Subset(ds, list(range(22, 0, -2))), [5, 1, 0, 7]), batch_size=3),
+    "shuffled": lambda ds: DataLoader(ds, batch_size=5, shuffle=True),
+    "shuffled subset, drop_last": lambda ds: DataLoader(Subset(ds, list(range(3, 20))), batch_size=4, shuffle=True,
+                                                        drop_last=True),
+    "shuffled, own generator": lambda ds: DataLoader(ds, batch_size=5, shuffle=True,
+                                                     generator=torch.Generator().manual_seed(7)),
+    "two workers": lambda ds: DataLoader(ds, batch_size=5, num_workers=2),
+    "with replacement": lambda ds: DataLoader(ds, batch_size=6, sampler=torch.utils.data.RandomSampler(
+        ds, replacement=True, num_samples=17)),
 }
+
+
+def _iterate_from(seed: int, loader) -> tuple[list, torch.Tensor]:
+    """The items of one pass from global seed ``seed``, and the global generator's state after it."""
+    torch.manual_seed(seed)
+    items = list(loader)
+    return items, torch.get_rng_state()
 
 
 @pytest.mark.parametrize("kind", list(LOADERS))
 def test_items_equal_the_loaders_own(kind):
+    """The same items in the same order, and the same global random state after the pass (two passes each: a
+    shuffle draws anew every pass, a loader's own generator moves on)."""
     X, Y, w = _data()
-    loader = LOADERS[kind](TensorDataset(X, Y, w))
-    fast = loader_items(loader)
-    assert fast is not loader, "this loader should be read by slicing"
+    loader, twin = LOADERS[kind](TensorDataset(X, Y, w)), LOADERS[kind](TensorDataset(X, Y, w))
+    fast = loader_items(twin)
+    assert fast is not twin, "this loader should be read by slicing"
     assert len(fast) == len(loader)
-    assert _same_items(list(loader), list(fast))
+    for seed in (0, 1):
+        (a, state_a), (b, state_b) = _iterate_from(seed, loader), _iterate_from(seed, fast)
+        assert _same_items(a, b)
+        assert torch.equal(state_a, state_b)
 
 
 def test_items_are_copies():
@@ -55,8 +75,9 @@ def test_other_loaders_are_returned_unchanged():
         def __getitem__(self, i):
             return self.tensors[0][i] * 2, self.tensors[1][i]
 
-    others = [DataLoader(ds, batch_size=4, shuffle=True), DataLoader(ds, batch_size=4, collate_fn=lambda b: b),
-              DataLoader(Rows(X, Y), batch_size=4), [(X, Y)]]
+    others = [DataLoader(ds, batch_size=4, collate_fn=lambda b: b), DataLoader(Rows(X, Y), batch_size=4),
+              DataLoader(ds, batch_size=4, num_workers=1, persistent_workers=True),
+              DataLoader(ds, batch_sampler=[[0, 1], [5, 2]]), [(X, Y)]]
     for loader in others:
         assert loader_items(loader) is loader
 
