@@ -27,11 +27,31 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from examples.vio_mha.data.degrade import SWEEP, degradation_seed, degrade_sequence  # noqa: E402
 from examples.vio_mha.data.synthetic import SyntheticConfig, generate  # noqa: E402
+from examples.vio_mha.data.windows import MIX_SEP  # noqa: E402
 from examples.vio_mha.models import get_preset  # noqa: E402
 from examples.vio_mha.noise_head import fit_noise_head  # noqa: E402
 from examples.vio_mha.pipeline import Data  # noqa: E402
 from examples.vio_mha.train import eval_loader, get_train_config, load_model, load_split, mix_degradations  # noqa: E402
+
+
+#: ``--harsher``: each sweep corruption once more at a severity between the sweep's first and last (about
+#: their geometric mean, none of them on the sweep's grid), the harshest severities staying unseen
+HARSHER = {"occlusion": 280.0, "noise_blur": 10.0, "missing_images": 5, "gyro_bias": 0.015, "accel_noise": 1.5,
+           "missing_imu": 0.7}
+
+
+def harsher_copies(data: dict, seed: int) -> dict:
+    """Every sequence of ``data`` under each sweep corruption at its ``HARSHER`` severity, keyed
+    ``name|harsh_<corruption>`` (so leave-one-sequence-out leaves a sequence's copies out together)."""
+    out = {}
+    for corruption, value in HARSHER.items():
+        degradation = SWEEP[corruption].at(value)
+        for name, seq in data.items():
+            out[f"{name}{MIX_SEP}harsh_{corruption}"] = degrade_sequence(
+                seq, degradation, degradation_seed(f"harsh_{corruption}", name, seed))[0]
+    return out
 
 
 def main() -> int:
@@ -41,19 +61,26 @@ def main() -> int:
     ap.add_argument("--extra", default="11,12,13", help="names of the extra drives (two digits each)")
     ap.add_argument("--frames", type=int, default=500, help="frames per extra drive")
     ap.add_argument("--out", required=True, help="the checkpoint directory to write")
+    ap.add_argument("--harsher", action="store_true",
+                    help="also each sweep corruption alone at a harsher severity (HARSHER), on every drive")
     args = ap.parse_args()
     out, checkpoints = Path(args.out), Path(args.checkpoints)
-    names = args.extra.split(",")
+    names = [n for n in args.extra.split(",") if n]
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    world = generate(out / "world", SyntheticConfig(frames={n: args.frames for n in names}), progress=False)
     data = Data.load(args.data_root, "tiny", progress=False)
-    extra = load_split(world, names, get_preset("tiny").image_size, imu="mat", progress=False)
+    extra = {}
+    if names:
+        world = generate(out / "world", SyntheticConfig(frames={n: args.frames for n in names}), progress=False)
+        extra = load_split(world, names, get_preset("tiny").image_size, imu="mat", progress=False)
     print(f"{len(names)} extra drives of {args.frames} frames rendered and read in {time.perf_counter() - t0:.0f} s; "
           f"validation frames {sum(s.frames for s in data.val.values())} + {sum(s.frames for s in extra.values())}")
     model = load_model(checkpoints / "mha_nll.pt")
     config = get_train_config("tiny")
     t0 = time.perf_counter()
     mixed = mix_degradations({**data.val, **extra}, seed=data.seed)
+    if args.harsher:
+        mixed.update(harsher_copies({**data.val, **extra}, data.seed))
     chosen = fit_noise_head(model, eval_loader(mixed, config.val_window, config.batch_size))
     print(f"refit in {time.perf_counter() - t0:.0f} s: {chosen}")
     for p in checkpoints.glob("*.pt"):

@@ -159,19 +159,27 @@ def fit_and_tune(data, model, config: UncertaintyConfig, progress: bool = True) 
 
 
 @torch.no_grad()
-def noise_correlation(model, post: lt.Posterior, data, config: UncertaintyConfig) -> NoiseCorrelation:
-    """The noise's correlation across frames, :func:`uncertainty.fit_noise_correlation` of the MAP residuals
-    standardised by the noise, on the nominal validation sequences (none when the configuration adds no
-    noise)."""
-    if config.noise == "none":
-        return NoiseCorrelation.independent()
+def standardised_residuals(model, post: lt.Posterior, sequences: dict, window: int) -> list[torch.Tensor]:
+    """Per sequence, the MAP residuals over the posterior's noise std, ``z = (μ − y) / sqrt(noise)`` (F−1, 6),
+    from contiguous windows of ``window`` frames."""
     model.eval()
     z = []
-    for seq in data.val.values():
-        out = torch.cat([model(i, u).flatten(0, 1) for (i, u), _, _ in window_batches(seq, config.window, 16)])
+    for seq in sequences.values():
+        out = torch.cat([model(i, u).flatten(0, 1) for (i, u), _, _ in window_batches(seq, window, 16)])
         mean, var = post.likelihood.sample_moments(out[None], post.noise_variance.detach().cpu())
         z.append((mean[0] - seq.targets) / var[0].sqrt())
-    return fit_noise_correlation(z)
+    return z
+
+
+def noise_correlation(model, post: lt.Posterior, data, config: UncertaintyConfig) -> NoiseCorrelation:
+    """The noise's correlation across frames, :func:`uncertainty.fit_noise_correlation` of the
+    :func:`standardised_residuals` on the validation sequences the configuration's data hold: each with every
+    degradation preset mixed in (``data.mixed("val")``, where the noise head was fitted) for ``training="mixed"``,
+    the nominal ones otherwise (none when the configuration adds no noise)."""
+    if config.noise == "none":
+        return NoiseCorrelation.independent()
+    sequences = data.mixed("val") if config.training == "mixed" else data.val
+    return fit_noise_correlation(standardised_residuals(model, post, sequences, config.window))
 
 
 def condition_items(post: lt.Posterior, model, config: UncertaintyConfig, test: dict, hits: dict[str, torch.Tensor],

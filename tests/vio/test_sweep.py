@@ -24,6 +24,7 @@ from examples.vio_mha.sweep import (
     with_sweep_samples,
 )
 from examples.vio_mha.train import eval_loader
+from examples.vio_mha.uncertainty import NoiseCorrelation
 
 from .test_train import sequence
 
@@ -173,3 +174,27 @@ def test_the_sweep_checks_on_hand_made_cells():
                               "tracking_missed": 1, "false_alarm_cells": 1, "false_alarms": 1}
     assert checks["paper"]["vision_cells"] == 3 and checks["paper"]["spearman_epistemic_vs_error"] == pytest.approx(1.0)
     assert checks["paper"]["min_epistemic_ratio_there"] == 1.1
+
+
+def test_the_paths_noise_correlation_is_fitted_on_the_validation_windows_the_configuration_holds(world, monkeypatch):
+    from examples.vio_mha import laplace_step
+
+    data, model, post, config = world
+    seen = []
+    monkeypatch.setattr(laplace_step, "fit_noise_correlation",
+                        lambda z: seen.append(z) or NoiseCorrelation.independent())
+    laplace_step.noise_correlation(model, post, data, config)
+    laplace_step.noise_correlation(model, post, data, replace(config, training="nominal"))
+    paper = laplace_step.noise_correlation(model, post, data, PAPER)
+    assert not paper.rho.any() and not paper.bias.any()
+    assert len(seen) == 2  # the epistemic-only configuration fits nothing
+    for z_list, sequences in zip(seen, (data.mixed("val"), data.val)):
+        assert len(z_list) == len(sequences)
+        for z, seq in zip(z_list, sequences.values()):
+            with torch.no_grad():
+                out = torch.cat([model(i, u).flatten(0, 1) for (i, u), _, _ in window_batches(seq, 10, 16)])
+            o, y = out.double().numpy(), seq.targets.double().numpy()
+            expected = (o[:, :6] - y) / np.exp(o[:, 6:] / 2)  # the model's own noise e^s, no likelihood noise
+            np.testing.assert_allclose(z.double().numpy(), expected, rtol=1e-4, atol=1e-5)
+    # the mixed copies hold degraded windows, so the two fits read different residuals
+    assert len(seen[0]) == 4 * len(seen[1])
