@@ -14,6 +14,11 @@ and into the demo's validation ends as the demo does, refits the noise head ther
 checkpoint directory ``OUT`` (the refitted ``mha_nll.pt``, links to the other checkpoints). The second prints, on
 the test sequences, what the noise head then does: its Spearman correlation with the error, its ratio on
 repeated frames, under blur and under a gyroscope bias.
+
+``--harsher`` adds every drive once more under each sweep corruption alone at a severity between the sweep's first
+and last (:data:`HARSHER`, none on the sweep's grid, the harshest unseen); ``--extra ""`` renders no extra drive:
+
+    python benchmarks/bench_vio_extra_validation.py --extra "" --harsher --out /tmp/harsh/ckpt
 """
 
 from __future__ import annotations
@@ -34,7 +39,6 @@ from examples.vio_mha.models import get_preset  # noqa: E402
 from examples.vio_mha.noise_head import fit_noise_head  # noqa: E402
 from examples.vio_mha.pipeline import Data  # noqa: E402
 from examples.vio_mha.train import eval_loader, get_train_config, load_model, load_split, mix_degradations  # noqa: E402
-
 
 #: ``--harsher``: each sweep corruption once more at a severity between the sweep's first and last (about
 #: their geometric mean, none of them on the sweep's grid), the harshest severities staying unseen
