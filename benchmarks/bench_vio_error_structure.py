@@ -19,7 +19,9 @@ Then **repeated frames** (``--repeat-bursts``, default 3 and 10): each split's s
 corruption alone (probability 0.1, bursts of that many frames; seeded by the name ``vision`` on the validation
 ends, by the sweep's ``missing_images`` on the test sequences), and on the frames whose image repeats the
 previous one the RMS error degraded over the same frames undegraded, beside the network's noise std ratio on
-them: what the noise head could learn on the validation ends, against what it meets on the test sequences.
+them: what the noise head could learn on the validation ends, against what it meets on the test sequences; the
+same on the caught-up frames, the delivered frames right after a run of repeats (``camera_features``' second
+column).
 Then every interval, delivered or repeated, grouped by the number of repeated intervals in its window of 10
 (``camera_features``' last column): the RMS error degraded / undegraded per group, since the network reads a
 window at once.
@@ -70,16 +72,18 @@ def outputs(model, seq) -> torch.Tensor:
 
 
 @torch.no_grad()
-def repeated_frame_ratios(model, seqs: dict, burst: int, seed_name: str) -> tuple[int, torch.Tensor, torch.Tensor]:
-    """On the frames a missing-images corruption (bursts of ``burst``) repeats, pooled over ``seqs``: their
-    count, the RMS error degraded / undegraded (6,) and the noise std degraded / undegraded (6,; ones for a
-    network without a noise head)."""
+def repeated_frame_ratios(model, seqs: dict, burst: int, seed_name: str, caught_up: bool = False
+                          ) -> tuple[int, torch.Tensor, torch.Tensor]:
+    """On the frames a missing-images corruption (bursts of ``burst``) repeats (with ``caught_up``: on the
+    delivered frames right after such a run, whose motion arrives at once), pooled over ``seqs``: their count, the
+    RMS error degraded / undegraded (6,) and the noise std degraded / undegraded (6,; ones for a network without a
+    noise head)."""
     e0, e1, v0, v1 = [], [], [], []
     for name, seq in seqs.items():
         degraded, _ = degrade_sequence(seq, SWEEP["missing_images"].at(burst), degradation_seed(seed_name, name))
         out0, out1 = outputs(model, seq), outputs(model, degraded)
-        repeated = torch.cat([camera_features(i)[..., 0].flatten() for (i, _), _, _ in
-                              window_batches(degraded, 10, 16)]) == 1
+        features = torch.cat([camera_features(i).flatten(0, 1) for (i, _), _, _ in window_batches(degraded, 10, 16)])
+        repeated = features[:, 1] > 0 if caught_up else features[:, 0] == 1
         y = seq.targets.double()
         e0.append((out0[:, :6] - y)[repeated])
         e1.append((out1[:, :6] - y)[repeated])
@@ -194,9 +198,10 @@ def main() -> None:
     print("repeated frames under missing images: RMS error degraded / undegraded on them | noise std ratio")
     for burst in args.repeat_bursts:
         for split, seqs, seed_name in (("val", data.val, "vision"), ("test", data.test, "missing_images")):
-            n, ratio, std = repeated_frame_ratios(model, seqs, burst, seed_name)
-            print(f"  bursts of {burst}, {split} ({n} frames): " + " ".join(f"{x:.2f}" for x in ratio.tolist())
-                  + " | " + " ".join(f"{x:.2f}" for x in std.tolist()))
+            for caught_up, what in ((False, "frames"), (True, "caught-up frames")):
+                n, ratio, std = repeated_frame_ratios(model, seqs, burst, seed_name, caught_up)
+                print(f"  bursts of {burst}, {split} ({n} {what}): " + " ".join(f"{x:.2f}" for x in ratio.tolist())
+                      + " | " + " ".join(f"{x:.2f}" for x in std.tolist()))
     print("every interval by its window's repeated intervals k: RMS error degraded / undegraded")
     for burst in args.repeat_bursts:
         for split, seqs, seed_name in (("val", data.val, "vision"), ("test", data.test, "missing_images")):
