@@ -34,7 +34,14 @@ from .data.degrade import Degradation, degrade_split, degrade_with
 from .evaluate import window_batches
 from .plots import plot_calibration, plot_error_boxes, plot_uncertain_trajectory
 from .train import eval_loader, mixed_eval_loader
-from .uncertainty import NoiseCorrelation, SequenceUncertainty, fit_noise_correlation, sample_sequence, summarise
+from .uncertainty import (
+    NoiseCorrelation,
+    SequenceUncertainty,
+    band_verdict,
+    fit_noise_correlation,
+    sample_sequence,
+    summarise,
+)
 
 POSE_LABELS = ("tx", "ty", "tz", "rx (pitch)", "ry (yaw)", "rz (roll)")
 CONDITIONS = ("nominal", "occlusion", "noise_blur", "missing_images", "vision")
@@ -322,14 +329,19 @@ def uncertainty_markdown(report: dict) -> str:
                      f"{_fmt(m['spearman'])} | {m['nll']:.2f} | {m['miscalibration']:.3f} |")
     lines += ["", "Whole test paths (sampled trajectories, noise correlated across frames): ground truth inside the "
               "±2σ x-z prediction ellipse of the sampled paths (86.5 % for a truth drawn like them), what the band "
-              "expects of itself (each sampled path in turn as the truth: 10th percentile / median / 90th), and the "
-              "end-of-path position std against the end-of-path error (mean over sequences):",
-              "", "| condition | band coverage per sequence | expected if the band were right | end-of-path std (m) "
-              "| end-of-path error (m) |", "|---|---|---|---|---|"]
+              "expects of itself (each sampled path in turn as the truth: 10th percentile / median / 90th), where "
+              "the coverage lies against that range (unrounded: `narrow` below its 10th percentile, `wide` above "
+              "its 90th), and the end-of-path position std against the end-of-path error (mean over sequences; a "
+              "calibrated band gives a ratio of about 1.0–1.2, docs/vio.md):",
+              "", "| condition | band coverage per sequence | expected if the band were right | against that range "
+              "| end-of-path std (m) | end-of-path error (m) | std / error |", "|---|---|---|---|---|---|---|"]
     for cond, m in s.items():
-        cover = " ".join(f"{k}: {100 * v:.0f} %" for k, v in m["band_coverage"].items())
-        expected = " ".join(f"{k}: {'/'.join(f'{100 * q:.0f}' for q in v)} %"
-                            for k, v in m.get("band_coverage_expected", {}).items()) or "–"
-        lines.append(f"| {cond} | {cover} | {expected} | {m['end_position_std']:.2f} | "
-                     f"{m['end_position_error']:.2f} |")
+        cover = " ".join(f"{k}: {100 * v:.1f} %" for k, v in m["band_coverage"].items())
+        quantiles = m.get("band_coverage_expected", {})
+        expected = " ".join(f"{k}: {'/'.join(f'{100 * q:.1f}' for q in v)} %" for k, v in quantiles.items()) or "–"
+        verdicts = m.get("band_verdict") or {k: band_verdict(v, quantiles[k]) for k, v in m["band_coverage"].items()
+                                             if k in quantiles}
+        verdict = " ".join(f"{k}: {v}" for k, v in verdicts.items()) or "–"
+        lines.append(f"| {cond} | {cover} | {expected} | {verdict} | {m['end_position_std']:.2f} | "
+                     f"{m['end_position_error']:.2f} | {m['end_position_std'] / m['end_position_error']:.2f} |")
     return "\n".join(lines)

@@ -18,6 +18,7 @@ compared with the same intervals undegraded (:func:`summarise`):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -270,12 +271,21 @@ def _ratio(a: list[float], b: list[float]) -> list[float]:
     return [x / y if y > 0 else float("nan") for x, y in zip(a, b)]
 
 
+def band_verdict(coverage: float, expected: Sequence[float]) -> str:
+    """Where a path's band coverage lies against the band's own :data:`EXPECTED_QUANTILES` ``(q10, median, q90)``
+    of it: ``"narrow"`` below q10, ``"wide"`` above q90, else ``"inside"`` (compared unrounded: 0.999 against a
+    q90 of 0.998 is wide)."""
+    low, _, high = expected
+    return "narrow" if coverage < low else "wide" if coverage > high else "inside"
+
+
 def summarise(items: list[SequenceUncertainty], nominal: list[SequenceUncertainty] | None = None,
               on: list[Tensor] | None = None, paths: bool = True) -> dict:
     """Metrics over the hit intervals of ``items`` (pooled over sequences; ``on``: other interval masks, one
     per item): :func:`interval_measures`, Spearman(|error|, std), NLL, miscalibration; with ``paths`` the
     whole-path figures per sequence (``band_coverage``; ``band_coverage_expected``, the
-    :data:`EXPECTED_QUANTILES` of :meth:`SequenceUncertainty.expected_band_coverage`; and the means over
+    :data:`EXPECTED_QUANTILES` of :meth:`SequenceUncertainty.expected_band_coverage`; ``band_verdict``, the first
+    against the second by :func:`band_verdict`; and the means over
     sequences of ``end_position_std`` and ``end_position_error``). With ``nominal`` (the same sequences
     undegraded) also, on the same intervals, the ratios ``error_ratio``, ``std_ratio``,
     ``epistemic_std_ratio`` (degraded / nominal, per output) and ``nominal_z_rms``."""
@@ -297,6 +307,8 @@ def summarise(items: list[SequenceUncertainty], nominal: list[SequenceUncertaint
         out["band_coverage"] = {u.name: u.band_coverage() for u in items}
         out["band_coverage_expected"] = {u.name: np.quantile(u.expected_band_coverage(), EXPECTED_QUANTILES).tolist()
                                          for u in items}
+        out["band_verdict"] = {n: band_verdict(c, out["band_coverage_expected"][n])
+                               for n, c in out["band_coverage"].items()}
         out["end_position_std"], out["end_position_error"] = float(ends[:, 0].mean()), float(ends[:, 1].mean())
         out["end_position"] = {u.name: {"std": float(s), "error": float(e)} for u, (s, e) in zip(items, ends)}
     if nominal is not None:

@@ -10,6 +10,7 @@ from examples.vio_mha.uncertainty import (
     SequenceUncertainty,
     ar1_block_variance,
     ar1_normal,
+    band_verdict,
     block_variance,
     correlated_normal,
     ellipse_coverage,
@@ -253,3 +254,18 @@ def test_the_grid_search_finds_tau_where_a_dense_scan_puts_the_objectives_minimu
     assert abs(np.log10(post.prior_precision) - np.log10(best_dense)) <= 0.125 + 1e-9
     for tau, v in seen:  # the values it compared are the objective of the posterior's own predictive
         assert v == pytest.approx(value(tau), rel=1e-4, abs=1e-6)
+
+
+def test_the_band_verdict_reads_the_unrounded_coverage_against_the_band_s_own_range():
+    assert band_verdict(0.999, (0.70, 0.98, 0.998)) == "wide"  # both print as 100 % when rounded to the percent
+    assert band_verdict(0.998, (0.70, 0.98, 0.998)) == "inside"  # the range's ends belong to it
+    assert band_verdict(0.70, (0.70, 0.98, 0.998)) == "inside"
+    assert band_verdict(0.42, (0.575, 0.985, 1.0)) == "narrow"
+    assert band_verdict(1.0, (0.23, 1.0, 1.0)) == "inside"
+    u, expected, _, _ = _known_band()
+    s = summarise([u])
+    low, _, high = s["band_coverage_expected"]["07"]
+    want = "narrow" if expected < low else "wide" if expected > high else "inside"
+    assert s["band_verdict"] == {"07": want}
+    u.targets = u.targets + torch.tensor([1e3, 0, 0, 0, 0, 0])  # the truth 1 km off per frame: no frame covered
+    assert summarise([u])["band_verdict"] == {"07": "narrow"}
