@@ -118,6 +118,7 @@ def _known_band(a=0.5, step=(0.0, 0.0, 1.0), jumps=(0, 0, 0, 0, 0, 5, 5, 5, 5, 5
     return u, float(np.mean(np.abs(x) / k <= 2 * prediction_radius(4) * a / np.sqrt(3))), x, k
 
 
+@pytest.mark.filterwarnings("ignore::scipy.stats.ConstantInputWarning")  # constant stds: Spearman undefined
 def test_band_coverage_counts_the_frames_whose_truth_lies_in_the_two_sigma_ellipse():
     u, expected, x, k = _known_band()
     assert 0 < expected < 1  # a case with frames inside and outside
@@ -256,6 +257,7 @@ def test_the_grid_search_finds_tau_where_a_dense_scan_puts_the_objectives_minimu
         assert v == pytest.approx(value(tau), rel=1e-4, abs=1e-6)
 
 
+@pytest.mark.filterwarnings("ignore::scipy.stats.ConstantInputWarning")  # constant stds: Spearman undefined
 def test_the_band_verdict_reads_the_unrounded_coverage_against_the_band_s_own_range():
     assert band_verdict(0.999, (0.70, 0.98, 0.998)) == "wide"  # both print as 100 % when rounded to the percent
     assert band_verdict(0.998, (0.70, 0.98, 0.998)) == "inside"  # the range's ends belong to it
