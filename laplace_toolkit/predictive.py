@@ -159,7 +159,7 @@ class StreamingMoments:
         """``Σ_t d_t²`` (elementwise) or ``Σ_t d_t d_tᵀ`` ``[B, K, K]`` over dimension 0 of ``[t, B, ...]``."""
         if not self.cross:
             return (deviations ** 2).sum(0)
-        d = deviations.flatten(2)
+        d = deviations.reshape(*deviations.shape[:2], -1)  # [t, B, K]; K = 1 for outputs [B]
         return torch.einsum("tbk,tbl->bkl", d, d)
 
     def add(self, outputs: Tensor) -> None:

@@ -251,16 +251,17 @@ class RowAccumulator:
         :class:`LinearisationPoint` parts."""
         if residual.shape != vectors.shape[1:]:
             return
+        K, B = vectors.shape[:2]
         wt = torch.tensor(ws, dtype=vectors.dtype, device=vectors.device).sqrt()[:, None]  # [K, 1]
-        per_row = (vectors * residual.to(vectors)[None]).flatten(2).sum(-1) * wt  # [K, B]
+        per_row = (vectors * residual.to(vectors)[None]).reshape(K, B, -1).sum(-1) * wt  # [K, B]
         self.residuals.append(per_row.T.reshape(-1).detach())
-        picks = (vectors != 0).flatten(2)  # [K, B, elements]
+        picks = (vectors != 0).reshape(K, B, -1)  # [K, B, elements]
         if (output is None or targets is None or self.points is None or not bool((picks.sum(-1) == 1).all())
                 or (self.points and tuple(output.shape[1:]) != self.sample_shape)):
             self.points = None  # the output Fisher is not diagonal, the samples' shapes differ, or no point given
             return
-        outputs = (picks * output.detach().to(vectors).flatten(1)[None]).sum(-1)  # [K, B]: f_k at θ*
-        weights = vectors.abs().flatten(2).sum(-1) * wt  # [K, B]: sqrt(w_k Λ_k)
+        outputs = (picks * output.detach().to(vectors).reshape(B, -1)[None]).sum(-1)  # [K, B]: f_k at θ*
+        weights = vectors.abs().reshape(K, B, -1).sum(-1) * wt  # [K, B]: sqrt(w_k Λ_k)
         self.points.append((outputs.T.reshape(-1).double(), weights.T.reshape(-1).double(),
                             targets.detach().double()))
         self.sample_shape = tuple(output.shape[1:])
