@@ -2,7 +2,7 @@
 
 Every function takes ``mean``, ``variance`` (the predictive variance, e.g. ``Prediction.total_variance``)
 and ``target`` of one shape ``[B, ..., D]`` and returns the average over all elements, or one value per
-output dimension (the last) with ``per_dim=True``.
+output dimension (the last) with ``per_dim=True``; a 1-D ``[B]`` is one output per sample (``D = 1``).
 """
 
 from __future__ import annotations
@@ -16,8 +16,13 @@ from scipy import stats
 from torch import Tensor
 
 
+def _columns(x: Tensor) -> Tensor:
+    """``[B, ..., D]`` → ``[M, D]``, one column per output dimension; ``[B]`` → ``[B, 1]``."""
+    return x.reshape(-1, 1) if x.dim() < 2 else x.reshape(-1, x.shape[-1])
+
+
 def _reduce(x: Tensor, per_dim: bool) -> Tensor:
-    return x.reshape(-1, x.shape[-1]).mean(0) if per_dim else x.mean()
+    return _columns(x).mean(0) if per_dim else x.mean()
 
 
 def _check(mean: Tensor, variance: Tensor, target: Tensor) -> None:
@@ -53,7 +58,7 @@ def coverage(mean: Tensor, variance: Tensor, target: Tensor, levels: Sequence[fl
     if ((lv <= 0) | (lv >= 1)).any():
         raise ValueError(f"levels must lie in (0, 1), got {lv.tolist()}")
     z = torch.as_tensor(stats.norm.ppf(0.5 + lv.numpy() / 2), dtype=mean.dtype)
-    score = ((target - mean).abs() / variance.sqrt()).reshape(-1, mean.shape[-1])
+    score = _columns((target - mean).abs() / variance.sqrt())
     inside = (score[None] <= z.view(-1, 1, 1)).to(mean.dtype)  # [L, M, D]
     return inside.mean(1) if per_dim else inside.mean((1, 2))
 
@@ -75,8 +80,8 @@ def sharpness(variance: Tensor, per_dim: bool = False) -> Tensor:
 def error_std_spearman(mean: Tensor, variance: Tensor, target: Tensor, per_dim: bool = False) -> Tensor:
     """Spearman rank correlation between ``|y − μ|`` and ``σ`` (positive: errors and uncertainty agree)."""
     _check(mean, variance, target)
-    err = (target - mean).abs().reshape(-1, mean.shape[-1]).cpu().numpy()
-    sd = variance.sqrt().reshape(-1, mean.shape[-1]).cpu().numpy()
+    err = _columns((target - mean).abs()).cpu().numpy()
+    sd = _columns(variance.sqrt()).cpu().numpy()
     if per_dim:
         return torch.tensor([stats.spearmanr(err[:, d], sd[:, d]).statistic for d in range(err.shape[1])],
                             dtype=mean.dtype)

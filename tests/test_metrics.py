@@ -62,3 +62,22 @@ def test_bad_metric_inputs():
         metrics.crps(torch.zeros(3, 2), torch.zeros(3, 2), torch.zeros(3, 2))
     with pytest.raises(ValueError, match="levels"):
         metrics.coverage(torch.zeros(3, 2), torch.ones(3, 2), torch.zeros(3, 2), [0.5, 1.0])
+
+
+@pytest.mark.parametrize("name", ["gaussian_nll", "crps", "miscalibration_area", "sharpness", "error_std_spearman"])
+def test_a_1d_tensor_is_one_output_per_sample(name):
+    """``[B]`` (a scalar regressor's prediction) is one output dimension: per_dim gives one value, that of
+    ``[B, 1]``, and the pooled value is the same."""
+    g = torch.Generator().manual_seed(0)
+    mean, target = torch.randn(50, generator=g, dtype=torch.float64), torch.randn(50, generator=g, dtype=torch.float64)
+    variance = torch.rand(50, generator=g, dtype=torch.float64) + 0.1
+    fn = getattr(metrics, name)
+    args = (variance,) if name == "sharpness" else (mean, variance, target)
+    columns = tuple(a[:, None] for a in args)
+    per = fn(*args, per_dim=True)
+    assert per.shape == (1,)
+    torch.testing.assert_close(per, fn(*columns, per_dim=True))
+    torch.testing.assert_close(fn(*args), fn(*columns))
+    cov = metrics.coverage(mean, variance, target, [0.5, 0.9], per_dim=True)
+    torch.testing.assert_close(cov, metrics.coverage(mean[:, None], variance[:, None], target[:, None], [0.5, 0.9],
+                                                     per_dim=True))
