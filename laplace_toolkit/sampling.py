@@ -49,7 +49,9 @@ def around(map_params: dict[str, Tensor], deviation: dict[str, Tensor]) -> dict[
 def sample_chunks(blocks: list[Block], names: list[str], map_params: dict[str, Tensor], n: int, chunk_size: int,
                   curvature_scale: float, prior_precision: float,
                   seed: int | torch.Generator = 0) -> Iterator[dict[str, Tensor]]:
-    """``n`` parameter sets drawn ``chunk_size`` at a time from one generator: ``{name: [k, *shape]}``."""
+    """``n`` parameter sets drawn ``chunk_size`` at a time from one generator: ``{name: [k, *shape]}``. Each
+    chunk draws its k sets block by block (:func:`block_noise`), so the sets depend on ``chunk_size`` (their
+    distribution does not)."""
     if int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
     g = generator(seed)
