@@ -52,7 +52,11 @@ def main(argv=None) -> int:
     p.set_defaults(func=cmd_kitti_eval)
     add_pipeline_commands(sub)
     args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as error:  # bad input: a data root, a checkpoint, a --set field
+        print(f"error: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
