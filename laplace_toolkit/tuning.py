@@ -98,6 +98,11 @@ CLUSTER_GRID_DECADES = 1.0
 #: 0 keeps the maximum): a likelihood of left-out training points asks for a wider prior than new points need
 #: (docs/tuning.md, "Raising the prior halfway to the one the weights support")
 LOO_PRIOR_STEP = 0.5
+#: below this interpolation ratio (:data:`INTERPOLATION_RATIO`: γ uses up less than 90 % of the observations) σ² is
+#: then re-chosen at the raised τ, the leave-one-out likelihood's maximum over σ² alone on a log grid of this many
+#: points over the noise box; at or above it σ̂² is kept (docs/tuning.md, "σ² re-chosen where the MAP does not
+#: interpolate")
+LOO_NOISE_GRID = 400
 #: ``"loo"`` starts its Nelder–Mead searches on a grid this many decades apart in τ and σ²
 LOO_GRID_DECADES = 0.5
 #: ... and from this many of the grid's local maxima, the best first
@@ -275,7 +280,22 @@ def _raise_prior(search: SearchBox, loo: LeaveOneOut, folds: int | None, value: 
     return -leave_one_out(post, folds).log_likelihood(post.prior_precision, s2)
 
 
-def _tune_leave_one_out(search: SearchBox, folds: int | None = None) -> TuneResult:
+def _rechoose_noise(search: SearchBox, folds: int | None, value: float) -> tuple[float, float]:
+    """At the posterior's (raised) τ and τ_l, the σ² in ``search``'s noise box that maximises the leave-one-out
+    likelihood (``folds`` clusters or single samples), on a :data:`LOO_NOISE_GRID`-point log grid; sets it.
+    Returns ``(σ², −log L_loo)``; the posterior's σ² and ``value`` where no grid point scores better."""
+    post = search.posterior
+    low, high = search.noise_bounds or noise_range(post)
+    grid = torch.logspace(math.log10(low), math.log10(high), LOO_NOISE_GRID, dtype=torch.float64).tolist()
+    values = -torch.as_tensor(leave_one_out(post, folds).log_likelihoods([post.prior_precision] * len(grid), grid))
+    best = int(torch.nan_to_num(values, nan=math.inf).argmin())
+    if not float(values[best]) < value:
+        return post.noise_scale, value
+    post.noise_scale = grid[best]
+    return grid[best], float(values[best])
+
+
+def _tune_leave_one_out(search: SearchBox, folds: int | None = None, ratio: float = math.inf) -> TuneResult:
     """``"loo"``: the maximum of the leave-one-out likelihood of the training data
     (:class:`laplace_toolkit.leave_one_out.LeaveOneOut`), by Nelder–Mead from each of the :data:`LOO_STARTS`
     best local maxima on a :data:`LOO_GRID_DECADES` grid over the search box (the surface can have several);
@@ -284,8 +304,10 @@ def _tune_leave_one_out(search: SearchBox, folds: int | None = None) -> TuneResu
     noise is bounded by what the fit left on its own data, as for ``"predictive"``). With σ² tuned, the maximum's τ
     is then raised per layer, :data:`LOO_PRIOR_STEP` of the way (in log τ) to the larger of the network's and the
     layer's supported prior (:func:`toward_supported_layer_priors`; with ``prior="layer"`` the evidence's ratios are
-    kept and their level raised, :func:`toward_supported_prior`), σ² kept; a model that predicts its own noise keeps
-    the maximum."""
+    kept and their level raised, :func:`toward_supported_prior`). σ² is then kept where the MAP interpolates its
+    training data (``ratio``, the posterior's :func:`interpolation_ratio` before tuning, ≥ :data:`INTERPOLATION_RATIO`;
+    the default inf keeps it), else re-chosen at the raised τ (:func:`_rechoose_noise`). A model that predicts its own noise keeps the
+    maximum."""
     post = search.posterior
     loo_folds = None if folds is None else min(folds, post.num_train)
     loo = leave_one_out(post, loo_folds)
@@ -298,6 +320,8 @@ def _tune_leave_one_out(search: SearchBox, folds: int | None = None) -> TuneResu
     if search.learn_noise:
         value = _raise_prior(search, loo, loo_folds, value)
         tau = post.prior_precision
+        if ratio < INTERPOLATION_RATIO:
+            s2, value = _rechoose_noise(search, loo_folds, value)
     return TuneResult(post.scale, tau, value, initial, None, s2, objective="loo" if folds is None else "cluster_loo",
                       layer_prior_precision=_layer_priors(post))
 
@@ -424,21 +448,24 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         if objective == "evidence":
             posterior.layer_prior_precision = None  # one τ (kept) unless the layers' are learned
             return _tune_evidence(search, prior == "layer")
+        ratio = None
         if objective == "auto" and val_loader is None:
             if leave_one_out_unavailable(posterior) is not None:
                 raise ValueError(f"objective='auto' without a val_loader chooses between 'loo' and 'cluster_loo', "
                                  f"which this posterior does not hold: {leave_one_out_unavailable(posterior)}")
-            objective = "cluster_loo" if search.learn_noise and \
-                interpolation_ratio(posterior, search.prior_bounds) >= CLUSTER_RATIO else "loo"
+            ratio = interpolation_ratio(posterior, search.prior_bounds) if search.learn_noise else math.inf
+            objective = "cluster_loo" if search.learn_noise and ratio >= CLUSTER_RATIO else "loo"
         if objective in ("loo", "cluster_loo"):
             if val_loader is not None:
                 raise ValueError(f"objective={objective!r} scores the training data by leaving samples out; it takes "
                                  f"no val_loader (the validation strategies are 'auto', 'evidence+nll' and "
                                  f"'predictive')")
+            if ratio is None:
+                ratio = interpolation_ratio(posterior, search.prior_bounds) if search.learn_noise else math.inf
             posterior.layer_prior_precision = None
             if prior == "layer":
                 _set_layer_priors(search)
-            return _tune_leave_one_out(search, CLUSTER_FOLDS if objective == "cluster_loo" else None)
+            return _tune_leave_one_out(search, CLUSTER_FOLDS if objective == "cluster_loo" else None, ratio)
         if val_loader is None:
             raise ValueError(f"objective={objective!r} needs a val_loader")
         posterior.layer_prior_precision = None

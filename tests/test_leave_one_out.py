@@ -200,9 +200,11 @@ def _layer_weights(model) -> tuple[dict[str, int], dict[str, float]]:
 def test_the_maximum_s_prior_is_raised_per_layer_toward_the_supported_one(monkeypatch, objective, seed, n, moves):
     """With σ² tuned, ``tune(post)`` sets each layer's ``τ_l = τ̂ (max(τ_max, τ_max,l) / τ̂)^step`` where that exceeds
     the likelihood's τ̂, with ``τ_max = P / ‖θ*‖²`` and ``τ_max,l = P_l / ‖θ*_l‖²`` (brute force from the MAP's
-    weights); σ² kept, and the value the dense refit's leave-one-out likelihood at the final per-layer prior. On
+    weights); σ² kept (the ratio below which it is re-chosen set to 0), and the value the dense refit's
+    leave-one-out likelihood at the final per-layer prior. On
     seed 3 one layer moves and the others keep τ̂ (never lowered); a τ̂ above every layer's (seed 6) stays, one τ."""
     model, loader, x, y = _problem(seed=seed, n=n)
+    monkeypatch.setattr(lt.tuning, "INTERPOLATION_RATIO", 0.0)  # σ² kept at every ratio: the τ step alone
     monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.0)
     at_maximum = lt.tune(_fit(model, loader), objective=objective, progress=False)
     assert at_maximum.layer_prior_precision is None
@@ -256,3 +258,37 @@ def test_a_prior_per_layer_learned_by_the_evidence_keeps_its_ratios_under_the_st
     assert result.prior_precision == pytest.approx(expected, rel=1e-9)
     assert {k: v / result.prior_precision for k, v in result.layer_prior_precision.items()} == \
         pytest.approx(ratios, rel=1e-9)
+
+
+@pytest.mark.parametrize("objective,seed,n", [("loo", 0, 12), ("loo", 3, 12), ("cluster_loo", 4, 24)])
+def test_noise_is_rechosen_at_the_raised_prior_where_the_map_does_not_interpolate(monkeypatch, objective, seed, n):
+    """Below :data:`INTERPOLATION_RATIO` ``tune(post)`` re-chooses σ² at the raised τ_l: the leave-one-out
+    likelihood's maximum over σ² alone. Against the dense refit: its value is the refit's at the result, no point of
+    a fine log grid over the noise box scores more than half a grid step's worth better, and it is at least the
+    likelihood at the kept σ̂² (what the ratio at 0 gives, compared on the same posterior); the ratio is computed
+    before tuning. (The clusters' case: τ̂ at the box's top, above every supported prior, so τ stays and the grid
+    still finds a better σ² than the two-dimensional search, at or above the residual floor.)"""
+    model, loader, x, y = _problem(seed=seed, n=n)
+    ratio = lt.interpolation_ratio(_fit(model, loader))
+    monkeypatch.setattr(lt.tuning, "INTERPOLATION_RATIO", 0.0)
+    kept = lt.tune(_fit(model, loader), objective=objective, progress=False)
+    monkeypatch.setattr(lt.tuning, "INTERPOLATION_RATIO", ratio * 1.01)  # just above this posterior's ratio
+    post = _fit(model, loader)
+    result = lt.tune(post, objective=objective, progress=False)
+    assert result.prior_precision == pytest.approx(kept.prior_precision, rel=1e-12)  # the same τ_l, or one τ
+    assert (result.layer_prior_precision is None) == (kept.layer_prior_precision is None)
+    if kept.layer_prior_precision is not None:
+        assert result.layer_prior_precision == pytest.approx(kept.layer_prior_precision, rel=1e-12)
+    assert result.noise_scale != kept.noise_scale
+    folds = None if objective == "loo" else leave_one_out(post, min(lt.tuning.CLUSTER_FOLDS, post.num_train)).folds
+    tau = post.prior_precision
+    dense = brute_force(post, x, y, tau, result.noise_scale, float(n), folds=folds)
+    torch.testing.assert_close(-result.value, dense, rtol=1e-8, atol=1e-8)
+    assert dense > brute_force(post, x, y, tau, kept.noise_scale, float(n), folds=folds)
+    if folds is not None:  # with clusters left out, σ² stays at or above the MAP's training residual σ²
+        assert result.noise_scale >= post.residual_noise_scale()
+    low = result.noise_scale / 10 ** 0.5
+    fine = [brute_force(post, x, y, tau, low * 10 ** (a / 100), float(n), folds=folds) for a in range(101)]
+    assert dense >= max(fine) - 1e-3 * abs(max(fine))
+    monkeypatch.setattr(lt.tuning, "INTERPOLATION_RATIO", ratio * 0.99)  # just below: σ² kept
+    assert lt.tune(_fit(model, loader), objective=objective, progress=False).noise_scale == kept.noise_scale
