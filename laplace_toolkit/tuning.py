@@ -5,7 +5,8 @@ and N (``scale``), one small function per strategy:
   (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the exact Fisher of a Gaussian, or τ alone for a model
   that predicts its own noise); with σ² tuned, each layer's τ_l is then raised halfway (in log τ) to the larger of
   the network's :func:`largest_supported_prior` and the layer's own ``P_l / ‖θ*_l‖²`` (:data:`LOO_PRIOR_STEP`,
-  :func:`toward_supported_layer_priors`).
+  :func:`toward_supported_layer_priors`), and where the MAP does not interpolate (its :func:`interpolation_ratio`
+  below :data:`INTERPOLATION_RATIO`) σ² is re-chosen at that τ (:data:`LOO_NOISE_GRID_DECADES`).
 - ``"cluster_loo"``: the same likelihood with :data:`CLUSTER_FOLDS` clusters of samples left out in turn, the
   samples the kernel puts close together (:mod:`.kernel_folds`), so that a left-out sample has no near-twin left.
 - ``"auto"`` without validation data (``tune(post)`` where the posterior holds the leave-one-out likelihood):
@@ -42,6 +43,7 @@ from typing import Iterable
 
 import optuna
 import torch
+from scipy import optimize
 
 from .evidence import (
     SearchBox,
@@ -98,11 +100,11 @@ CLUSTER_GRID_DECADES = 1.0
 #: 0 keeps the maximum): a likelihood of left-out training points asks for a wider prior than new points need
 #: (docs/tuning.md, "Raising the prior halfway to the one the weights support")
 LOO_PRIOR_STEP = 0.5
-#: below this interpolation ratio (:data:`INTERPOLATION_RATIO`: γ uses up less than 90 % of the observations) σ² is
-#: then re-chosen at the raised τ, the leave-one-out likelihood's maximum over σ² alone on a log grid of this many
-#: points over the noise box; at or above it σ̂² is kept (docs/tuning.md, "σ² re-chosen where the MAP does not
-#: interpolate")
-LOO_NOISE_GRID = 400
+#: below the interpolation ratio :data:`INTERPOLATION_RATIO` (γ uses up less than 90 % of the observations) σ² is
+#: then re-chosen at the raised τ, the leave-one-out likelihood's maximum over σ² alone: a log grid this many decades
+#: apart over the noise box, then a bounded Brent search to 1e-4 decades between the best point's neighbours; at or
+#: above it σ̂² is kept (docs/tuning.md, "The noise re-chosen where the MAP does not interpolate")
+LOO_NOISE_GRID_DECADES = 0.25
 #: ``"loo"`` starts its Nelder–Mead searches on a grid this many decades apart in τ and σ²
 LOO_GRID_DECADES = 0.5
 #: ... and from this many of the grid's local maxima, the best first
@@ -282,17 +284,31 @@ def _raise_prior(search: SearchBox, loo: LeaveOneOut, folds: int | None, value: 
 
 def _rechoose_noise(search: SearchBox, folds: int | None, value: float) -> tuple[float, float]:
     """At the posterior's (raised) τ and τ_l, the σ² in ``search``'s noise box that maximises the leave-one-out
-    likelihood (``folds`` clusters or single samples), on a :data:`LOO_NOISE_GRID`-point log grid; sets it.
-    Returns ``(σ², −log L_loo)``; the posterior's σ² and ``value`` where no grid point scores better."""
+    likelihood (``folds`` clusters or single samples): a :data:`LOO_NOISE_GRID_DECADES` log grid, then a bounded
+    Brent search between the best grid point's neighbours; sets it. Returns ``(σ², −log L_loo)``; the posterior's σ²
+    and ``value`` where nothing scores better."""
     post = search.posterior
-    low, high = search.noise_bounds or noise_range(post)
-    grid = torch.logspace(math.log10(low), math.log10(high), LOO_NOISE_GRID, dtype=torch.float64).tolist()
-    values = -torch.as_tensor(leave_one_out(post, folds).log_likelihoods([post.prior_precision] * len(grid), grid))
-    best = int(torch.nan_to_num(values, nan=math.inf).argmin())
-    if not float(values[best]) < value:
+    loo = leave_one_out(post, folds)
+    tau = post.prior_precision
+    lo, hi = (math.log10(b) for b in (search.noise_bounds or noise_range(post)))
+    grid = _grid((lo, hi), LOO_NOISE_GRID_DECADES)
+    values = torch.nan_to_num(-torch.as_tensor(loo.log_likelihoods([tau] * len(grid), [10 ** z for z in grid])),
+                              nan=math.inf)
+    i = int(values.argmin())
+    best = (float(values[i]), grid[i])
+
+    def f(z: float) -> float:
+        v = -loo.log_likelihood(tau, 10 ** z)
+        return v if math.isfinite(v) else math.inf
+
+    res = optimize.minimize_scalar(f, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]),
+                                   method="bounded", options={"xatol": 1e-4})
+    if math.isfinite(float(res.fun)) and float(res.fun) < best[0]:
+        best = (float(res.fun), float(res.x))
+    if not best[0] < value:
         return post.noise_scale, value
-    post.noise_scale = grid[best]
-    return grid[best], float(values[best])
+    post.noise_scale = 10 ** best[1]
+    return post.noise_scale, best[0]
 
 
 def _tune_leave_one_out(search: SearchBox, folds: int | None = None, ratio: float = math.inf) -> TuneResult:
@@ -305,9 +321,9 @@ def _tune_leave_one_out(search: SearchBox, folds: int | None = None, ratio: floa
     is then raised per layer, :data:`LOO_PRIOR_STEP` of the way (in log τ) to the larger of the network's and the
     layer's supported prior (:func:`toward_supported_layer_priors`; with ``prior="layer"`` the evidence's ratios are
     kept and their level raised, :func:`toward_supported_prior`). σ² is then kept where the MAP interpolates its
-    training data (``ratio``, the posterior's :func:`interpolation_ratio` before tuning, ≥ :data:`INTERPOLATION_RATIO`;
-    the default inf keeps it), else re-chosen at the raised τ (:func:`_rechoose_noise`). A model that predicts its own noise keeps the
-    maximum."""
+    training data (``ratio``, the posterior's :func:`interpolation_ratio` before tuning, at least
+    :data:`INTERPOLATION_RATIO`; the default inf keeps it), else re-chosen at the raised τ (:func:`_rechoose_noise`).
+    A model that predicts its own noise keeps the maximum."""
     post = search.posterior
     loo_folds = None if folds is None else min(folds, post.num_train)
     loo = leave_one_out(post, loo_folds)
