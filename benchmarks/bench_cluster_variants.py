@@ -3,7 +3,7 @@ networks and splits: test NLL of the default (low-rank) posterior's GLM predicti
 
 - ``loo`` and ``cluster_loo``: ``tune(post, objective=...)`` as the library runs them (5 clusters, σ² ≥ the MAP's
   training residual σ²).
-- ``clusters=K``: the same with ``laplace_toolkit.tuning.CLUSTER_FOLDS = K``.
+- ``clusters=K``: the same with ``laplace_toolkit.loo_tuning.CLUSTER_FOLDS = K``.
 - ``N learned``: ``cluster_loo`` at N = n·10^d for d in ``SCALE_DECADES``, the N whose likelihood is the largest.
 - ``noise from points``: τ from ``cluster_loo``, then σ² maximising the single-sample likelihood at that τ (each
   hyperparameter from the likelihood that identifies it: a far cluster fixes the prior's width, a near point the
@@ -65,13 +65,13 @@ def one_split(x_all, y_all, split: int, depth: int, width: int, clusters: list[i
     row: dict[str, float] = {}
     loo = lt.tune(post, objective="loo", seed=split, progress=False)
     row["loo"] = nll(loo.prior_precision, loo.noise_scale)
-    default = lt.tuning.CLUSTER_FOLDS
+    default = lt.loo_tuning.CLUSTER_FOLDS
     for k in [default, *clusters]:
-        lt.tuning.CLUSTER_FOLDS = k
+        lt.loo_tuning.CLUSTER_FOLDS = k
         try:
             r = lt.tune(post, objective="cluster_loo", seed=split, progress=False)
         finally:
-            lt.tuning.CLUSTER_FOLDS = default
+            lt.loo_tuning.CLUSTER_FOLDS = default
         row["cluster_loo" if k == default else f"clusters={k}"] = nll(r.prior_precision, r.noise_scale)
         if k == default:
             tau_c = r.prior_precision

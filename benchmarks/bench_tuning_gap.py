@@ -4,7 +4,7 @@
                                           [--noise-steps 0.25 0.5 0.75 1]
 
 ``--datasets`` also takes ``bench_uci.MORE_DATASETS`` (``auto``: UCI Auto MPG, ``carseats``); ``--prior-step 0``
-scores ``tune(post)`` at the leave-one-out likelihood's maximum itself (``laplace_toolkit.tuning.LOO_PRIOR_STEP``).
+scores ``tune(post)`` at the leave-one-out likelihood's maximum itself (``laplace_toolkit.loo_tuning.LOO_PRIOR_STEP``).
 
 Per split of ``bench_uci.py``'s protocol, on the default posterior (low rank, exact Fisher, GLM predictive),
 printed: the MAP's training residual σ² (the floor of ``"cluster_loo"``'s σ²); the (τ, σ²) and test NLL of
@@ -38,7 +38,7 @@ import laplace_toolkit as lt  # noqa: E402
 from laplace_toolkit.evidence import noise_range  # noqa: E402
 from laplace_toolkit.leave_one_out import leave_one_out  # noqa: E402
 from laplace_toolkit.linearized import glm_variance, linearise_chunks  # noqa: E402
-from laplace_toolkit.tuning import CLUSTER_FOLDS, largest_supported_prior  # noqa: E402
+from laplace_toolkit.loo_tuning import CLUSTER_FOLDS, largest_supported_prior  # noqa: E402
 
 TAUS = torch.logspace(-1, 4, 41).tolist()
 NOISES = torch.logspace(-4, 0, 33).tolist()
@@ -66,14 +66,14 @@ def main() -> None:
     parser.add_argument("--depth", type=int, default=2)
     parser.add_argument("--tau-factors", type=float, nargs="+", default=[1.5, 2.0, 3.0])
     parser.add_argument("--prior-step", type=float, default=None,
-                        help="laplace_toolkit.tuning.LOO_PRIOR_STEP for tune(post) (default: the library's; 0: the "
+                        help="laplace_toolkit.loo_tuning.LOO_PRIOR_STEP for tune(post) (default: the library's; 0: the "
                              "likelihood's maximum itself)")
     parser.add_argument("--noise-steps", type=float, nargs="*", default=[],
                         help="fractions of the way (in log σ²) from tune(post)'s σ² to its leave-one-out likelihood's "
                              "σ² at tune(post)'s τ, each scored")
     args = parser.parse_args()
     if args.prior_step is not None:
-        lt.tuning.LOO_PRIOR_STEP = args.prior_step
+        lt.loo_tuning.LOO_PRIOR_STEP = args.prior_step
     warnings.filterwarnings("ignore")
     torch.set_num_threads(2)
     for name in args.datasets:

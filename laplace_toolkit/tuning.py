@@ -4,11 +4,12 @@ and N (``scale``), one small function per strategy:
 - ``"loo"``: τ and σ² maximise the exact leave-one-out likelihood of the training data under the linearised network
   (:mod:`.leave_one_out`; a ``"lowrank"`` posterior with the exact Fisher of a Gaussian, or τ alone for a model
   that predicts its own noise); with σ² tuned, each layer's τ_l is then raised halfway (in log τ) to the larger of
-  the network's :func:`largest_supported_prior` and the layer's own ``P_l / ‖θ*_l‖²`` (:data:`LOO_PRIOR_STEP`,
-  :func:`toward_supported_layer_priors`), and where the MAP does not interpolate (its :func:`interpolation_ratio`
-  below :data:`INTERPOLATION_RATIO`) σ² is re-chosen at that τ (:data:`LOO_NOISE_GRID_DECADES`).
-- ``"cluster_loo"``: the same likelihood with :data:`CLUSTER_FOLDS` clusters of samples left out in turn, the
-  samples the kernel puts close together (:mod:`.kernel_folds`), so that a left-out sample has no near-twin left.
+  the network's :func:`largest_supported_prior` and the layer's own ``P_l / ‖θ*_l‖²``, and where the MAP does not
+  interpolate (its :func:`interpolation_ratio` below :data:`INTERPOLATION_RATIO`) σ² is re-chosen at that τ
+  (:mod:`.loo_tuning`, with its settings).
+- ``"cluster_loo"``: the same likelihood with :data:`.loo_tuning.CLUSTER_FOLDS` clusters of samples left out in
+  turn, the samples the kernel puts close together (:mod:`.kernel_folds`), so that a left-out sample has no
+  near-twin left.
 - ``"auto"`` without validation data (``tune(post)`` where the posterior holds the leave-one-out likelihood):
   ``"cluster_loo"`` when the MAP interpolates its training data (the evidence's σ² at least
   :data:`CLUSTER_RATIO` × the training residual σ²), else ``"loo"``.
@@ -38,19 +39,17 @@ output's σ_d² (:mod:`.output_noise`). The validation objectives and their eval
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Iterable
 
 import optuna
-import torch
-from scipy import optimize
 
+from . import loo_tuning
 from .evidence import (
     SearchBox,
     maximise_evidence,
     maximise_layer_evidence,
     maximise_output_noise_evidence,
-    noise_range,
     widened_noise_range,
 )
 from .interpolation import (
@@ -60,8 +59,14 @@ from .interpolation import (
     interpolation_ratio,
     warn_if_interpolating,
 )
-from .layer_prior import largest_supported_prior, layer_statistics
-from .leave_one_out import LeaveOneOut, leave_one_out, leave_one_out_unavailable
+from .layer_prior import largest_supported_prior
+from .leave_one_out import leave_one_out, leave_one_out_unavailable
+from .loo_tuning import (
+    leave_one_out_maximum,
+    toward_supported_layer_priors,
+    toward_supported_prior,
+    tune_leave_one_out,
+)
 from .output_noise import set_output_noise
 from .posterior import DEFAULT_METHOD, Posterior
 from .study import best_trial, run_study
@@ -69,8 +74,22 @@ from .validation import OBJECTIVES, Objective, ValidationEvaluator, objective_fu
 from .validation_fits import FITS, cross_validate, evidence_start, rows_log_likelihood
 
 __all__ = ["CLUSTER_RATIO", "GP_MIN_EVALUATION_SECONDS", "INTERPOLATION_RATIO", "OBJECTIVES", "InterpolationWarning",
-           "LOO_PRIOR_STEP", "TuneResult", "ValidationEvaluator", "default_sampler", "largest_supported_prior",
+           "TuneResult", "ValidationEvaluator", "default_sampler", "largest_supported_prior",
            "toward_supported_layer_priors", "toward_supported_prior", "tune"]
+
+#: the leave-one-out strategies' settings, read where they are used, in :mod:`.loo_tuning`
+_MOVED_TO_LOO_TUNING = ("CLUSTER_FOLDS", "CLUSTER_GRID_DECADES", "LOO_GRID_DECADES", "LOO_NOISE_GRID_DECADES",
+                        "LOO_PRIOR_STEP", "LOO_STARTS")
+
+
+def __getattr__(name: str) -> object:
+    """``laplace_toolkit.tuning.LOO_PRIOR_STEP`` and the other leave-one-out settings: an ``AttributeError`` that
+    names their module, so that code setting them here (where the strategy would not read them) fails loudly."""
+    if name in _MOVED_TO_LOO_TUNING:
+        raise AttributeError(f"laplace_toolkit.tuning.{name} is laplace_toolkit.loo_tuning.{name}: the leave-one-out "
+                             f"strategies read their settings there")
+    raise AttributeError(f"module 'laplace_toolkit.tuning' has no attribute {name!r}")
+
 
 #: the default sampler is Optuna's GPSampler when one objective evaluation takes at least this long, TPE when
 #: it is faster: GP's own cost, ≈ 0.1 s a trial on 2 cores, is then at most a fifth of the trial, while TPE's is
@@ -91,24 +110,6 @@ DEFAULT_SCALE_RANGE = (1e-4, 1e10)
 DEFAULT_PRIOR_RANGE = (1e-4, 1e10)
 #: the deterministic strategies, by their ``objective`` name
 STRATEGIES = ("evidence", "loo", "cluster_loo", "evidence+nll", "loo+nll", "predictive", "auto")
-#: ``"cluster_loo"`` leaves out this many clusters of training samples in turn
-CLUSTER_FOLDS = 5
-#: ... and starts from a grid this many decades apart (each of its points costs O(R² r / K), not O(R·r))
-CLUSTER_GRID_DECADES = 1.0
-#: ``"loo"`` and ``"cluster_loo"`` with σ² tuned move each layer's τ this fraction of the way, in log τ, up to the
-#: larger of :func:`largest_supported_prior` and the layer's own (:func:`toward_supported_layer_priors`; never down;
-#: 0 keeps the maximum): a likelihood of left-out training points asks for a wider prior than new points need
-#: (docs/tuning.md, "Raising the prior halfway to the one the weights support")
-LOO_PRIOR_STEP = 0.5
-#: below the interpolation ratio :data:`INTERPOLATION_RATIO` (γ uses up less than 90 % of the observations) σ² is
-#: then re-chosen at the raised τ, the leave-one-out likelihood's maximum over σ² alone: a log grid this many decades
-#: apart over the noise box, then a bounded Brent search to 1e-4 decades between the best point's neighbours; at or
-#: above it σ̂² is kept (docs/tuning.md, "The noise re-chosen where the MAP does not interpolate")
-LOO_NOISE_GRID_DECADES = 0.25
-#: ``"loo"`` starts its Nelder–Mead searches on a grid this many decades apart in τ and σ²
-LOO_GRID_DECADES = 0.5
-#: ... and from this many of the grid's local maxima, the best first
-LOO_STARTS = 3
 #: ``tune``'s prior: one τ for every parameter, or one τ_l per layer learned by the evidence
 PRIORS = ("scalar", "layer")
 #: ``tune``'s noise: one level σ² with the ratios between the outputs fixed, or each output's σ_d² by the evidence
@@ -149,31 +150,6 @@ def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
     return lo, hi
 
 
-def _raised(tau: float, t_max: float, upper: float, step: float) -> float:
-    if step <= 0 or not math.isfinite(t_max) or t_max <= tau:
-        return tau
-    return min(tau * (t_max / tau) ** step, max(upper, tau))
-
-
-def toward_supported_prior(post: Posterior, tau: float, upper: float = math.inf, step: float | None = None) -> float:
-    """``τ^(1−step) · τ_max^step`` (``sqrt(τ · τ_max)`` at the default :data:`LOO_PRIOR_STEP` = 0.5) with ``τ_max`` =
-    :func:`largest_supported_prior`, at most ``upper``, where ``τ_max > τ``; else ``τ`` itself (never lowered)."""
-    return _raised(tau, largest_supported_prior(post), upper, LOO_PRIOR_STEP if step is None else float(step))
-
-
-def toward_supported_layer_priors(post: Posterior, tau: float, upper: float = math.inf,
-                                  step: float | None = None) -> dict[str, float]:
-    """``{layer: τ_l}``, ``τ_l = τ^(1−step) · max(τ_max, τ_max,l)^step`` where that exceeds ``τ`` (else ``τ``), at most
-    ``upper``: ``τ_max`` the network's :func:`largest_supported_prior` and ``τ_max,l = P_l / ‖θ*_l‖²`` layer l's own,
-    so every layer moves as far as one τ would (:func:`toward_supported_prior`) and further where its own weights
-    support a tighter prior. For a posterior with one τ for every parameter."""
-    step = LOO_PRIOR_STEP if step is None else float(step)
-    sizes, norms = layer_statistics(post)
-    t_net = largest_supported_prior(post)
-    own = {layer: sizes[layer] / norms[layer] if norms[layer] > 0 else t_net for layer in sizes}
-    return {layer: _raised(tau, max(t_net, own[layer]), upper, step) for layer in sizes}
-
-
 def _tune_with_validation(search: SearchBox, ev: ValidationEvaluator, objective: str, seed: int) -> TuneResult:
     """The strategies that use the validation data (``"evidence+nll"``, ``"loo+nll"``, ``"predictive"``,
     ``"auto"``)."""
@@ -181,7 +157,7 @@ def _tune_with_validation(search: SearchBox, ev: ValidationEvaluator, objective:
     start = evidence_start(search)
     starts = {"evidence+nll": start, "predictive": start}
     if objective == "loo+nll":
-        starts["loo+nll"] = _loo_maximum(search, leave_one_out(post))[:2]
+        starts["loo+nll"] = leave_one_out_maximum(search, leave_one_out(post))[:2]
     if search.learn_noise:
         search = SearchBox(post, search.prior_bounds, True, widened_noise_range(post, ev.residual_noise_scale()))
     if objective == "auto":
@@ -230,116 +206,6 @@ def _tune_evidence(search: SearchBox, layer: bool) -> TuneResult:
         warn_if_interpolating(post)
     return TuneResult(post.scale, best.prior_precision, -best.log_evidence, initial, None, best.noise_scale,
                       objective="evidence")
-
-
-def _grid(bounds: tuple[float, float], step: float) -> list[float]:
-    """Points ``step`` apart (in the units of ``bounds``) from ``bounds[0]`` to ``bounds[1]``, both ends included."""
-    count = max(1, math.ceil((bounds[1] - bounds[0]) / step))
-    return [bounds[0] + (bounds[1] - bounds[0]) * i / count for i in range(count + 1)]
-
-
-def _grid_maxima(search: SearchBox, f, step: float, count: int) -> list[tuple[float, float]]:
-    """The ``count`` lowest local minima on a grid ``step`` decades apart over the search box (points no higher
-    than their neighbours), lowest first; ``f(τs, σ²s)`` gives the values ``[J]`` at J points at once."""
-    axes = [_grid(b, step) for b in search.bounds] + [[0.0]]
-    points = [search.point([a, b]) for a in axes[0] for b in axes[1]]
-    values = torch.as_tensor(f([p[0] for p in points], [p[1] for p in points]), dtype=torch.float64).cpu()
-    values = values.reshape(len(axes[0]), len(axes[1]))
-    values = torch.nan_to_num(values, nan=math.inf)
-    padded = torch.nn.functional.pad(values[None, None], (1, 1, 1, 1), value=math.inf)[0, 0]
-    neighbours = torch.stack([padded[1 + i:padded.shape[0] - 1 + i, 1 + j:padded.shape[1] - 1 + j]
-                              for i in (-1, 0, 1) for j in (-1, 0, 1) if (i, j) != (0, 0)]).amin(0)
-    minima = [(float(values[i, j]), i, j) for i, j in (values <= neighbours).nonzero().tolist()]
-    return [search.point([axes[0][i], axes[1][j]]) for _, i, j in sorted(minima)[:count]]
-
-
-def _loo_maximum(search: SearchBox, loo: LeaveOneOut) -> tuple[float, float, float]:
-    """``(τ, σ², −log L_loo)`` at the maximum of the leave-one-out likelihood over the search box, by Nelder–Mead
-    from each of the :data:`LOO_STARTS` best local maxima on a :data:`LOO_GRID_DECADES` grid
-    (:data:`CLUSTER_GRID_DECADES` with clusters left out)."""
-    step = LOO_GRID_DECADES if loo.folds is None else CLUSTER_GRID_DECADES
-    starts = _grid_maxima(search, lambda taus, s2s: -loo.log_likelihoods(taus, s2s), step, LOO_STARTS)
-    return search.minimise(lambda t, s: -loo.log_likelihood(t, s), starts)
-
-
-def _raise_prior(search: SearchBox, loo: LeaveOneOut, folds: int | None, value: float) -> float:
-    """After the leave-one-out maximum (τ̂, σ̂²) set on the posterior: with one τ, each layer's τ_l set by
-    :func:`toward_supported_layer_priors` (one τ still where they all agree); with the evidence's per-layer ratios
-    (``prior="layer"``), their level raised by :func:`toward_supported_prior`. Returns −log L_loo there."""
-    post = search.posterior
-    tau, s2, upper = post.prior_precision, post.noise_scale, search.prior_bounds[1]
-    if post.hyperparameters.prior_ratios is not None:
-        post.prior_precision = toward_supported_prior(post, tau, upper)
-        return value if post.prior_precision == tau else -loo.log_likelihood(post.prior_precision, s2)
-    priors = toward_supported_layer_priors(post, tau, upper)
-    levels = set(priors.values())
-    if levels == {tau}:
-        return value
-    if len(levels) == 1:
-        post.prior_precision = levels.pop()
-        return -loo.log_likelihood(post.prior_precision, s2)
-    post.layer_prior_precision = priors  # τ: their geometric mean
-    return -leave_one_out(post, folds).log_likelihood(post.prior_precision, s2)
-
-
-def _rechoose_noise(search: SearchBox, folds: int | None, value: float) -> tuple[float, float]:
-    """At the posterior's (raised) τ and τ_l, the σ² in ``search``'s noise box that maximises the leave-one-out
-    likelihood (``folds`` clusters or single samples): a :data:`LOO_NOISE_GRID_DECADES` log grid, then a bounded
-    Brent search between the best grid point's neighbours; sets it. Returns ``(σ², −log L_loo)``; the posterior's σ²
-    and ``value`` where nothing scores better."""
-    post = search.posterior
-    loo = leave_one_out(post, folds)
-    tau = post.prior_precision
-    lo, hi = (math.log10(b) for b in (search.noise_bounds or noise_range(post)))
-    grid = _grid((lo, hi), LOO_NOISE_GRID_DECADES)
-    values = torch.nan_to_num(-torch.as_tensor(loo.log_likelihoods([tau] * len(grid), [10 ** z for z in grid])),
-                              nan=math.inf)
-    i = int(values.argmin())
-    best = (float(values[i]), grid[i])
-
-    def f(z: float) -> float:
-        v = -loo.log_likelihood(tau, 10 ** z)
-        return v if math.isfinite(v) else math.inf
-
-    res = optimize.minimize_scalar(f, bounds=(grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]),
-                                   method="bounded", options={"xatol": 1e-4})
-    if math.isfinite(float(res.fun)) and float(res.fun) < best[0]:
-        best = (float(res.fun), float(res.x))
-    if not best[0] < value:
-        return post.noise_scale, value
-    post.noise_scale = 10 ** best[1]
-    return post.noise_scale, best[0]
-
-
-def _tune_leave_one_out(search: SearchBox, folds: int | None = None, ratio: float = math.inf) -> TuneResult:
-    """``"loo"``: the maximum of the leave-one-out likelihood of the training data
-    (:class:`laplace_toolkit.leave_one_out.LeaveOneOut`), by Nelder–Mead from each of the :data:`LOO_STARTS`
-    best local maxima on a :data:`LOO_GRID_DECADES` grid over the search box (the surface can have several);
-    ``"cluster_loo"`` with ``folds`` clusters of samples left out in turn, and σ² ≥ the MAP's training residual
-    σ² (a left-out cluster is far from the others, where the epistemic variance outweighs any noise, so the
-    noise is bounded by what the fit left on its own data, as for ``"predictive"``). With σ² tuned, the maximum's τ
-    is then raised per layer, :data:`LOO_PRIOR_STEP` of the way (in log τ) to the larger of the network's and the
-    layer's supported prior (:func:`toward_supported_layer_priors`; with ``prior="layer"`` the evidence's ratios are
-    kept and their level raised, :func:`toward_supported_prior`). σ² is then kept where the MAP interpolates its
-    training data (``ratio``, the posterior's :func:`interpolation_ratio` before tuning, at least
-    :data:`INTERPOLATION_RATIO`; the default inf keeps it), else re-chosen at the raised τ (:func:`_rechoose_noise`).
-    A model that predicts its own noise keeps the maximum."""
-    post = search.posterior
-    loo_folds = None if folds is None else min(folds, post.num_train)
-    loo = leave_one_out(post, loo_folds)
-    if folds is not None and search.learn_noise:
-        n_lo, n_hi = search.noise_bounds or noise_range(post)
-        search = replace(search, noise_bounds=(min(n_hi, max(n_lo, post.residual_noise_scale())), n_hi))
-    initial = -loo.log_likelihood(post.prior_precision, post.noise_scale)
-    tau, s2, value = _loo_maximum(search, loo)
-    post.prior_precision, post.noise_scale = tau, s2
-    if search.learn_noise:
-        value = _raise_prior(search, loo, loo_folds, value)
-        tau = post.prior_precision
-        if ratio < INTERPOLATION_RATIO:
-            s2, value = _rechoose_noise(search, loo_folds, value)
-    return TuneResult(post.scale, tau, value, initial, None, s2, objective="loo" if folds is None else "cluster_loo",
-                      layer_prior_precision=_layer_priors(post))
 
 
 def _tune_output_noise(post: Posterior, objective: object, prior: str, learn_noise: bool,
@@ -399,7 +265,7 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         objective: default ``"auto"`` (without ``val_loader`` where the leave-one-out likelihood is available and
             with ``prior="scalar"``, ``noise="shared"``, else ``"evidence"``). Deterministic strategies over (τ, σ²):
             ``"evidence"``, ``"loo"`` (``Σ_i log p(y_i | D_−i)`` of the training data,
-            :mod:`laplace_toolkit.leave_one_out`), ``"cluster_loo"`` (the same with :data:`CLUSTER_FOLDS`
+            :mod:`laplace_toolkit.leave_one_out`), ``"cluster_loo"`` (the same with :data:`.loo_tuning.CLUSTER_FOLDS`
             clusters of samples left out in turn, :mod:`laplace_toolkit.kernel_folds`, and σ² ≥ the training
             residual σ²), ``"evidence+nll"`` (``log p(D_train) + log p(D_val | D_train)``), ``"loo+nll"`` (the
             leave-one-out likelihood plus ``log p(D_val | D_train)``),
@@ -481,7 +347,10 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
             posterior.layer_prior_precision = None
             if prior == "layer":
                 _set_layer_priors(search)
-            return _tune_leave_one_out(search, CLUSTER_FOLDS if objective == "cluster_loo" else None, ratio)
+            folds = loo_tuning.CLUSTER_FOLDS if objective == "cluster_loo" else None
+            tau, s2, value, initial = tune_leave_one_out(search, folds, ratio)
+            return TuneResult(posterior.scale, tau, value, initial, None, s2, objective=objective,
+                              layer_prior_precision=_layer_priors(posterior))
         if val_loader is None:
             raise ValueError(f"objective={objective!r} needs a val_loader")
         posterior.layer_prior_precision = None

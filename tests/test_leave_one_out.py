@@ -89,7 +89,7 @@ def test_matches_a_refit_with_a_prior_per_layer():
 
 
 def test_tune_loo_finds_the_maximum_of_a_dense_grid(monkeypatch):
-    monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.0)  # the maximum itself (the step: its own test below)
+    monkeypatch.setattr(lt.loo_tuning, "LOO_PRIOR_STEP", 0.0)  # the maximum itself (the step: its own test below)
     model, loader, x, y = _problem(seed=3)
     post = _fit(model, loader)
     loo = leave_one_out(post)
@@ -172,16 +172,34 @@ def test_as_many_folds_as_samples_is_the_leave_one_out_likelihood():
 
 
 def test_tune_cluster_loo_finds_the_maximum_of_a_dense_grid(monkeypatch):
-    monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.0)
+    monkeypatch.setattr(lt.loo_tuning, "LOO_PRIOR_STEP", 0.0)
     model, loader, x, y = _problem(seed=3)
     post = _fit(model, loader)
     result = lt.tune(post, objective="cluster_loo", progress=False)
     assert result.objective == "cluster_loo"
-    loo = leave_one_out(post, min(lt.tuning.CLUSTER_FOLDS, post.num_train))
+    loo = leave_one_out(post, min(lt.loo_tuning.CLUSTER_FOLDS, post.num_train))
     torch.testing.assert_close(-result.value, loo.log_likelihood(post.prior_precision, post.noise_scale))
     grid = [loo.log_likelihood(10 ** a, 10 ** b) for a in torch.linspace(-4, 4, 33).tolist()
             for b in torch.linspace(-3, 1, 17).tolist()]
     assert -result.value >= max(grid) - 1e-6
+
+
+def test_tune_reads_the_number_of_clusters_when_it_runs(monkeypatch):
+    """``lt.loo_tuning.CLUSTER_FOLDS = 3``: the result is the 3-fold likelihood's maximum over a dense grid within
+    the box (σ² ≥ the training residual σ²), and under that likelihood better than the 5-fold maximum."""
+    monkeypatch.setattr(lt.loo_tuning, "LOO_PRIOR_STEP", 0.0)
+    model, loader, x, y = _problem(seed=0)
+    five = lt.tune(_fit(model, loader), objective="cluster_loo", progress=False)
+    monkeypatch.setattr(lt.loo_tuning, "CLUSTER_FOLDS", 3)
+    post = _fit(model, loader)
+    result = lt.tune(post, objective="cluster_loo", progress=False)
+    loo = leave_one_out(post, 3)
+    torch.testing.assert_close(-result.value, loo.log_likelihood(post.prior_precision, post.noise_scale))
+    floor = post.residual_noise_scale()
+    grid = [loo.log_likelihood(10 ** a, floor * 10 ** b) for a in torch.linspace(-4, 10, 57).tolist()
+            for b in torch.linspace(0, 1, 11).tolist()]
+    assert -result.value >= max(grid) - 1e-6
+    assert -result.value > loo.log_likelihood(five.prior_precision, five.noise_scale) + 1e-3
 
 
 def _layer_weights(model) -> tuple[dict[str, int], dict[str, float]]:
@@ -204,8 +222,8 @@ def test_the_maximum_s_prior_is_raised_per_layer_toward_the_supported_one(monkey
     leave-one-out likelihood at the final per-layer prior. On
     seed 3 one layer moves and the others keep τ̂ (never lowered); a τ̂ above every layer's (seed 6) stays, one τ."""
     model, loader, x, y = _problem(seed=seed, n=n)
-    monkeypatch.setattr(lt.tuning, "INTERPOLATION_RATIO", 0.0)  # σ² kept at every ratio: the τ step alone
-    monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.0)
+    monkeypatch.setattr(lt.interpolation, "INTERPOLATION_RATIO", 0.0)  # σ² kept at every ratio: the τ step alone
+    monkeypatch.setattr(lt.loo_tuning, "LOO_PRIOR_STEP", 0.0)
     at_maximum = lt.tune(_fit(model, loader), objective=objective, progress=False)
     assert at_maximum.layer_prior_precision is None
     sizes, norms = _layer_weights(model)
@@ -213,7 +231,7 @@ def test_the_maximum_s_prior_is_raised_per_layer_toward_the_supported_one(monkey
     tau = at_maximum.prior_precision
     assert (max(t_max, *(sizes[k] / norms[k] for k in sizes)) > tau) == moves
     for step in (0.5, 0.25):
-        monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", step)
+        monkeypatch.setattr(lt.loo_tuning, "LOO_PRIOR_STEP", step)
         post = _fit(model, loader)
         result = lt.tune(post, objective=objective, progress=False)
         expected = {k: max(tau, tau * (max(t_max, sizes[k] / norms[k]) / tau) ** step) for k in sizes}
@@ -226,7 +244,7 @@ def test_the_maximum_s_prior_is_raised_per_layer_toward_the_supported_one(monkey
         assert post.layer_prior_precision == pytest.approx(expected, rel=1e-9)
         levels = torch.tensor(list(expected.values()), dtype=torch.float64)
         assert result.prior_precision == pytest.approx(float(levels.log().mean().exp()), rel=1e-9)
-        folds = None if objective == "loo" else min(lt.tuning.CLUSTER_FOLDS, post.num_train)
+        folds = None if objective == "loo" else min(lt.loo_tuning.CLUSTER_FOLDS, post.num_train)
         groups = leave_one_out(post, folds).folds
         dense = brute_force(post, x, y, post.prior_precision, result.noise_scale, float(n), folds=groups)
         torch.testing.assert_close(-result.value, dense, rtol=1e-8, atol=1e-8)
@@ -245,9 +263,9 @@ def test_a_prior_per_layer_learned_by_the_evidence_keeps_its_ratios_under_the_st
     """``tune(post, prior="layer")`` then the leave-one-out likelihood: the evidence's ratios between the layers
     are kept and only their level is raised, by ``toward_supported_prior`` with the ratios' weighted τ_max."""
     model, loader, x, y = _problem(seed=0)
-    monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.0)
+    monkeypatch.setattr(lt.loo_tuning, "LOO_PRIOR_STEP", 0.0)
     at_maximum = lt.tune(_fit(model, loader), objective="loo", prior="layer", progress=False)
-    monkeypatch.setattr(lt.tuning, "LOO_PRIOR_STEP", 0.5)
+    monkeypatch.setattr(lt.loo_tuning, "LOO_PRIOR_STEP", 0.5)
     post = _fit(model, loader)
     result = lt.tune(post, objective="loo", prior="layer", progress=False)
     ratios = {k: v / at_maximum.prior_precision for k, v in at_maximum.layer_prior_precision.items()}
@@ -270,9 +288,9 @@ def test_noise_is_rechosen_at_the_raised_prior_where_the_map_does_not_interpolat
     still finds a better σ² than the two-dimensional search, at or above the residual floor.)"""
     model, loader, x, y = _problem(seed=seed, n=n)
     ratio = lt.interpolation_ratio(_fit(model, loader))
-    monkeypatch.setattr(lt.tuning, "INTERPOLATION_RATIO", 0.0)
+    monkeypatch.setattr(lt.interpolation, "INTERPOLATION_RATIO", 0.0)
     kept = lt.tune(_fit(model, loader), objective=objective, progress=False)
-    monkeypatch.setattr(lt.tuning, "INTERPOLATION_RATIO", ratio * 1.01)  # just above this posterior's ratio
+    monkeypatch.setattr(lt.interpolation, "INTERPOLATION_RATIO", ratio * 1.01)  # just above this posterior's ratio
     post = _fit(model, loader)
     result = lt.tune(post, objective=objective, progress=False)
     assert result.prior_precision == pytest.approx(kept.prior_precision, rel=1e-12)  # the same τ_l, or one τ
@@ -280,7 +298,7 @@ def test_noise_is_rechosen_at_the_raised_prior_where_the_map_does_not_interpolat
     if kept.layer_prior_precision is not None:
         assert result.layer_prior_precision == pytest.approx(kept.layer_prior_precision, rel=1e-12)
     assert result.noise_scale != kept.noise_scale
-    folds = None if objective == "loo" else leave_one_out(post, min(lt.tuning.CLUSTER_FOLDS, post.num_train)).folds
+    folds = None if objective == "loo" else leave_one_out(post, min(lt.loo_tuning.CLUSTER_FOLDS, post.num_train)).folds
     tau = post.prior_precision
     dense = brute_force(post, x, y, tau, result.noise_scale, float(n), folds=folds)
     torch.testing.assert_close(-result.value, dense, rtol=1e-8, atol=1e-8)
@@ -290,5 +308,15 @@ def test_noise_is_rechosen_at_the_raised_prior_where_the_map_does_not_interpolat
     low = result.noise_scale / 10 ** 0.5
     fine = [brute_force(post, x, y, tau, low * 10 ** (a / 100), float(n), folds=folds) for a in range(101)]
     assert dense >= max(fine) - 1e-3 * abs(max(fine))
-    monkeypatch.setattr(lt.tuning, "INTERPOLATION_RATIO", ratio * 0.99)  # just below: σ² kept
+    monkeypatch.setattr(lt.interpolation, "INTERPOLATION_RATIO", ratio * 0.99)  # just below: σ² kept
     assert lt.tune(_fit(model, loader), objective=objective, progress=False).noise_scale == kept.noise_scale
+
+
+@pytest.mark.parametrize("name", ["LOO_PRIOR_STEP", "LOO_NOISE_GRID_DECADES", "CLUSTER_FOLDS"])
+def test_the_leave_one_out_settings_are_read_from_their_own_module(name):
+    """``lt.tuning.LOO_PRIOR_STEP`` (where setting it would change nothing) fails and names ``lt.loo_tuning``."""
+    assert isinstance(getattr(lt.loo_tuning, name), (int, float))
+    with pytest.raises(AttributeError, match=f"laplace_toolkit.loo_tuning.{name}"):
+        getattr(lt.tuning, name)
+    with pytest.raises(AttributeError, match="no attribute 'NOT_A_SETTING'"):
+        lt.tuning.NOT_A_SETTING
