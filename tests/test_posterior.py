@@ -99,6 +99,18 @@ def test_bad_arguments_fail_clearly():
         lt.fit_laplace(model, [], progress=False)
     with pytest.raises(ValueError, match=r"shape \(4, 3\).*\(4, 2\)"):
         lt.fit_laplace(model, [(x, torch.randn(4, 3, dtype=torch.float64))], progress=False)
+
+    class PairOutput(nn.Module):  # returns (prediction, extra), as some models do
+        def __init__(self):
+            super().__init__()
+            self.net = mlp()
+
+        def forward(self, inputs):
+            return self.net(inputs), None
+
+    for structure in ("auto", "lowrank", "full", "kfac", "diag"):
+        with pytest.raises(TypeError, match="must return one tensor, got tuple"):
+            lt.fit_laplace(PairOutput(), [(x, y)], structure=structure, progress=False)
     bad = x.clone()
     bad[1, 1] = float("nan")
     with pytest.raises(ValueError, match="inputs of batch 0 contain NaN"):

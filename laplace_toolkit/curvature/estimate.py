@@ -200,9 +200,11 @@ def residual_variance(model: nn.Module, loader: Iterable, progress: bool = True)
             check_finite(input_tensors(inputs), "inputs", index)
             check_finite([targets], "targets", index)
             output = call(model, inputs)
-            if not isinstance(output, Tensor) or output.shape != targets.shape:
+            if not isinstance(output, Tensor):
+                raise TypeError(f"the model must return one tensor, got {type(output).__name__} (batch {index})")
+            if output.shape != targets.shape:
                 raise ValueError(f"targets of batch {index} have shape {tuple(targets.shape)} but the model output "
-                                 f"has shape {tuple(getattr(output, 'shape', ()))}; they must match")
+                                 f"has shape {tuple(output.shape)}; they must match")
             r = (output - targets.to(output)) ** 2
             r = r.reshape(-1, r.shape[-1]) if r.dim() > 1 else r[:, None]
             sums = r.sum(0) if sums is None else sums + r.sum(0)
