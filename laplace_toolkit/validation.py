@@ -14,7 +14,17 @@ import torch
 from torch import Tensor
 
 from . import metrics, sampled_glm
-from .batches import check_finite, concat_outputs, eval_mode, input_tensors, loader_items, split_batch, to_device
+from .batches import (
+    call,
+    check_finite,
+    concat_outputs,
+    eval_mode,
+    input_tensors,
+    loader_items,
+    parameters_at,
+    split_batch,
+    to_device,
+)
 from .linearized import glm_variance, linearise_chunks
 from .options import GLMVariance, PredictiveMethod
 from .posterior import DEFAULT_METHOD, Posterior
@@ -51,6 +61,18 @@ def objective_function(objective: str | Objective) -> Objective:
     return OBJECTIVES[objective]
 
 
+def _check_target_shape(posterior: Posterior, output: Tensor, targets: Tensor, index: int) -> None:
+    """``ValueError`` unless validation batch ``index``'s targets have the shape the likelihood reads from the
+    model's output (a ``[B]`` target against a ``[B, 1]`` output would otherwise broadcast to ``[B, B]``)."""
+    if not isinstance(output, Tensor):
+        raise TypeError(f"the model must return one tensor, got {type(output).__name__} (validation batch {index})")
+    expected = posterior.likelihood.target_shape(output)
+    if targets.shape != expected:
+        raise ValueError(f"validation targets of batch {index} have shape {tuple(targets.shape)} but the model "
+                         f"output has shape {tuple(output.shape)}; {type(posterior.likelihood).__name__} expects "
+                         f"targets of shape {tuple(expected)}")
+
+
 class ValidationEvaluator:
     """Evaluates (N, τ) on fixed validation batches with fixed noise draws (common random numbers)."""
 
@@ -59,11 +81,14 @@ class ValidationEvaluator:
         device = posterior.map_params[posterior.names[0]].device
         self.posterior = posterior
         self.batches = []
-        for i, item in enumerate(loader_items(val_loader)):
-            x, y = split_batch(item, i)
-            check_finite(input_tensors(x), "validation inputs", i)  # before tuning changes anything
-            check_finite([y], "validation targets", i)
-            self.batches.append((to_device(x, device), y.to(device)))
+        with torch.no_grad(), eval_mode(posterior.model), parameters_at(posterior.model, posterior.map_params):
+            for i, item in enumerate(loader_items(val_loader)):
+                x, y = split_batch(item, i)
+                check_finite(input_tensors(x), "validation inputs", i)  # before tuning changes anything
+                check_finite([y], "validation targets", i)
+                x, y = to_device(x, device), y.to(device)
+                _check_target_shape(posterior, call(posterior.model, x), y, i)
+                self.batches.append((x, y))
         if not self.batches:
             raise ValueError("the validation loader yielded no batch")
         self.targets = concat_outputs([y for _, y in self.batches])

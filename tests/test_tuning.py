@@ -160,6 +160,11 @@ def test_bad_ranges_and_objectives():
         lt.tune(post, val, objective="mse")
     with pytest.raises(ValueError, match="no batch"):
         lt.tune(post, [])
+    # [B] targets for a [B, 1] output would broadcast to [B, B] in the validation likelihood
+    flat = [(x, y[:, 0]) for x, y in val]
+    for objective in ("auto", "predictive", "evidence+nll", "nll"):
+        with pytest.raises(ValueError, match=r"validation targets of batch 0 have shape \(20,\).*\(20, 1\)"):
+            lt.tune(post, flat, objective=objective, n_trials=2, progress=False)
 
 
 @pytest.mark.parametrize("objective", ["crps", "calibration"])
