@@ -215,9 +215,8 @@ class Posterior:
 
     def sample(self, n: int, seed: int | torch.Generator = 0) -> Iterator[dict[str, Tensor]]:
         """Iterator over ``n`` parameter sets ``{name: tensor}`` (Bayesian parameters only)."""
-        stacked = self.sample_stacked(n, seed)
-        for i in range(int(n)):
-            yield {k: v[i] for k, v in stacked.items()}
+        stacked = self.sample_stacked(n, seed)  # drawn (and ``n`` checked) when called, not when first iterated
+        return ({k: v[i] for k, v in stacked.items()} for i in range(int(n)))
 
     def sample_chunks(self, n: int, chunk_size: int, seed: int | torch.Generator = 0) -> Iterator[dict[str, Tensor]]:
         """``n`` parameter sets drawn ``chunk_size`` at a time from one generator: ``{name: [k, *shape]}``."""

@@ -127,17 +127,14 @@ def sampled_moments(posterior: Posterior, inputs: Inputs, n_samples: int, seed: 
                     chunk_size: int | None = None, covariance: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
     """:func:`pushed_moments` of ``S = n_samples`` deviations drawn ``chunk_size`` at a time (default
     :func:`draws_per_chunk`) from one generator, at the posterior's (N, τ, σ²)."""
-    if int(n_samples) < 1:
-        raise ValueError(f"n_samples must be at least 1 for the sampled GLM variance, got {n_samples}")
-    step = draws_per_chunk(posterior, inputs) if chunk_size is None else int(chunk_size)
-    if step < 1:
-        raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
+    total = sampling.sample_count(n_samples, "n_samples for the sampled GLM variance")
+    step = draws_per_chunk(posterior, inputs) if chunk_size is None else sampling.sample_count(chunk_size, "chunk_size")
     g = sampling.generator(seed)
     Nc, tau = posterior.curvature_scale(), posterior.prior_precision
 
     def chunks() -> Iterator[dict[str, Tensor]]:
-        for start in range(0, int(n_samples), step):
-            k = min(step, int(n_samples) - start)
+        for start in range(0, total, step):
+            k = min(step, total - start)
             yield sampling.deviations(posterior.blocks, posterior.names, sampling.block_noise(posterior.blocks, k, g),
                                       Nc, tau)
     return pushed_moments(posterior, inputs, chunks(), covariance)

@@ -27,12 +27,22 @@ def merge(parts: Iterable[dict[str, Tensor]], names: list[str]) -> dict[str, Ten
     return {n: merged[n] for n in names}
 
 
+def sample_count(n: object, what: str = "the number of samples") -> int:
+    """``n`` as an int; ``ValueError`` unless it is a whole number ≥ 1 (``2.5``, ``0``, ``True`` are refused)."""
+    try:
+        count = int(n)  # type: ignore[call-overload]
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a whole number at least 1, got {n!r}") from None
+    if isinstance(n, bool) or count != n or count < 1:
+        raise ValueError(f"{what} must be a whole number at least 1, got {n!r}")
+    return count
+
+
 def block_noise(blocks: list[Block], n: int, seed: int | torch.Generator = 0) -> list[dict[str, Tensor]]:
     """Standard-normal draws, one dict per block, for ``n`` parameter sets."""
-    if int(n) < 1:
-        raise ValueError(f"the number of samples must be at least 1, got {n}")
+    count = sample_count(n)
     g = generator(seed)
-    return [b.noise(int(n), g) for b in blocks]
+    return [b.noise(count, g) for b in blocks]
 
 
 def deviations(blocks: list[Block], names: list[str], noise: list[dict[str, Tensor]], curvature_scale: float,
@@ -52,12 +62,14 @@ def sample_chunks(blocks: list[Block], names: list[str], map_params: dict[str, T
     """``n`` parameter sets drawn ``chunk_size`` at a time from one generator: ``{name: [k, *shape]}``. Each
     chunk draws its k sets block by block (:func:`block_noise`), so the sets depend on ``chunk_size`` (their
     distribution does not)."""
-    if int(chunk_size) < 1:
-        raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
+    total, size = sample_count(n), sample_count(chunk_size, "chunk_size")
     g = generator(seed)
-    done = 0
-    while done < int(n):
-        k = min(int(chunk_size), int(n) - done)
-        yield around(map_params, deviations(blocks, names, block_noise(blocks, k, g), curvature_scale,
-                                            prior_precision))
-        done += k
+
+    def chunks() -> Iterator[dict[str, Tensor]]:
+        done = 0
+        while done < total:
+            k = min(size, total - done)
+            yield around(map_params, deviations(blocks, names, block_noise(blocks, k, g), curvature_scale,
+                                                prior_precision))
+            done += k
+    return chunks()

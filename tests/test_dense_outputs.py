@@ -141,7 +141,8 @@ def test_refusals_name_the_argument():
     with pytest.raises(ValueError, match=r"glm_variance='dense': glm_variance must be one of \['exact', 'sampled', "
                                          r"'auto'\]"):
         post.predict(x, glm_variance="dense")
-    with pytest.raises(ValueError, match="n_samples must be at least 1 for the sampled GLM variance, got 0"):
+    with pytest.raises(ValueError, match="n_samples for the sampled GLM variance must be a whole number at least 1, "
+                                         "got 0"):
         post.predict(x, n_samples=0, glm_variance="sampled")
     with pytest.raises(ValueError, match="differentiable=True needs glm_variance='exact'"):
         post.predict(x.requires_grad_(), glm_variance="sampled", differentiable=True)

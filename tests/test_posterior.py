@@ -111,6 +111,21 @@ def test_bad_arguments_fail_clearly():
     for structure in ("auto", "lowrank", "full", "kfac", "diag"):
         with pytest.raises(TypeError, match="must return one tensor, got tuple"):
             lt.fit_laplace(PairOutput(), [(x, y)], structure=structure, progress=False)
+
+    # a count of parameter sets that is not a whole number ≥ 1 fails when the call is made, before any iteration
+    post = lt.fit_laplace(model, [(x, y)], progress=False)
+    for n in (-1, 0, 2.5, True):
+        with pytest.raises(ValueError, match="number of samples must be a whole number at least 1"):
+            post.sample(n)
+        with pytest.raises(ValueError, match="number of samples must be a whole number at least 1"):
+            post.sample_chunks(n, 2)
+        with pytest.raises(ValueError, match="chunk_size must be a whole number at least 1"):
+            post.sample_chunks(4, n)
+        with pytest.raises(ValueError, match="number of samples must be a whole number at least 1"):
+            post.predict(x, method="mc", n_samples=n)
+        with pytest.raises(ValueError, match="chunk_size must be a whole number at least 1"):
+            post.predict(x, method="mc", n_samples=4, chunk_size=n)
+    assert len(list(post.sample(3.0))) == 3 and sum(len(s["0.weight"]) for s in post.sample_chunks(5, 2)) == 5
     bad = x.clone()
     bad[1, 1] = float("nan")
     with pytest.raises(ValueError, match="inputs of batch 0 contain NaN"):
