@@ -67,6 +67,8 @@ def miscalibration_area(mean: Tensor, variance: Tensor, target: Tensor, n_levels
                         per_dim: bool = False) -> Tensor:
     """Mean ``|coverage(p) − p|`` over ``n_levels`` evenly spaced levels in (0, 1): the area between the
     calibration curve and the diagonal (0 = calibrated, 0.5 = worst)."""
+    if isinstance(n_levels, bool) or not isinstance(n_levels, int) or n_levels < 1:
+        raise ValueError(f"n_levels must be a whole number at least 1, got {n_levels!r}")
     lv = torch.linspace(0, 1, n_levels + 2, dtype=mean.dtype)[1:-1]
     cov = coverage(mean, variance, target, lv, per_dim)
     return (cov - (lv[:, None] if per_dim else lv)).abs().mean(0)

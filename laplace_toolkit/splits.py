@@ -33,6 +33,9 @@ def region_split(scores: Sequence | np.ndarray | Tensor, val_fraction: float = 0
     n = len(values)
     if groups is None:
         groups = not np.issubdtype(values.dtype, np.floating)
+    if not groups and not np.isfinite(values.astype(np.float64)).all():
+        bad = int((~np.isfinite(values.astype(np.float64))).sum())
+        raise ValueError(f"scores must be finite: {bad} of {n} are NaN or inf (a NaN would sort to one end)")
     if groups:
         labels, inverse = np.unique(values, return_inverse=True)
         if len(labels) < 2:

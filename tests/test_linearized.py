@@ -119,6 +119,8 @@ def test_region_split_groups_never_straddle():
     assert set(val.tolist()) == set(range(10)) | set(range(91, 101))
     with pytest.raises(ValueError, match="val_fraction"):
         lt.region_split(scores, 1.5)
+    with pytest.raises(ValueError, match="1 of 101 are NaN or inf"):
+        lt.region_split(torch.cat([scores[:50], torch.tensor([float("nan")]), scores[51:]]), 0.2)
 
 
 def test_predict_rejects_unknown_method():

@@ -62,6 +62,9 @@ def test_bad_metric_inputs():
         metrics.crps(torch.zeros(3, 2), torch.zeros(3, 2), torch.zeros(3, 2))
     with pytest.raises(ValueError, match="levels"):
         metrics.coverage(torch.zeros(3, 2), torch.ones(3, 2), torch.zeros(3, 2), [0.5, 1.0])
+    for n_levels in (0, 2.5):
+        with pytest.raises(ValueError, match="n_levels must be a whole number at least 1"):
+            metrics.miscalibration_area(torch.zeros(3, 2), torch.ones(3, 2), torch.zeros(3, 2), n_levels=n_levels)
 
 
 @pytest.mark.parametrize("name", ["gaussian_nll", "crps", "miscalibration_area", "sharpness", "error_std_spearman"])
