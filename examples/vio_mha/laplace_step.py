@@ -331,8 +331,9 @@ def uncertainty_markdown(report: dict) -> str:
               "±2σ x-z prediction ellipse of the sampled paths (86.5 % for a truth drawn like them), what the band "
               "expects of itself (each sampled path in turn as the truth: 10th percentile / median / 90th), where "
               "the coverage lies against that range (unrounded: `narrow` below its 10th percentile, `wide` above "
-              "its 90th), and the end-of-path position std against the end-of-path error (mean over sequences; a "
-              "calibrated band gives a ratio of about 1.0–1.2, docs/vio.md):",
+              "its 90th; where that 90th percentile is 100 %, as a path's persistent errors make it, no coverage can "
+              "read `wide`), and the end-of-path position std against the end-of-path error (mean over sequences; a "
+              "calibrated band gives a ratio of about 1.0–1.2, a band too wide one above it, docs/vio.md):",
               "", "| condition | band coverage per sequence | expected if the band were right | against that range "
               "| end-of-path std (m) | end-of-path error (m) | std / error |", "|---|---|---|---|---|---|---|"]
     for cond, m in s.items():

@@ -274,7 +274,9 @@ def _ratio(a: list[float], b: list[float]) -> list[float]:
 def band_verdict(coverage: float, expected: Sequence[float]) -> str:
     """Where a path's band coverage lies against the band's own :data:`EXPECTED_QUANTILES` ``(q10, median, q90)``
     of it: ``"narrow"`` below q10, ``"wide"`` above q90, else ``"inside"`` (compared unrounded: 0.999 against a
-    q90 of 0.998 is wide)."""
+    q90 of 0.998 is wide). Where q90 is 1, as it is for most paths (their errors persist, so the band's own
+    sampled paths mostly lie inside it throughout), a band too wide still reads ``"inside"``: the end-of-path
+    std / error ratio is the measure of that."""
     low, _, high = expected
     return "narrow" if coverage < low else "wide" if coverage > high else "inside"
 
