@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from . import layer_prior, persistence, sampling
+from . import layer_prior, model_state, persistence, sampling
 from .batches import Inputs, concat_outputs, eval_mode, loader_items, split_batch, to_device
 from .curvature.blocks import Block
 from .hyperparameters import Hyperparameters
@@ -43,7 +43,9 @@ class Posterior:
     ``prior_precision`` τ, ``noise_scale`` σ²) can be set at any time; everything that depends on them is
     closed-form in the stored curvature. σ² starts at the maximum-likelihood value of the MAP residuals
     (``likelihood.default_noise_scale``) and :func:`laplace_toolkit.tune` learns it with τ. Predictions and
-    samples are at the stored θ_MAP (``map_params``), whatever the model holds.
+    samples are at the stored θ_MAP (``map_params``), whatever the model holds; the model's other parameters
+    (outside ``subset``) and its buffers are read from the model, and a prediction after one of them changed raises
+    ``ValueError`` (:meth:`check_model`).
     """
 
     def __init__(self, model: nn.Module, blocks: list[Block], likelihood: Likelihood, num_train: int,
@@ -63,6 +65,9 @@ class Posterior:
         self.names = [n for n, _ in model.named_parameters() if n in names]
         params = dict(model.named_parameters())
         self.map_params = map_params or {n: params[n].detach().clone() for n in self.names}
+        # the model's other parameters and its buffers, read from the model by every prediction: recorded so that
+        # a prediction after they changed fails instead of mixing them with this curvature (:mod:`.model_state`)
+        self._model_state = model_state.fingerprint(model, self.names)
         if not likelihood.learns_noise or noise_scale is None:
             noise_scale = 1.0 if not likelihood.learns_noise else likelihood.default_noise_scale(residuals)
         self.hyperparameters = Hyperparameters(self.num_train if scale is None else scale, prior_precision,
@@ -70,6 +75,12 @@ class Posterior:
         self._layer_sizes, self._layer_norms = layer_prior.layer_statistics(self)  # P_l, ‖θ*_l‖²
         self._ratio_blocks: tuple[list[Block], object, list[Block]] = (blocks, None, blocks)
         self.blocks  # noqa: B018 (ratios naming other layers are refused here)
+
+    def check_model(self) -> None:
+        """``ValueError`` when a tensor the posterior reads from the model (a parameter outside its Bayesian subset,
+        a buffer such as BatchNorm's running statistics) changed since the posterior was made; every prediction
+        calls it (:func:`laplace_toolkit.model_state.check_unchanged`)."""
+        model_state.check_unchanged(self.model, self.names, self._model_state)
 
     @property
     def blocks(self) -> list[Block]:
@@ -258,6 +269,7 @@ class Posterior:
         seed's fixed parameter sets; the graph holds every chunk), see docs/api.md, "Differentiable predictive".
         """
         method = PredictiveMethod.check(DEFAULT_METHOD if method is None else method, "method")
+        self.check_model()
         if differentiable and torch.is_inference_mode_enabled():
             raise RuntimeError("differentiable=True: no autograd graph can be built under torch.inference_mode(); "
                                "call predict outside it")
@@ -280,6 +292,7 @@ class Posterior:
         (the sets :meth:`predict` with ``method="mc"`` averages): ``mean`` and ``noise_variance``, each
         ``[n_samples, B, ...]`` shaped like the targets, split by the likelihood (for a heteroscedastic one
         ``μ`` and ``e^s`` of every sample). The same seed gives the same parameter sets for every batch."""
+        self.check_model()
         outs = [sampled_moments(self.likelihood, o, self.noise_variance)
                 for o in self._chunks(inputs, n_samples, seed, chunk_size)]
         return SampledOutputs(torch.cat([o.mean for o in outs]), torch.cat([o.noise_variance for o in outs]))
@@ -288,6 +301,7 @@ class Posterior:
                      noise_scale: float | None = None, covariance: bool = False) -> Prediction:
         """The Bayesian model average for given stacked parameter sets ``{name: [T, *shape]}`` (the noise at
         ``noise_scale``, default the posterior's; ``covariance`` as in :meth:`predict`)."""
+        self.check_model()
         device = self.map_params[self.names[0]].device
         with eval_mode(self.model):
             outputs = sampled_outputs(self.model, to_device(inputs, device), params, chunk_size)

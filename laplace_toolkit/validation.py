@@ -79,6 +79,7 @@ class ValidationEvaluator:
     def __init__(self, posterior: Posterior, val_loader: Iterable, n_samples: int = 30, seed: int = 0,
                  method: str = DEFAULT_METHOD):
         device = posterior.map_params[posterior.names[0]].device
+        posterior.check_model()
         self.posterior = posterior
         self.batches = []
         with torch.no_grad(), eval_mode(posterior.model), parameters_at(posterior.model, posterior.map_params):
