@@ -61,7 +61,7 @@ def leave_one_out_unavailable(post: "Posterior") -> str | None:
     likelihood whose model predicts its noise, with ``working_residuals`` and a diagonal output Fisher."""
     blocks = post.blocks
     if len(blocks) != 1 or not isinstance(blocks[0], LowRankBlock):
-        return f"it needs structure='lowrank' (the posterior's is {post.structure!r})"
+        return f"it needs structure='lowrank' (the posterior's is {str(post.structure)!r})"
     if str(post.fisher) != "exact":
         return f"it needs fisher='exact' (the posterior's is {str(post.fisher)!r}), whose rows are the Jacobian's"
     name = type(post.likelihood).__name__

@@ -2,6 +2,8 @@
 refit: for each sample, the linearised network's Gaussian posterior from the other samples (dense float64), and
 its predictive density of the sample left out."""
 
+import re
+
 import pytest
 import torch
 from torch import nn
@@ -130,13 +132,13 @@ def test_the_residuals_survive_save_and_load(tmp_path):
                                leave_one_out(post).log_likelihood(1.0, 0.5))
 
 
-@pytest.mark.parametrize("kw, reason", [({"structure": "full"}, "structure='lowrank'"),
-                                        ({"fisher": "mc"}, "fisher='exact'")])
+@pytest.mark.parametrize("kw, reason", [({"structure": "full"}, "structure='lowrank' (the posterior's is 'full')"),
+                                        ({"fisher": "mc"}, "fisher='exact' (the posterior's is 'mc')")])
 def test_refused_where_the_rows_are_not_the_jacobian(kw, reason):
     model, loader, _, _ = _problem()
     post = lt.fit_laplace(model, loader, **{"structure": "lowrank", "fisher": "exact", "progress": False, **kw})
     assert reason in str(leave_one_out_unavailable(post))
-    with pytest.raises(ValueError, match=reason):
+    with pytest.raises(ValueError, match=re.escape(reason)):
         lt.tune(post, objective="loo", progress=False)
 
 
