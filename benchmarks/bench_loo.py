@@ -56,10 +56,7 @@ def criteria(post, model, x, y) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--splits", type=int, default=4)
-    parser.add_argument("--datasets", nargs="+", default=list(bench_uci.DATASETS))
-    parser.add_argument("--width", type=int, default=100)
-    parser.add_argument("--depth", type=int, default=2)
+    bench_uci.add_data_arguments(parser, splits=4, width=100, depth=2)
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     torch.set_num_threads(2)

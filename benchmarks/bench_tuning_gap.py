@@ -60,10 +60,7 @@ def loo_noise_at(post: lt.Posterior, objective: str, tau: float, floor: float) -
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--splits", type=int, default=10)
-    parser.add_argument("--datasets", nargs="+", default=list(bench_uci.DATASETS))
-    parser.add_argument("--width", type=int, default=100)
-    parser.add_argument("--depth", type=int, default=2)
+    bench_uci.add_data_arguments(parser, splits=10, width=100, depth=2)
     parser.add_argument("--tau-factors", type=float, nargs="+", default=[1.5, 2.0, 3.0])
     parser.add_argument("--prior-step", type=float, default=None,
                         help="laplace_toolkit.loo_tuning.LOO_PRIOR_STEP for tune(post) (default: the library's; 0: the "

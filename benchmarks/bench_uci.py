@@ -223,12 +223,17 @@ def laplace_torch(model, x, y, xt, yt, y_std) -> dict[str, tuple[float, float]]:
     return out
 
 
+def add_data_arguments(parser: argparse.ArgumentParser, splits: int, width: int, depth: int) -> None:
+    """The options every UCI benchmark takes: ``--splits``, ``--datasets``, ``--width``, ``--depth``."""
+    parser.add_argument("--splits", type=int, default=splits, help="random train / validation / test splits")
+    parser.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=[*DATASETS, *MORE_DATASETS])
+    parser.add_argument("--width", type=int, default=width, help="ReLU units per hidden layer")
+    parser.add_argument("--depth", type=int, default=depth, help="hidden layers")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--splits", type=int, default=10)
-    parser.add_argument("--datasets", nargs="+", default=list(DATASETS), choices=[*DATASETS, *MORE_DATASETS])
-    parser.add_argument("--width", type=int, default=50, help="ReLU units per hidden layer")
-    parser.add_argument("--depth", type=int, default=1, help="hidden layers")
+    add_data_arguments(parser, splits=10, width=50, depth=1)
     parser.add_argument("--no-peer", action="store_true", help="skip laplace-torch")
     parser.add_argument("--no-strategies", action="store_true", help="skip the rows of each tune strategy")
     parser.add_argument("--ensemble", type=int, default=0, metavar="M",

@@ -19,7 +19,9 @@ for the frame pair; both — with the means frozen, and all are judged on the te
   nominal per output there — what an honest std could rise by;
 - before the fits, on the nominal test frames and on the mixed validation windows the noise is fitted on: each
   output's Spearman(|error|, |predicted motion|) and Spearman(|error|, |true motion|), which say whether a motion
-  gain learnt on validation can carry to the test sequences (only where the two splits agree in sign).
+  gain learnt on validation can carry to the test sequences (only where the two splits agree in sign); then the
+  same per drive (each nominal validation end and test sequence alone), beside Spearman(|error|, the demo's
+  noise std), which says whether a relation holds from one drive to the next or only pooled.
 
 **Tuning landscape** (``--posterior``): the demo's posterior (``uncertainty/main/posterior.pt``) re-tuned from the
 fit's default (N, τ) by validation NLL with ``--tune-trials`` Optuna trials, the same objective and samples
@@ -100,6 +102,24 @@ def logistic(x: torch.Tensor, labels: torch.Tensor, penalty: float = 1e-3) -> tu
     return w.detach(), b.detach()
 
 
+@torch.no_grad()
+def per_sequence(model, data) -> None:
+    """Per nominal validation end and test sequence: Spearman(|error|, |predicted motion|) and Spearman(|error|,
+    the network's noise std) per output — whether a relation holds from one drive to the next, or only pooled."""
+    print("per sequence, nominal frames: Spearman(|error|, |predicted motion|) | Spearman(|error|, the demo's noise "
+          "std), six outputs")
+    for split, seqs in (("val", data.val), ("test", data.test)):
+        for name, seq in seqs.items():
+            out = torch.cat([model(*b[0]).flatten(0, -2) for b in window_batches(seq, 10, 16)])
+            y = torch.cat([b[1].flatten(0, -2) for b in window_batches(seq, 10, 16)])
+            mu, s = model.poses(out), out[:, 6:]
+            error = (mu - y).abs()
+            on_mu = [spearmanr(error[:, d], mu[:, d].abs())[0] for d in range(6)]
+            on_noise = [spearmanr(error[:, d], s[:, d])[0] for d in range(6)]
+            print(f"  {split:<4} {name:<7} ({len(y):>3} frames) {' '.join(f'{v:+.2f}' for v in on_mu)} | "
+                  f"{' '.join(f'{v:+.2f}' for v in on_noise)}")
+
+
 def noise_features(args) -> None:
     data = Data.load(args.data_root, "tiny", progress=False)
     model = load_model(Path(args.checkpoints) / "mha_nll.pt").eval()
@@ -136,6 +156,8 @@ def noise_features(args) -> None:
         on_true = [spearmanr(r[:, d].abs(), (x["mu"][:, d] - r[:, d]).abs())[0] for d in range(6)]
         print(f"{frames} frames: Spearman(|error|, |predicted motion|) {' '.join(f'{v:+.2f}' for v in on_mu)}; "
               f"(|error|, |true motion|) {' '.join(f'{v:+.2f}' for v in on_true)}")
+    per_sequence(model, data)
+    capture.h, capture.v = [], []  # per_sequence's forwards are not features of the fits below
     print("noise head refitted from each feature set (mha_nll, means frozen; test sequences)")
     for name in FEATURE_SETS:
         if name == "motion":  # the motion power law alone (fit_noise_head adds the sensor features since)

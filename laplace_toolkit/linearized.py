@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from . import sampled_glm
-from .batches import Inputs, batch_size, frozen_parameters, map_inputs, parameters_at
+from .batches import Inputs, batch_size, call, frozen_parameters, map_inputs, parameters_at
 from .curvature.blocks import FullBlock
 from .curvature.chunks import samples_per_chunk
 from .curvature.lowrank import LowRankBlock
@@ -58,6 +58,19 @@ def glm_variance(posterior: Posterior, chunks: list[Linearisation], scale: float
     return torch.cat([c.variance(Nc, tau) for c in chunks])
 
 
+def empty_prediction(posterior: Posterior, inputs: Inputs, covariance: bool = False) -> Prediction:
+    """The linearised predictive of a batch of no sample: every moment ``[0, *target]`` (``[0, K, K]`` with
+    ``covariance``), from the model's output at θ_MAP for the empty inputs."""
+    with parameters_at(posterior.model, posterior.map_params), torch.no_grad():
+        output = call(posterior.model, inputs)
+    pred = posterior.likelihood.glm_prediction(output, torch.zeros_like(output), posterior.noise_variance)
+    if not covariance:
+        return pred
+    K = pred.mean.shape[1:].numel()
+    empty = pred.mean.new_zeros(0, K, K)
+    return with_covariance(pred, empty, pred.total_variance - pred.variance)
+
+
 def mean_covariance(likelihood: Any, output: Tensor, covariance: Tensor, mean: Tensor) -> Tensor:
     """The covariance ``L C Lᵀ`` ``[B, Kt, Kt]`` of the predicted mean from that of the output, ``C`` ``[B, K, K]``,
     for a likelihood whose mean is linear in the output (``L`` ``[Kt, K]``: its mean of the K unit outputs, e.g.
@@ -88,6 +101,8 @@ def predict_glm(posterior: Posterior, inputs: Inputs, chunk_size: int | None = N
     moment carries its autograd graph to ``inputs`` (:func:`linearise_chunks`). ``variance``: ``"exact"``,
     ``"sampled"`` (:mod:`.sampled_glm`, ``n_samples`` JVPs from ``seed``, ``chunk_size`` of them at a time) or
     ``"auto"`` (:func:`.sampled_glm.choose` by the output elements per sample)."""
+    if batch_size(inputs) == 0:
+        return empty_prediction(posterior, inputs, covariance)
     K = sampled_glm.output_elements(posterior, inputs)
     if covariance:
         check_covariance_size(batch_size(inputs), K, chunk_size)

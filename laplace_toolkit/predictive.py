@@ -159,7 +159,7 @@ class StreamingMoments:
         """``Σ_t d_t²`` (elementwise) or ``Σ_t d_t d_tᵀ`` ``[B, K, K]`` over dimension 0 of ``[t, B, ...]``."""
         if not self.cross:
             return (deviations ** 2).sum(0)
-        d = deviations.reshape(*deviations.shape[:2], -1)  # [t, B, K]; K = 1 for outputs [B]
+        d = deviations.reshape(*deviations.shape[:2], deviations.shape[2:].numel())  # [t, B, K]; K = 1 for outputs [B]
         return torch.einsum("tbk,tbl->bkl", d, d)
 
     def add(self, outputs: Tensor) -> None:
@@ -210,7 +210,7 @@ class PredictionAccumulator:
         self.means.add(s.mean)
         if self.cross is not None:
             if self.cross.n == 0:
-                check_covariance_size(s.mean.shape[1], s.mean[0, 0].numel(), self.chunk_size)
+                check_covariance_size(s.mean.shape[1], s.mean.shape[2:].numel(), self.chunk_size)
             self.cross.add(s.mean)
         total = s.noise_variance.sum(0)
         self.noise_sum = total if self.noise_sum is None else self.noise_sum + total

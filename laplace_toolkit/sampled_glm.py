@@ -107,7 +107,7 @@ def pushed_moments(posterior: Posterior, inputs: Inputs, chunks: Iterable[dict[s
         mean, t = output_deviations(posterior, inputs, dev)
         squares = (t ** 2).sum(0) if squares is None else squares + (t ** 2).sum(0)
         if covariance:
-            flat = t.reshape(*t.shape[:2], -1)  # [s, B, K]; K = 1 for outputs [B]
+            flat = t.reshape(*t.shape[:2], t.shape[2:].numel())  # [s, B, K]; K = 1 for outputs [B]
             c = torch.einsum("sbk,sbl->bkl", flat, flat)
             cross = c if cross is None else cross + c
         done += t.shape[0]

@@ -107,3 +107,28 @@ def test_streamed_prediction_equals_the_stacked_one():
     loader = [(x[:10], y[:10]), (x[10:], y[10:])]
     pred, _ = post.predict_loader(loader, n_samples=11, seed=3, chunk_size=4, method="mc")
     torch.testing.assert_close(pred.variance, full.variance)
+
+
+@pytest.mark.parametrize("structure", ["diag", "kfac", "lowrank", "full"])
+@pytest.mark.parametrize("likelihood", ["gaussian", "heteroscedastic"])
+def test_a_batch_of_no_sample_gives_every_moment_with_no_row(structure, likelihood):
+    """Every predictive of an empty batch has the shapes and dtypes of the same call's first 0 rows on a batch."""
+    torch.manual_seed(0)
+    x, y = torch.randn(12, 3, dtype=torch.float64), torch.randn(12, 2, dtype=torch.float64)
+    if likelihood == "gaussian":
+        model, lik = nn.Sequential(nn.Linear(3, 5), nn.Tanh(), nn.Linear(5, 2)).double(), None
+    else:
+        model, lik = nn.Sequential(nn.Linear(3, 5), nn.Tanh(), nn.Linear(5, 4)).double(), \
+            lt.HeteroscedasticGaussianLikelihood()
+    post = lt.fit_laplace(model, [(x, y)], structure=structure, likelihood=lik, progress=False)
+    calls = [dict(method="glm"), dict(method="glm", glm_variance="sampled", n_samples=4), dict(method="mc", n_samples=4)]
+    for kwargs in calls:
+        for covariance in (False, True):
+            full = post.predict(x[:3], covariance=covariance, **kwargs)
+            empty = post.predict(x[:0], covariance=covariance, **kwargs)
+            for field in ("mean", "variance", "total_variance", "covariance", "total_covariance"):
+                a, b = getattr(full, field), getattr(empty, field)
+                assert (a is None) == (b is None), (kwargs, covariance, field)
+                if a is not None:
+                    assert b.shape == a[:0].shape and b.dtype == a.dtype, (kwargs, covariance, field, b.shape)
+    assert post.sample_outputs(x[:0], 3).mean.shape == post.sample_outputs(x[:3], 3).mean[:, :0].shape
