@@ -46,7 +46,7 @@ def interpolation_ratio(post: "Posterior", prior_range: tuple[float, float] = (1
     residual = post.residual_noise_scale()
     if not residual > 0:
         return math.inf
-    return maximise_evidence(post, prior_range, learn_noise=True).noise_scale / residual
+    return float(maximise_evidence(post, prior_range, learn_noise=True).noise_scale / residual)
 
 
 def warn_if_interpolating(post: "Posterior") -> None:

@@ -70,6 +70,8 @@ def save_state(state: dict, path: str | Path) -> None:
     """``torch.save(state)`` to ``path`` atomically: into a temporary file in the same folder, flushed to disk,
     then renamed over ``path`` (``os.replace``), so a failed or interrupted save leaves the previous file intact."""
     path = Path(path)
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"cannot save {path}: the folder {path.parent} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:

@@ -25,6 +25,7 @@ def test_interpolation_ratio_is_the_evidence_maximum_over_the_networks_residual(
     post = lt.fit_laplace(model, [train], progress=False)
     before = (post.prior_precision, post.noise_scale)
     ratio = lt.interpolation_ratio(post)
+    assert type(ratio) is float
     assert (post.prior_precision, post.noise_scale) == before
     residual = _residual(model, *train)
     s2 = ratio * residual

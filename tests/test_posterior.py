@@ -182,6 +182,16 @@ def test_a_failed_save_leaves_the_previous_file_intact(tmp_path, monkeypatch):
     assert lt.load_posterior(path, post.model).prior_precision == 1.0
 
 
+def test_a_save_into_a_missing_folder_names_the_folder_and_writes_nothing(tmp_path):
+    post, _ = _fit(structure="diag")
+    with pytest.raises(FileNotFoundError, match=f"the folder {tmp_path / 'nope'} does not exist"):
+        post.save(tmp_path / "nope" / "post.pt")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        lt.fit_ensemble([post.model], [(torch.randn(4, 3, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64))],
+                        tune=False, progress=False).save(tmp_path / "nope" / "ensemble.pt")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_unreadable_files_raise_one_value_error_naming_the_path(tmp_path):
     post, _ = _fit(structure="diag")
     path = tmp_path / "post.pt"
