@@ -134,7 +134,11 @@ def register_likelihood(cls: type) -> type:
 
 
 def check_likelihood(likelihood: object) -> Likelihood:
-    """``likelihood`` if it has every method of :class:`Likelihood`, else a ``TypeError`` naming the missing ones."""
+    """``likelihood`` if it has every method of :class:`Likelihood`, else a ``TypeError`` naming the missing ones
+    (or saying that a class was given where an instance is needed)."""
+    if isinstance(likelihood, type):
+        raise TypeError(f"likelihood must be an instance, got the class {likelihood.__name__}: "
+                        f"pass {likelihood.__name__}(...)")
     missing = [m for m in PROTOCOL_MEMBERS if not hasattr(likelihood, m)]
     if missing:
         raise TypeError(f"likelihood must implement laplace_toolkit.Likelihood; {type(likelihood).__name__} "

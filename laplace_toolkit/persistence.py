@@ -25,7 +25,7 @@ from . import gaussian, student_t  # noqa: F401 (registers the built-in likeliho
 from .curvature.blocks import DiagonalBlock, FullBlock, KroneckerBlock
 from .curvature.eigencorrected import EigenCorrectedBlock
 from .curvature.lowrank import LowRankBlock
-from .likelihood import REGISTRY, Likelihood, TrainingResiduals, likelihood_from_state
+from .likelihood import REGISTRY, Likelihood, TrainingResiduals, check_likelihood, likelihood_from_state
 from .output_noise import OutputCurvature
 
 FORMAT_VERSION = 4
@@ -174,8 +174,9 @@ def arguments_from_state(state: dict, where: str | Path, model: nn.Module, load_
         [[rebuild(b) for b in piece] for piece in oc["pieces"]], oc["precision"])
     residuals = TrainingResiduals(mv(state["residual_variance"]), int(state.get("num_rows") or state["num_train"]),
                                   mv(state["evidence_statistics"]))
+    given = likelihood is not None
     return dict(model=model, blocks=blocks,
-                likelihood=likelihood if likelihood is not None else likelihood_from_state(state["likelihood"]),
+                likelihood=check_likelihood(likelihood) if given else likelihood_from_state(state["likelihood"]),
                 num_train=state["num_train"], residuals=residuals, structure=state["structure"],
                 fisher=state["fisher"], scale=state["scale"], prior_precision=state["prior_precision"],
                 map_params={n: mv(t) for n, t in state["map_params"].items()},

@@ -139,3 +139,22 @@ def test_an_object_that_is_not_a_likelihood_is_refused_naming_what_it_lacks():
     model, train, _, _ = _problem()
     with pytest.raises(TypeError, match=r"lacks \[.*'backward_vectors'"):
         lt.fit_laplace(model, train, likelihood=object(), progress=False)
+
+
+@pytest.mark.parametrize("cls", [lt.GaussianLikelihood, lt.StudentTLikelihood, lt.HeteroscedasticGaussianLikelihood])
+def test_a_likelihood_class_given_for_an_instance_is_refused_naming_it(cls):
+    model, train, _, _ = _problem()
+    with pytest.raises(TypeError, match=rf"an instance, got the class {cls.__name__}: pass {cls.__name__}\(\.\.\.\)"):
+        lt.fit_laplace(model, train, likelihood=cls, progress=False)
+
+
+def test_load_posterior_checks_the_likelihood_it_is_given(tmp_path):
+    model, train, _, _ = _problem()
+    post = lt.fit_laplace(model, train, progress=False)
+    post.save(tmp_path / "post.pt")
+    with pytest.raises(TypeError, match="an instance, got the class GaussianLikelihood"):
+        lt.load_posterior(tmp_path / "post.pt", model, likelihood=lt.GaussianLikelihood)
+    with pytest.raises(TypeError, match=r"lacks \[.*'backward_vectors'"):
+        lt.load_posterior(tmp_path / "post.pt", model, likelihood=object())
+    assert isinstance(lt.load_posterior(tmp_path / "post.pt", model, likelihood=lt.GaussianLikelihood()).likelihood,
+                      lt.GaussianLikelihood)

@@ -187,8 +187,8 @@ def test_a_save_into_a_missing_folder_names_the_folder_and_writes_nothing(tmp_pa
     with pytest.raises(FileNotFoundError, match=f"the folder {tmp_path / 'nope'} does not exist"):
         post.save(tmp_path / "nope" / "post.pt")
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        lt.fit_ensemble([post.model], [(torch.randn(4, 3, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64))],
-                        tune=False, progress=False).save(tmp_path / "nope" / "ensemble.pt")
+        x, y = torch.randn(4, 3, dtype=torch.float64), torch.randn(4, 2, dtype=torch.float64)
+        lt.fit_ensemble([post.model], [(x, y)], tune=False, progress=False).save(tmp_path / "nope" / "ensemble.pt")
     assert list(tmp_path.iterdir()) == []
 
 

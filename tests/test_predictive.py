@@ -121,7 +121,8 @@ def test_a_batch_of_no_sample_gives_every_moment_with_no_row(structure, likeliho
         model, lik = nn.Sequential(nn.Linear(3, 5), nn.Tanh(), nn.Linear(5, 4)).double(), \
             lt.HeteroscedasticGaussianLikelihood()
     post = lt.fit_laplace(model, [(x, y)], structure=structure, likelihood=lik, progress=False)
-    calls = [dict(method="glm"), dict(method="glm", glm_variance="sampled", n_samples=4), dict(method="mc", n_samples=4)]
+    calls = [dict(method="glm"), dict(method="glm", glm_variance="sampled", n_samples=4),
+             dict(method="mc", n_samples=4)]
     for kwargs in calls:
         for covariance in (False, True):
             full = post.predict(x[:3], covariance=covariance, **kwargs)
