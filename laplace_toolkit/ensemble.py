@@ -35,13 +35,21 @@ ENSEMBLE_FORMAT_VERSION = 1
 
 
 def mixture_prediction(members: list[Prediction]) -> Prediction:
-    """The moments of the equal-weight mixture of the members' predictives (each ``[B, ...]``, one shape)."""
+    """The moments of the equal-weight mixture of the members' predictives (each ``[B, ...]``, one shape); where
+    every member has a joint covariance ``[B, K, K]``, the mixture's, ``(1/M) Σ_m C_m + (1/M) Σ_m d_m d_mᵀ`` with
+    ``d_m = μ_m − mean`` flattened per sample (row-major, as :class:`Prediction`'s), and its total likewise."""
     means = torch.stack([p.mean for p in members])
     mean = means.mean(0)
     spread = ((means - mean) ** 2).mean(0)  # the variance of the member means, 1/M
     variance = torch.stack([p.variance for p in members]).mean(0) + spread
     total = torch.stack([p.total_variance for p in members]).mean(0) + spread
-    return Prediction(mean, variance, total)
+    if any(p.covariance is None or p.total_covariance is None for p in members):
+        return Prediction(mean, variance, total)
+    d = (means - mean).reshape(len(members), mean.shape[0], mean.shape[1:].numel())  # [M, B, K]
+    cross = torch.einsum("mbk,mbl->bkl", d, d) / len(members)
+    covariance = torch.stack([p.covariance for p in members if p.covariance is not None]).mean(0) + cross
+    total_covariance = torch.stack([p.total_covariance for p in members if p.total_covariance is not None]).mean(0)
+    return Prediction(mean, variance, total, covariance, total_covariance + cross)
 
 
 def mixture_log_prob(members: list[Prediction], targets: Tensor) -> Tensor:
@@ -53,6 +61,10 @@ def mixture_log_prob(members: list[Prediction], targets: Tensor) -> Tensor:
     y = targets.to(means)
     log_n = -0.5 * (torch.log(2 * math.pi * total) + (y - means) ** 2 / total)
     return torch.logsumexp(log_n, 0) - math.log(len(members))
+
+
+def _to(t: Tensor | None, device: torch.device) -> Tensor | None:
+    return None if t is None else t.to(device)
 
 
 def _member_seed(seed: int | torch.Generator, m: int) -> int | torch.Generator:
@@ -83,25 +95,30 @@ class LaplaceEnsemble:
         return f"LaplaceEnsemble({len(self)} members: {', '.join(sorted({str(p.structure) for p in self.posteriors}))})"
 
     def predict_members(self, inputs: Inputs, n_samples: int = 30, seed: int | torch.Generator = 0,
-                        chunk_size: int | None = None,
-                        method: PredictiveMethod | str | None = None) -> list[Prediction]:
+                        chunk_size: int | None = None, method: PredictiveMethod | str | None = None,
+                        covariance: bool = False) -> list[Prediction]:
         """Each member's :meth:`~laplace_toolkit.Posterior.predict` (member m with ``seed + m``; a generator is drawn
         from in turn), on the first member's device; a member whose shape differs is refused."""
-        preds = [p.predict(inputs, n_samples, _member_seed(seed, m), chunk_size, method)
+        preds = [p.predict(inputs, n_samples, _member_seed(seed, m), chunk_size, method, covariance)
                  for m, p in enumerate(self.posteriors)]
         device = preds[0].mean.device
         for m, p in enumerate(preds):
             if p.mean.shape != preds[0].mean.shape:
                 raise ValueError(f"member {m} predicts shape {tuple(p.mean.shape)}, member 0 "
                                  f"{tuple(preds[0].mean.shape)}: an ensemble's members must predict one target")
-        return [Prediction(p.mean.to(device), p.variance.to(device), p.total_variance.to(device)) for p in preds]
+        return [Prediction(p.mean.to(device), p.variance.to(device), p.total_variance.to(device),
+                           _to(p.covariance, device), _to(p.total_covariance, device), p.variance_samples)
+                for p in preds]
 
     def predict(self, inputs: Inputs, n_samples: int = 30, seed: int | torch.Generator = 0,
-                chunk_size: int | None = None, method: PredictiveMethod | str | None = None) -> Prediction:
+                chunk_size: int | None = None, method: PredictiveMethod | str | None = None,
+                covariance: bool = False) -> Prediction:
         """The mixture's mean and variances at ``inputs`` (each ``[B, ...]``, shaped like the target):
         ``mean = (1/M) Σ μ_m``, ``variance = (1/M) Σ v_m + (1/M) Σ (μ_m − mean)²``, ``total_variance =
-        (1/M) Σ t_m + (1/M) Σ (μ_m − mean)²``. The keywords are each member's ``predict``'s."""
-        return mixture_prediction(self.predict_members(inputs, n_samples, seed, chunk_size, method))
+        (1/M) Σ t_m + (1/M) Σ (μ_m − mean)²``; ``covariance=True``: also the joint ``covariance`` and
+        ``total_covariance`` ``[B, K, K]``, ``(1/M) Σ C_m + (1/M) Σ d_m d_mᵀ``, ``d_m = μ_m − mean``. The keywords are
+        each member's ``predict``'s."""
+        return mixture_prediction(self.predict_members(inputs, n_samples, seed, chunk_size, method, covariance))
 
     def log_prob(self, inputs: Inputs, targets: Tensor, n_samples: int = 30, seed: int | torch.Generator = 0,
                  chunk_size: int | None = None, method: PredictiveMethod | str | None = None) -> Tensor:

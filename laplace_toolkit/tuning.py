@@ -318,6 +318,9 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         raise ValueError(f"prior={prior!r} is not one of {PRIORS}")
     if noise not in NOISES:
         raise ValueError(f"noise={noise!r} is not one of {NOISES}")
+    if isinstance(objective, str) and objective == "evidence" and val_loader is not None:
+        raise ValueError("objective='evidence' maximises the evidence of the training data; it takes no val_loader "
+                         "(the validation strategies are 'auto', 'evidence+nll' and 'predictive')")
     if noise == "output":
         return _tune_output_noise(posterior, objective, prior, learn_noise, (p_lo, p_hi))
     if isinstance(objective, str) and objective in STRATEGIES:

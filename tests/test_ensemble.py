@@ -68,6 +68,31 @@ def test_the_mixture_moments_are_those_of_the_members_predictions(problem, metho
 
 
 @pytest.mark.parametrize("method", ["glm", "mc"])
+def test_the_mixture_covariance_is_the_law_of_total_covariance_of_the_members(problem, method):
+    """``covariance=True``: the mixture's joint covariance of the two outputs against numpy's
+    ``(1/M) Σ_m (C_m + μ_m μ_mᵀ) − μ μᵀ`` from each member's own joint prediction; its diagonal is the variance."""
+    ens, _, _, _, (xt, _) = problem
+    preds = [p.predict(xt, n_samples=20, seed=5 + m, method=method, covariance=True)
+             for m, p in enumerate(ens.posteriors)]
+    mu = np.stack([p.mean.numpy() for p in preds])  # [M, B, 2]
+    second = np.mean([p.covariance.numpy() + np.einsum("bk,bl->bkl", m, m) for p, m in zip(preds, mu)], 0)
+    expected = second - np.einsum("bk,bl->bkl", mu.mean(0), mu.mean(0))
+    noise = np.mean([(p.total_covariance - p.covariance).numpy() for p in preds], 0)
+    pred = ens.predict(xt, n_samples=20, seed=5, method=method, covariance=True)
+    off = expected[:, 0, 1]
+    assert np.abs(off).max() > 0.1 * np.abs(expected[:, 0, 0]).mean()  # the cross terms are no rounding error
+    np.testing.assert_allclose(pred.covariance.numpy(), expected, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(pred.total_covariance.numpy(), expected + noise, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.diagonal(pred.covariance.numpy(), axis1=1, axis2=2), pred.variance.numpy(),
+                               rtol=1e-9)
+    np.testing.assert_allclose(np.diagonal(pred.total_covariance.numpy(), axis1=1, axis2=2),
+                               pred.total_variance.numpy(), rtol=1e-9)
+    assert ens.predict(xt, method=method).covariance is None
+    empty = ens.predict(xt[:0], n_samples=4, method=method, covariance=True)
+    assert empty.covariance.shape == (0, 2, 2) and empty.mean.shape == (0, 2)
+
+
+@pytest.mark.parametrize("method", ["glm", "mc"])
 def test_one_member_is_the_posterior(problem, method):
     ens, _, _, _, (xt, yt) = problem
     post = ens.posteriors[1]

@@ -304,3 +304,13 @@ def test_the_result_holds_plain_floats_equal_to_the_posterior_s(objective):
     assert [type(v) for v in numbers] == [float] * 5, [type(v) for v in numbers]
     assert (r.scale, r.prior_precision, r.noise_scale) == (post.scale, post.prior_precision, post.noise_scale)
     assert repr(r).count("np.") == 0
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"noise": "output"}, {"prior": "layer"}])
+def test_the_evidence_refuses_a_validation_loader_it_would_not_read(kwargs):
+    """The evidence scores the training data only: given validation data it refuses, the posterior unchanged."""
+    post, val = problem()
+    before = post.hyperparameters
+    with pytest.raises(ValueError, match="objective='evidence' .* takes no val_loader"):
+        lt.tune(post, val, objective="evidence", progress=False, **kwargs)
+    assert post.hyperparameters == before
