@@ -29,8 +29,10 @@ def _check(mean: Tensor, variance: Tensor, target: Tensor) -> None:
     if mean.shape != target.shape or variance.shape != mean.shape:
         raise ValueError(f"mean {tuple(mean.shape)}, variance {tuple(variance.shape)} and target "
                          f"{tuple(target.shape)} must have one shape")
-    if (variance <= 0).any():
-        raise ValueError("variance must be positive")
+    bad = ~(variance > 0)  # NaN compares false
+    if bad.any():
+        raise ValueError(f"variance must be positive; {int(bad.sum())} of its {variance.numel()} values are not "
+                         f"({int(variance.isnan().sum())} NaN)")
 
 
 def gaussian_nll(mean: Tensor, variance: Tensor, target: Tensor, per_dim: bool = False) -> Tensor:

@@ -109,6 +109,14 @@ class Posterior:
 
     @layer_prior_precision.setter
     def layer_prior_precision(self, value: dict[str, float] | None) -> None:
+        if value is not None:
+            unknown = [k for k in value if k not in self.layers]
+            missing = [k for k in self.layers if k not in value]
+            if unknown or missing:
+                raise ValueError(f"layer_prior_precision must give a τ_l to each of the posterior's layers "
+                                 f"{list(self.layers)} and to no other; "
+                                 + "; ".join(([f"unknown: {unknown}"] if unknown else [])
+                                             + ([f"missing: {missing}"] if missing else [])))
         hp = self.hyperparameters.with_layer_priors(value)
         layer_prior.parameter_ratios(hp, self.names)  # every layer named
         self.hyperparameters = hp

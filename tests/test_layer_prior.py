@@ -214,8 +214,13 @@ def test_bad_layer_priors_are_refused_by_name():
     post, _, _ = _fit("diag")
     with pytest.raises(ValueError, match="prior='bogus'"):
         lt.tune(post, prior="bogus")
-    with pytest.raises(ValueError, match="'2'"):
+    every = r"each of the posterior's layers \['0', '2'\] and to no other; "
+    with pytest.raises(ValueError, match=every + r"missing: \['2'\]"):
         post.layer_prior_precision = {"0": 1.0}
+    with pytest.raises(ValueError, match=r"unknown: \['9'\]$"):  # a misspelt layer is not ignored
+        post.layer_prior_precision = {"0": 1.0, "2": 1.0, "9": 4.0}
+    with pytest.raises(ValueError, match=r"unknown: \['2\.weight'\]; missing: \['2'\]"):
+        post.layer_prior_precision = {"0": 1.0, "2.weight": 1.0}
     with pytest.raises(ValueError, match="layer '0'"):
         post.layer_prior_precision = {"0": -1.0, "2": 1.0}
     assert post.hyperparameters.prior_ratios is None  # a refused value changes nothing

@@ -62,6 +62,10 @@ def test_bad_metric_inputs():
         metrics.crps(torch.zeros(3, 2), torch.zeros(3, 2), torch.zeros(3, 2))
     with pytest.raises(ValueError, match="levels"):
         metrics.coverage(torch.zeros(3, 2), torch.ones(3, 2), torch.zeros(3, 2), [0.5, 1.0])
+    nan = torch.ones(3, 2).index_fill_(0, torch.tensor([1]), float("nan"))  # a NaN variance scores nothing
+    for score in (metrics.gaussian_nll, metrics.crps, metrics.miscalibration_area, metrics.error_std_spearman):
+        with pytest.raises(ValueError, match=r"variance must be positive; 2 of its 6 values are not \(2 NaN\)"):
+            score(torch.zeros(3, 2), nan, torch.zeros(3, 2))
     for n_levels in (0, 2.5):
         with pytest.raises(ValueError, match="n_levels must be a whole number at least 1"):
             metrics.miscalibration_area(torch.zeros(3, 2), torch.ones(3, 2), torch.zeros(3, 2), n_levels=n_levels)
