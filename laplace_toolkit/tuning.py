@@ -212,6 +212,10 @@ def _tune_output_noise(post: Posterior, objective: object, prior: str, learn_noi
                        prior_range: tuple[float, float]) -> TuneResult:
     """``noise="output"``: τ and each output's σ_d² at the maximum of the evidence
     (:func:`laplace_toolkit.evidence.maximise_output_noise_evidence`)."""
+    if not post.likelihood.learns_noise:
+        raise ValueError(f"noise='output' learns each output's noise level σ_d², which "
+                         f"{type(post.likelihood).__name__} does not have (a model that predicts its own noise, or "
+                         f"a fixed one)")
     if objective != "evidence" or prior != "scalar" or not learn_noise:
         raise ValueError(f"noise='output' learns each output's noise by the evidence: it needs objective='evidence' "
                          f"(no val_loader), prior='scalar' and learn_noise=True, got objective={objective!r}, "

@@ -133,3 +133,7 @@ def test_output_noise_is_saved_and_refused_where_it_cannot_hold(tmp_path):
         lt.tune(post, [loader[1]], noise="output")
     with pytest.raises(ValueError, match="noise='bogus'"):
         lt.tune(post, noise="bogus")
+    het = lt.fit_laplace(model, [(x, loader[0][1][:, :1])], likelihood=lt.HeteroscedasticGaussianLikelihood(),
+                         progress=False)  # the two outputs: a mean and its log-variance
+    with pytest.raises(ValueError, match="HeteroscedasticGaussianLikelihood does not have"):
+        lt.tune(het, objective="evidence", noise="output")
