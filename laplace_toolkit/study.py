@@ -83,6 +83,52 @@ def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial:
     return min(trials, key=lambda t: float(t.value))  # type: ignore[arg-type]
 
 
+#: the study's user attribute that records which tuning problem it is for (:func:`check_same_problem`)
+REFERENCE_ATTR = "laplace_toolkit_problem"
+#: how close the objective at a stored study's reference point must come here for the study to be this problem's
+REFERENCE_RTOL = 1e-4
+
+
+def problem_of(evaluator: Evaluator, objective: str) -> dict[str, Any]:
+    """What identifies a tuning problem besides its data: the posterior's parameter count and structure, the
+    number of validation elements, the objective's name and the validation draws (``[n_samples, seed]`` where
+    the predictive is sampled, else None)."""
+    post = evaluator.posterior
+    targets = getattr(evaluator, "targets", None)
+    return {"parameters": int(post.num_params), "structure": str(post.structure),
+            "validation_elements": None if targets is None else int(targets.numel()),
+            "objective": objective, "draws": getattr(evaluator, "draws", None)}
+
+
+def check_same_problem(study: optuna.Study, evaluator: Evaluator, fn: Callable, objective: str,
+                       start: tuple[float, float], initial: float) -> None:
+    """Refuse a stored study made for another tuning problem, whose trials' values would mix with this one's: its
+    recorded parameter count, structure, validation size or objective differs, or the objective at its reference
+    point (the first worker's start) differs from the value recorded there by more than :data:`REFERENCE_RTOL`
+    (compared where both draw alike). A new study records this problem, and ``initial`` at ``start``, instead."""
+    here = problem_of(evaluator, objective)
+    ref = study.user_attrs.get(REFERENCE_ATTR)
+    if ref is None:
+        if not study.trials and math.isfinite(initial):
+            study.set_user_attr(REFERENCE_ATTR, {**here, "log10_scale": math.log10(start[0]),
+                                                 "log10_prior": math.log10(start[1]), "value": initial})
+        return
+    differs = [f"{k} {ref.get(k)!r} there, {here[k]!r} here" for k in
+               ("parameters", "structure", "validation_elements", "objective") if ref.get(k) != here[k]]
+    if not differs and ref.get("draws") == here["draws"]:
+        at = (ref["log10_scale"], ref["log10_prior"])
+        same_start = math.isclose(at[0], math.log10(start[0])) and math.isclose(at[1], math.log10(start[1]))
+        value = initial if same_start else evaluator.evaluate(10.0 ** at[0], 10.0 ** at[1], fn)
+        if not math.isclose(value, ref["value"], rel_tol=REFERENCE_RTOL, abs_tol=1e-9):
+            differs.append(f"the objective at its reference point (N = {10.0 ** at[0]:.4g}, τ = {10.0 ** at[1]:.4g}) "
+                           f"was {ref['value']:.6g} there and is {value:.6g} here: other validation data or another "
+                           f"posterior")
+    if differs:
+        raise ValueError(f"the study {study.study_name!r} in this storage holds the trials of another tuning problem "
+                         f"({'; '.join(differs)}): pass another study_name, or delete that study "
+                         f"(optuna.delete_study(study_name=..., storage=...))")
+
+
 class Evaluator(Protocol):
     """What a study needs of :class:`laplace_toolkit.validation.ValidationEvaluator`: the posterior and the
     objective at (N, τ)."""
@@ -100,7 +146,7 @@ def run_study(evaluator: Evaluator, fn: Callable, n_trials: int,
               sampler: optuna.samplers.BaseSampler | Callable[[float], optuna.samplers.BaseSampler],
               pruner: optuna.pruners.BasePruner | None,
               timeout: float | None, progress: bool, heartbeat_interval: int | None, grace_period: int | None,
-              max_retry: int) -> tuple[optuna.Study, float, str]:
+              max_retry: int, objective: str | None = None) -> tuple[optuna.Study, float, str]:
     """Minimise ``fn`` over log-uniform (N, τ) in ``n_trials`` trials; the first trial of a new study is the
     posterior's current pair (its value the start's, computed once).
     ``sampler`` may be a function of the seconds one evaluation took (the start's, timed). Returns
@@ -115,6 +161,7 @@ def run_study(evaluator: Evaluator, fn: Callable, n_trials: int,
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = _open_study(storage, study_name, sampler, pruner or optuna.pruners.NopPruner(),
                         heartbeat_interval=heartbeat_interval, grace_period=grace_period, max_retry=max_retry)
+    check_same_problem(study, evaluator, fn, objective or str(getattr(fn, "__name__", "callable")), start, initial)
     floats = optuna.distributions.FloatDistribution
     distributions: dict[str, optuna.distributions.BaseDistribution] = {
         "log10_scale": floats(math.log10(s_lo), math.log10(s_hi)),

@@ -373,14 +373,14 @@ def tune(posterior: Posterior, val_loader: Iterable | None = None, n_trials: int
         _set_layer_priors(SearchBox(posterior, (p_lo, p_hi), learn_noise))
     evaluator = ValidationEvaluator(posterior, val_loader, n_samples, seed, method)
     choose = sampler or (lambda seconds: default_sampler(seed, seconds))
+    name = objective if isinstance(objective, str) else getattr(objective, "__name__", "callable")
     study, initial, sampler_name = run_study(evaluator, fn, n_trials, (s_lo, s_hi), (p_lo, p_hi), storage,
                                              study_name, choose, pruner, timeout, progress, heartbeat_interval,
-                                             grace_period, max_retry)
+                                             grace_period, max_retry, objective=name)
     best = best_trial(study)
     posterior.scale = 10.0 ** best.params["log10_scale"]
     posterior.prior_precision = 10.0 ** best.params["log10_prior"]
     assert best.value is not None  # a completed trial
-    name = objective if isinstance(objective, str) else getattr(objective, "__name__", "callable")
     return TuneResult(posterior.scale, posterior.prior_precision, float(best.value), initial, study,
                       posterior.noise_scale, sampler_name, objective=name,
                       layer_prior_precision=_layer_priors(posterior))

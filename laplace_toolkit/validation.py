@@ -100,6 +100,8 @@ class ValidationEvaluator:
             self.sampled = method == "mc" or sampled_glm.choose(
                 "auto", sampled_glm.output_elements(posterior, self.batches[0][0])) == GLMVariance.SAMPLED
             self.linearised = [] if self.sampled else [linearise_chunks(posterior, x) for x, _ in self.batches]
+        #: the fixed draws of a sampled predictive, ``[n_samples, seed]`` (None: the objective needs no draws)
+        self.draws = [int(n_samples), int(seed)] if self.sampled else None
         if self.sampled:
             self.noise = posterior.noise(n_samples, seed)
 

@@ -70,6 +70,36 @@ def test_sqlite_study_resumes(tmp_path):
     assert nums == list(range(7))
 
 
+def test_a_stored_study_of_another_problem_is_refused_and_one_of_the_same_problem_joined(tmp_path):
+    """A study's trials are scored on its own data: reusing its name for other validation data, another model or
+    another objective would mix their values into this tuning's best (the default name is shared by every
+    tuning of one storage). Refused, naming what differs, the posterior and the study unchanged; the same problem
+    joins it, from another start and with other MC draws."""
+    url = f"sqlite:///{tmp_path / 'tune.db'}"
+    post, val = problem()
+    lt.tune(post, val, n_trials=3, objective="nll", storage=url, progress=False)  # the default study name
+    other_val = [(x + 0.5, y) for x, y in val]
+    cases = [(problem()[0], other_val, "nll", r"reference point .* was -?[\d.]+ there and is -?[\d.]+ here"),
+             (problem()[0], val, "crps", "objective 'nll' there, 'crps' here"),
+             (lt.fit_laplace(nn.Sequential(nn.Linear(1, 5), nn.Tanh(), nn.Linear(5, 1)), val, progress=False), val,
+              "nll", "parameters 49 there, 16 here")]
+    for post_b, data, objective, reason in cases:
+        before = post_b.hyperparameters
+        with pytest.raises(ValueError, match="the study 'laplace_toolkit' in this storage holds the trials of "
+                                             "another tuning problem .*" + reason):
+            lt.tune(post_b, data, n_trials=2, objective=objective, storage=url, progress=False)
+        assert post_b.hyperparameters == before
+    assert len(optuna.load_study(study_name="laplace_toolkit", storage=url).trials) == 3
+    lt.tune(problem()[0], val, n_trials=2, objective="nll", storage=url, progress=False)  # the same problem
+    lt.tune(post, val, n_trials=2, objective="nll", storage=url, progress=False)  # from the tuned start
+    mc = f"sqlite:///{tmp_path / 'mc.db'}"
+    for seed in (1, 2):  # workers drawing differently score one problem: both join
+        lt.tune(problem()[0], val, n_trials=2, objective="nll", method="mc", n_samples=5, seed=seed, storage=mc,
+                progress=False)
+    assert len(optuna.load_study(study_name="laplace_toolkit", storage=url).trials) == 7
+    assert len(optuna.load_study(study_name="laplace_toolkit", storage=mc).trials) == 4
+
+
 WORKER = textwrap.dedent("""
     import sys
     sys.path.insert(0, {tests!r})
