@@ -172,13 +172,28 @@ def load_ensemble(path: str | Path, models: Iterable[nn.Module], load_map: bool 
     return LaplaceEnsemble(posts)
 
 
+def _same_weights(a: nn.Module, b: nn.Module) -> bool:
+    """Whether two modules hold parameters of the same names, shapes and values."""
+    pa, pb = dict(a.named_parameters()), dict(b.named_parameters())
+    return bool(pa) and pa.keys() == pb.keys() and all(
+        pa[k].shape == pb[k].shape and torch.equal(pa[k].detach().cpu(), pb[k].detach().cpu()) for k in pa)
+
+
 def _check_models(models: list[nn.Module], loader: Iterable) -> None:
-    """Refuse an empty list, a non-module, or models whose outputs on the loader's first batch differ in shape."""
+    """Refuse an empty list, a non-module, one network given twice (the same object, or equal weights: a mixture of
+    copies is one member), or models whose outputs on the loader's first batch differ in shape."""
     if not models:
         raise ValueError("fit_ensemble needs at least one model, got an empty list")
     for i, model in enumerate(models):
         if not isinstance(model, nn.Module):
             raise TypeError(f"models[{i}] must be a torch.nn.Module, got {type(model).__name__}")
+        for j, other in enumerate(models[:i]):
+            if other is model:
+                raise ValueError(f"models[{i}] is models[{j}]: an ensemble's members are independently trained "
+                                 f"networks (the same one twice is one member; [model] * M repeats one object)")
+            if _same_weights(model, other):
+                raise ValueError(f"models[{i}] has the weights of models[{j}]: an ensemble's members are "
+                                 f"independently trained networks (copies of one are one member)")
     x, _ = split_batch(next(iter(loader)), 0)
     shapes = []
     for model in models:

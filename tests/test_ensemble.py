@@ -200,6 +200,12 @@ def test_the_errors_name_what_is_wrong(problem):
         lt.fit_ensemble([models[0], mlp(3, 1, 6)], train)
     with pytest.raises(ValueError, match="train_loader is a one-shot iterator"):
         lt.fit_ensemble(models, iter(train))
+    with pytest.raises(ValueError, match=r"models\[2\] is models\[0\]: .*\[model\] \* M repeats one object"):
+        lt.fit_ensemble([models[0], models[1], models[0]], train)
+    copy = mlp(3, 2, 6)
+    copy.load_state_dict(models[1].state_dict())
+    with pytest.raises(ValueError, match=r"models\[2\] has the weights of models\[1\]"):
+        lt.fit_ensemble([models[0], models[1], copy], train)
     with pytest.raises(ValueError, match="at least one posterior"):
         lt.LaplaceEnsemble([])
     with pytest.raises(TypeError, match=r"posteriors\[1\] must be a laplace_toolkit.Posterior, got Sequential"):
